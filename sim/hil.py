@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim.world import shared_world, start_configuration
+from vfd_sim.world import shared_world, start_configuration
 
 
 def install(context, device_params: dict) -> None:
@@ -26,7 +26,7 @@ def install(context, device_params: dict) -> None:
     laser = device_params.get("laser")
     spec = getattr(laser, "line", "")
     if spec.startswith("emulated:"):
-        from drivers.lasiris.emulator import get_line
+        from vfd_drivers.lasiris.emulator import get_line
 
         name, active_low = spec.partition(":")[2], laser.active_low
         world.laser_source = lambda: get_line(name).level != active_low

@@ -1,7 +1,7 @@
 """Mock backends (`mock`): kinematic and analytic, fast and deterministic.
 
 All four share one `MockWorld` per process (sim/world.py), built from the cell's scenario.
-The arm integrates commanded twists through the PA-10 kinematics (vfd_hal.pa10_model) with
+The arm integrates commanded twists through the PA-10 kinematics (vfd_drivers.pa10.model) with
 joint position and speed limits; the F/T sensor reports the contact wrench the surface
 exerts on the tool, in the sensor frame, plus seeded noise; the camera renders the marks and
 the laser's rings; the laser is an on/off flag that the camera sees.
@@ -12,9 +12,7 @@ from __future__ import annotations
 import numpy as np
 from pydantic import Field
 
-from sim.render import mock_cell_laser
-from sim.world import MockCamera3D, shared_world
-from vfd_hal import pa10_model
+from vfd_drivers.pa10 import model as pa10_model
 from vfd_hal.device import Arm, Camera, ForceTorqueSensor, Laser, Params
 from vfd_hal.kinematics import matrix_to_quaternion
 from vfd_hal.types import (
@@ -29,6 +27,8 @@ from vfd_hal.types import (
     Twist,
     Wrench,
 )
+from vfd_sim.render import mock_cell_laser
+from vfd_sim.world import MockCamera3D, shared_world
 
 
 class MockArmParams(Params):

@@ -4,7 +4,7 @@ All four share one `PyBulletWorld` per DeviceContext (sim/pybullet_world.py), bu
 the cell's scenario, and mirror the mock backends (sim/mock_backends.py): the same params,
 header frames and sign conventions.
 
-* arm: a tool-tip twist in the base frame → joint speeds by vfd_hal.pa10_model's damped
+* arm: a tool-tip twist in the base frame → joint speeds by vfd_drivers.pa10.model's damped
   least squares (our kinematics, not PyBullet's IK), driven by PyBullet velocity motors
   with the PA-10's torque limits; joint limits through the DLS margins and the URDF limits.
   `read()` reports PyBullet's joint states and the tool tip's link pose in the base frame.
@@ -28,14 +28,9 @@ import math
 from typing import Literal
 
 import numpy as np
-import pybullet as p
 from pydantic import Field
 
-from sim.mock_backends import MockArmParams, MockCameraParams, MockLaser
-from sim.pybullet_world import PyBulletWorld, cross, shared_world
-from sim.render import SceneRenderer, mock_cell_laser
-from sim.world import MockCamera3D
-from vfd_hal import pa10_model
+from vfd_drivers.pa10 import model as pa10_model
 from vfd_hal.device import Arm, Camera, ForceTorqueSensor, Params
 from vfd_hal.kinematics import matrix_to_quaternion
 from vfd_hal.types import (
@@ -47,6 +42,10 @@ from vfd_hal.types import (
     Twist,
     Wrench,
 )
+from vfd_sim.mock_backends import MockArmParams, MockCameraParams, MockLaser
+from vfd_sim.pybullet_world import PyBulletWorld, cross, p, shared_world
+from vfd_sim.render import SceneRenderer, mock_cell_laser
+from vfd_sim.world import MockCamera3D
 
 _RAY_BATCH = 16384          # PyBullet's MAX_RAY_INTERSECTION_BATCH_SIZE
 _RAY_BACKOFF_M = 5e-4       # rays stop short of the lit point so that it cannot hit itself

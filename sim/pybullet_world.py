@@ -3,7 +3,7 @@
 
 Built from the same `Scenario` as the mock cell:
 
-* the surface as static boxes (sim.world.surface_of gives the geometry): the base plane is
+* the surface as static boxes (Scenario.surface_model() gives the geometry): the base plane is
   a box whose top face is z = 0 on the negative side of the discontinuity line; a step is a
   second box on the positive side with its top at the step height (its side face is the
   step face); a crease is a box on the positive side tilted about the line by the crease
@@ -17,7 +17,7 @@ Built from the same `Scenario` as the mock cell:
   and the surface the scenario's μ. Friction patches are a per-contact friction change: each
   physics step the surface's μ is set to `Scenario.friction_at(tip xy)` (the mock's rule),
   so a patch needs no geometry of its own and cannot lift the tool.
-* the PA-10 from sim/pa10.urdf (generated from vfd_hal.pa10_model) at `robot_base_m`, at
+* the PA-10 from sim/pa10.urdf (generated from vfd_drivers.pa10.model) at `robot_base_m`, at
   sim.world.start_configuration(scenario). Only the tool and its ball tip collide with the
   surface (the other links never reach it; filtering them keeps the broad phase cheap).
 * physics at 1 kHz (`DT`), stepped lazily: `advance(t)` runs whole 1 ms steps until the
@@ -31,18 +31,49 @@ Guide (E. Coumans, Y. Bai), https://pybullet.org. Reaction-force frame: see `ft_
 
 from __future__ import annotations
 
+import ctypes
 import math
+import os
+import sys
 import threading
 from pathlib import Path
 
 import numpy as np
-import pybullet as p
 
-from sim.scenario import Scenario
-from sim.urdf_gen import URDF_PATH
-from sim.world import TIP_RADIUS_M, base_transform, start_configuration, surface_of
-from vfd_hal import pa10_model
+from vfd_drivers.pa10 import model as pa10_model
 from vfd_hal.errors import BackendError
+from vfd_hal.scenario import Scenario
+from vfd_sim.urdf_gen import URDF_PATH
+from vfd_sim.world import TIP_RADIUS_M, start_configuration
+
+
+def _import_pybullet():
+    """pybullet, with the build banner its C module prints at import ("pybullet build
+    time: …", on stderr) silenced: it would land in the output of every `vfd` command."""
+    if "pybullet" in sys.modules:
+        return sys.modules["pybullet"]
+    sys.stdout.flush()
+    sys.stderr.flush()
+    try:
+        saved = [os.dup(1), os.dup(2)]
+    except OSError:  # no usable standard streams: nothing to protect
+        import pybullet
+        return pybullet
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 1)
+            os.dup2(null.fileno(), 2)
+            import pybullet
+            # C stdio may buffer the banner: flush it into /dev/null before restoring
+            ctypes.CDLL(None).fflush(None)
+    finally:
+        for fd, copy in zip((1, 2), saved, strict=True):
+            os.dup2(copy, fd)
+            os.close(copy)
+    return pybullet
+
+
+p = _import_pybullet()
 
 DT = 1e-3                   # physics step (s): 1 kHz
 GRAVITY = 9.81
@@ -54,7 +85,7 @@ _TOOL_LINKS = ("ft_sensor", "tool", "tool_tip")
 _CONTACT_LINKS = ("tool", "tool_tip")
 
 if abs(TIP_RADIUS_M - pa10_model.TIP_RADIUS) > 1e-12:  # one ball, two modules: keep them equal
-    raise ImportError(f"sim.world.TIP_RADIUS_M ({TIP_RADIUS_M}) != pa10_model.TIP_RADIUS "
+    raise ImportError(f"vfd_sim.world.TIP_RADIUS_M ({TIP_RADIUS_M}) != pa10_model.TIP_RADIUS "
                       f"({pa10_model.TIP_RADIUS}): the URDF's ball tip would differ")
 
 
@@ -83,8 +114,8 @@ class PyBulletWorld:
     def __init__(self, scenario: Scenario, seed: int, t0: float = 0.0,
                  urdf_path: str | Path = URDF_PATH) -> None:
         self.scenario = scenario
-        self.surface = surface_of(scenario)  # analytic twin of the boxes (camera, truth)
-        self.T_world_base = base_transform(scenario)
+        self.surface = scenario.surface_model()  # analytic twin of the boxes (camera, truth)
+        self.T_world_base = scenario.base_transform()
         self.lock = threading.RLock()
         self.laser_on = False
         self.laser_source = None  # as MockWorld: a callable overriding laser_on (HIL)
@@ -114,7 +145,7 @@ class PyBulletWorld:
         self.surface_ids = self._build_surface()
         if not urdf_path.is_file():
             raise BackendError(f"pybullet: robot model {urdf_path} not found "
-                               "(generate it with `python -m sim.urdf_gen`)")
+                               "(generate it with `python -m vfd_sim.urdf_gen`)")
         self.robot = p.loadURDF(str(urdf_path), basePosition=list(sc.robot_base_m),
                                 useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE,
                                 physicsClientId=cid)

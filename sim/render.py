@@ -25,11 +25,9 @@ from typing import Literal
 
 import numpy as np
 
-from sim.surface import Surface
+from vfd_hal.calibration import NOMINAL, Calibration, paper_half_angles
+from vfd_hal.surface import Surface
 from vfd_hal.types import CameraIntrinsics
-
-PAPER_INTERBEAM_DEG = 0.77
-PAPER_RING_COUNT = 7
 
 
 def _as_pose(T_world_cam) -> tuple[np.ndarray, np.ndarray]:
@@ -82,10 +80,6 @@ class Mark:
     shape: Literal["disc", "square"] = "disc"
 
 
-def _default_half_angles() -> tuple[float, ...]:
-    return tuple(PAPER_INTERBEAM_DEG * k for k in range(1, PAPER_RING_COUNT + 1))
-
-
 @dataclass(frozen=True)
 class RingLaser:
     """Concentric-circle laser rigidly mounted beside the camera.
@@ -97,7 +91,7 @@ class RingLaser:
 
     offset_m: tuple[float, float, float] = (0.04, 0.0, 0.0)
     axis: tuple[float, float, float] = (-0.16, 0.0, 1.0)
-    half_angles_deg: tuple[float, ...] = field(default_factory=_default_half_angles)
+    half_angles_deg: tuple[float, ...] = field(default_factory=paper_half_angles)
     thickness_deg: float = 0.25
     intensity: int = 230
 
@@ -259,12 +253,13 @@ def mock_cell_intrinsics(width: int = 320, height: int = 240) -> CameraIntrinsic
                             cx=(width - 1) / 2, cy=(height - 1) / 2)
 
 
-def mock_cell_laser(thickness_deg: float = 0.3) -> RingLaser:
-    """The ring laser as the mock camera sees it: the PA-10 model's laser mount expressed in
-    the camera frame (its axis crosses the optical axis at the standoff)."""
-    from vfd_hal import pa10_model  # local import: the renderer itself needs no arm model
-    T = pa10_model.camera_to_laser()
-    return RingLaser(offset_m=tuple(T[:3, 3]), axis=tuple(T[:3, 2]), thickness_deg=thickness_deg)
+def mock_cell_laser(thickness_deg: float = 0.3, geometry: Calibration = NOMINAL) -> RingLaser:
+    """The ring laser as the cell's camera sees it: the geometry's laser (apex, axis and
+    ring half-angles in the camera frame; nominally its axis crosses the optical axis at
+    the standoff)."""
+    las = geometry.laser
+    return RingLaser(offset_m=tuple(las.apex_m), axis=tuple(las.unit_axis()),
+                     half_angles_deg=tuple(las.half_angles_deg), thickness_deg=thickness_deg)
 
 
 def mock_ring_image(kind: Literal["step", "crease", "flat"] = "crease", edge_deg: float = 30.0,
@@ -275,7 +270,7 @@ def mock_ring_image(kind: Literal["step", "crease", "flat"] = "crease", edge_deg
     """A ring image in the mock cell's geometry (camera `pa10_model.CAMERA_STANDOFF` above the
     base plane at `camera_xy`, looking straight down, turned by `yaw_deg`) and the truth line
     in pixels (the base-plane line projected; None for flat)."""
-    from vfd_hal import pa10_model
+    from vfd_drivers.pa10 import model as pa10_model
     intr = mock_cell_intrinsics(width, height)
     surf = demo_surface(kind, edge_deg, offset_m=offset_m, height_m=height_m,
                         crease_deg=crease_deg)

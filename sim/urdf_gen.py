@@ -1,6 +1,6 @@
-"""Write sim/pa10.urdf from the PA-10 model (vfd_hal/pa10_model.py), the one source of truth.
+"""Write sim/pa10.urdf from the PA-10 model (drivers/pa10/model.py), the one source of truth.
 
-Run `python -m sim.urdf_gen` after changing the model; tests/test_kinematics.py fails while the
+Run `python -m vfd_sim.urdf_gen` after changing the model; tests/test_kinematics.py fails while the
 committed file differs from the generated text.
 """
 
@@ -9,7 +9,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from vfd_hal.pa10_model import urdf
+from vfd_drivers.pa10.model import urdf
 
 URDF_PATH = Path(__file__).with_name("pa10.urdf")
 

@@ -14,11 +14,10 @@ from collections.abc import Callable
 
 import numpy as np
 
-from sim.render import Mark, RingLaser, SceneRenderer
-from sim.scenario import Scenario
-from sim.surface import Surface
-from vfd_hal import pa10_model
+from vfd_drivers.pa10 import model as pa10_model
+from vfd_hal.scenario import Scenario
 from vfd_hal.types import CameraIntrinsics
+from vfd_sim.render import Mark, RingLaser, SceneRenderer
 
 TIP_RADIUS_M = pa10_model.TIP_RADIUS  # radius of the tool's ball tip (the one model)
 
@@ -38,38 +37,15 @@ def _footprint(r: float, rings: int = 4, per_ring: int = 12):
 _FOOTPRINT_X, _FOOTPRINT_Y, _FOOTPRINT_LIFT = _footprint(TIP_RADIUS_M)
 
 
-def surface_of(sc: Scenario) -> Surface:
-    d = sc.surface.discontinuity
-    kw: dict = {}
-    if d.kind == "step":
-        kw["height_m"] = d.height_mm * 1e-3
-    elif d.kind == "crease":
-        kw["angle_rad"] = math.radians(d.angle_deg)
-    return Surface(kind=d.kind, point=tuple(d.point_m), direction_rad=math.radians(
-        d.direction_deg), **kw)
-
-
-def base_transform(sc: Scenario) -> np.ndarray:
-    """World pose of the robot base (a translation: the base stands level)."""
-    T = np.eye(4)
-    T[:3, 3] = sc.robot_base_m
-    return T
-
-
-def marks_world(sc: Scenario, surface: Surface) -> np.ndarray:
-    xy = sc.mark_centers()
-    return np.column_stack([xy, surface.height(xy[:, 0], xy[:, 1])])
-
-
 def start_configuration(sc: Scenario, lift_m: float = 0.002) -> np.ndarray:
     """Joint vector with the tool tip `lift_m` above the path's start, pointing down."""
     from vfd_hal.control.trajectory import tool_pose_on_plane
 
-    surf = surface_of(sc)
+    surf = sc.surface_model()
     x, y = sc.path.start_m
     z = float(surf.height(np.array([x]), np.array([y]))[0]) + lift_m + TIP_RADIUS_M
     T_world_tool = tool_pose_on_plane((x, y), z)
-    T_base_tool = np.linalg.inv(base_transform(sc)) @ T_world_tool
+    T_base_tool = np.linalg.inv(sc.base_transform()) @ T_world_tool
     return pa10_model.PA10.solve_ik(T_base_tool, pa10_model.READY_Q)
 
 
@@ -78,8 +54,8 @@ class MockWorld:
 
     def __init__(self, scenario: Scenario, seed: int) -> None:
         self.scenario = scenario
-        self.surface = surface_of(scenario)
-        self.T_world_base = base_transform(scenario)
+        self.surface = scenario.surface_model()
+        self.T_world_base = scenario.base_transform()
         self.q = start_configuration(scenario)
         self.qdot = np.zeros(7)
         self.t = 0.0
@@ -176,7 +152,7 @@ class MockCamera3D:
                  mark_shape: str = "disc") -> None:
         sc = world.scenario
         marks = [Mark(center=tuple(p), size_m=sc.marks.size_m, grey=sc.marks.grey,
-                      shape=mark_shape) for p in marks_world(sc, world.surface)]
+                      shape=mark_shape) for p in sc.marks_world()]
         self.renderer = SceneRenderer(intrinsics, world.surface, marks, laser,
                                       background=sc.surface.shade,
                                       noise_sigma=sc.image_noise_std)

@@ -14,7 +14,7 @@ def mock_cell(duration_s: float | None = None, small_camera: bool = False,
     other safety limits, or some nodes in another process."""
     loaded = load_config(CONFIGS / "mock.yaml")
     if small_camera:
-        from sim.mock_backends import MockCameraParams
+        from vfd_sim.mock_backends import MockCameraParams
 
         p = loaded.device_params["camera"]
         loaded.device_params["camera"] = MockCameraParams(

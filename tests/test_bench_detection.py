@@ -10,18 +10,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim.scenario import load_scenario
-from sim.world import TIP_RADIUS_M, base_transform, marks_world, shared_world, surface_of
-from vfd_hal import pa10_model
+from vfd_drivers.pa10 import model as pa10_model
 from vfd_hal.bench import detection
+from vfd_hal.calibration import NOMINAL
 from vfd_hal.cli.main import main as vfd_main
 from vfd_hal.config import load_config
 from vfd_hal.control.features import extract_marks
 from vfd_hal.control.trajectory import project, tool_pose_on_plane
 from vfd_hal.device import DeviceContext
 from vfd_hal.registry import open_device
-from vfd_hal.runtime.app_nodes import T_TOOL_CAM
+from vfd_hal.scenario import load_scenario
 from vfd_hal.types import LaserCommand
+from vfd_sim.world import TIP_RADIUS_M, shared_world
 
 SUITE = sorted(detection.DEFAULT_SUITE.glob("*.yaml"))
 MOCK = detection.BACKEND_CONFIGS["mock"]
@@ -64,11 +64,11 @@ def test_suite_file_is_valid_and_stays_in_view(path):
                                          sc.path.end_m[0])
     # the four marks stay fully inside the image all along the path, with the camera
     # riding on the tool at the surface's height under the tip
-    surf = surface_of(sc)
-    marks = marks_world(sc, surf)
+    surf = sc.surface_model()
+    marks = sc.marks_world()
     for t in np.linspace(0.0, sc.path_duration_s, 40):
         xy = sc.tool_xy(t)
-        T = tool_pose_on_plane(xy, float(surf.height(xy[0], xy[1]))) @ T_TOOL_CAM
+        T = tool_pose_on_plane(xy, float(surf.height(xy[0], xy[1]))) @ NOMINAL.T_tool_camera()
         uv = project(K, T, marks)
         r = K[0, 0] * sc.marks.size_m / 2 / ((marks - T[:3, 3]) @ T[:3, 2])
         assert np.all(uv[:, 0] - r > 2) and np.all(uv[:, 0] + r < W - 2), (t, uv)
@@ -88,12 +88,12 @@ def test_suite_marks_are_found_with_the_laser_on(path):
         d.configure()
         d.activate()
     laser.write(LaserCommand(True))
-    world, surf = shared_world(ctx), surface_of(sc)
+    world, surf = shared_world(ctx), sc.surface_model()
     q, missed = world.q, []
     for t in np.linspace(0.0, sc.path_duration_s, 12):
         xy = sc.tool_xy(t)
         T = tool_pose_on_plane(xy, float(surf.height(xy[0], xy[1])) + TIP_RADIUS_M)
-        q = pa10_model.PA10.solve_ik(np.linalg.inv(base_transform(sc)) @ T, q)
+        q = pa10_model.PA10.solve_ik(np.linalg.inv(sc.base_transform()) @ T, q)
         with world.lock:
             world.q = q
         if extract_marks(cam.read().data, 32) is None:

@@ -5,8 +5,8 @@ import json
 import cv2
 import numpy as np
 
-from sim.render import demo_ring_image
 from vfd_hal.cli.main import main
+from vfd_sim.render import demo_ring_image
 
 
 def test_json_lists_the_step_line(tmp_path, capsys):

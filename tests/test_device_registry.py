@@ -8,11 +8,11 @@ import textwrap
 import numpy as np
 import pytest
 
-from sim.scenario import load_scenario
-from tests.paths import SCENARIO
+from tests.paths import CONFIGS, SCENARIO
 from vfd_hal import DeviceContext, open_device, registry
 from vfd_hal.device import State
 from vfd_hal.errors import BackendError, DeviceFault, LifecycleError
+from vfd_hal.scenario import load_scenario
 from vfd_hal.types import LaserCommand, Twist
 
 
@@ -143,11 +143,16 @@ def test_an_installed_package_with_an_entry_point_adds_a_backend(tmp_path, monke
         registry.refresh()
 
 
-def test_importing_vfd_hal_imports_no_hardware_library_and_no_pybullet():
+def test_importing_vfd_hal_imports_no_hardware_library_no_pybullet_no_sim_no_drivers():
+    """The core (with its config loading, runner and CLI) imports neither a hardware library
+    nor the simulation or the drivers: those load only when a backend is chosen."""
     import subprocess
 
-    code = ("import sys, vfd_hal, vfd_hal.config, vfd_hal.runtime.runner; "
-            "bad = [m for m in ('pybullet', 'can', 'harvesters', 'genicam', 'serial', 'gpiod') "
-            "if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)")
+    code = ("import sys, vfd_hal, vfd_hal.config, vfd_hal.runtime.runner, vfd_hal.cli.main, "
+            "vfd_hal.calibration, vfd_hal.scenario; "
+            f"vfd_hal.config.load_config({str(CONFIGS / 'mock.yaml')!r}, load_backends=False); "
+            "bad = [m for m in ('pybullet', 'can', 'harvesters', 'genicam', 'serial', 'gpiod', "
+            "'vfd_sim', 'vfd_drivers') if m in sys.modules]; "
+            "print(bad); sys.exit(1 if bad else 0)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr

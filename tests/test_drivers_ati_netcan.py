@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 
 import vfd_hal
-from drivers.ati_netcan import protocol as p
-from drivers.ati_netcan.emulator import AtiNetCanEmulator
+from vfd_drivers.ati_netcan import protocol as p
+from vfd_drivers.ati_netcan.emulator import AtiNetCanEmulator
 from vfd_hal.device import DeviceContext, State
 from vfd_hal.errors import BackendError, DeviceFault, DeviceTimeout
 

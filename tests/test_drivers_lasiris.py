@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from drivers.lasiris import emulator
-from drivers.lasiris.driver import LasirisLaser, _switch_all_off
-from drivers.lasiris.lines import open_line
+from vfd_drivers.lasiris import emulator
+from vfd_drivers.lasiris.driver import LasirisLaser, _switch_all_off
+from vfd_drivers.lasiris.lines import open_line
 from vfd_hal import open_device
 from vfd_hal.device import State
 from vfd_hal.errors import BackendError, DeviceFault, LifecycleError

@@ -7,12 +7,12 @@ import time
 import numpy as np
 import pytest
 
-from drivers.pa10 import protocol as P
-from drivers.pa10.emulator import ControllerModel, PA10Emulator
+from vfd_drivers.pa10 import protocol as P
+from vfd_drivers.pa10.emulator import ControllerModel, PA10Emulator
+from vfd_drivers.pa10.model import PA10, READY_Q
 from vfd_hal import open_device
 from vfd_hal.device import State
 from vfd_hal.errors import BackendError, DeviceFault, DeviceTimeout
-from vfd_hal.pa10_model import PA10, READY_Q
 from vfd_hal.types import Header, Twist
 
 

@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.photonfocus import registers as reg
-from drivers.photonfocus.clser import ClSerialPort, InProcessPort
-from drivers.photonfocus.driver import PhotonfocusCamera, tlsimu_path
-from drivers.photonfocus.emulator import ClRegisterFileEmulator
-from drivers.photonfocus.genicam_acq import GenTLAcquisition, RawFrame, fit_to, to_mono8
+from vfd_drivers.photonfocus import registers as reg
+from vfd_drivers.photonfocus.clser import ClSerialPort, InProcessPort
+from vfd_drivers.photonfocus.driver import PhotonfocusCamera, tlsimu_path
+from vfd_drivers.photonfocus.emulator import ClRegisterFileEmulator
+from vfd_drivers.photonfocus.genicam_acq import GenTLAcquisition, RawFrame, fit_to, to_mono8
 from vfd_hal import DeviceContext, open_device
 from vfd_hal.device import State
 from vfd_hal.errors import BackendError, DeviceFault, DeviceTimeout

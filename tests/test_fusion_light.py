@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from sim.render import (
+from vfd_hal.fusion.light import LightConfig, StructuredLightDetector, overlay, polyline_theta
+from vfd_sim.render import (
     DEMO_LASER,
     DEMO_STANDOFF_M,
     SceneRenderer,
@@ -14,7 +15,6 @@ from sim.render import (
     mock_ring_image,
     project_points,
 )
-from vfd_hal.fusion.light import LightConfig, StructuredLightDetector, overlay, polyline_theta
 
 
 def zone_centre_px(surf, T_world_cam, K):
@@ -121,8 +121,8 @@ CELL = LightConfig(laser_side=(0.0, 1.0))
 
 
 def top_edge_px(edge_deg, height_m, offset_m=0.006):
-    from sim.render import mock_cell_intrinsics
-    from vfd_hal import pa10_model
+    from vfd_drivers.pa10 import model as pa10_model
+    from vfd_sim.render import mock_cell_intrinsics
     surf = demo_surface("step", edge_deg, offset_m=offset_m, height_m=height_m)
     T = look_down_pose(0.0, 0.0, pa10_model.CAMERA_STANDOFF)
     top = surf.line_points(0.05, z=max(height_m, 0.0))

@@ -5,11 +5,11 @@ import cv2
 import numpy as np
 import pytest
 
-from sim.render import mock_cell_intrinsics, mock_cell_laser, mock_ring_image
 from tests.test_fusion_light import CELL_STEPS_FOUND, line_errors, top_edge_px
+from vfd_drivers.pa10.model import CAMERA_STANDOFF
 from vfd_hal.fusion.light import LightConfig, StructuredLightDetector
 from vfd_hal.fusion.triangulation import CreaseFinder, RingLaserCalibration, triangulate
-from vfd_hal.pa10_model import CAMERA_STANDOFF
+from vfd_sim.render import mock_cell_intrinsics, mock_cell_laser, mock_ring_image
 
 K = mock_cell_intrinsics().matrix()
 LASER = mock_cell_laser()

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from drivers.lasiris.emulator import get_line
 from tests.paths import CONFIGS
+from vfd_drivers.lasiris.emulator import get_line
 from vfd_hal.config import load_config
 from vfd_hal.runtime.runner import CellRun
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vfd_hal import pa10_model as M
+from vfd_drivers.pa10 import model as M
 from vfd_hal.kinematics import matrix_rpy, matrix_to_quaternion, rpy_matrix
 
 RNG = np.random.default_rng(20240611)
@@ -138,15 +138,15 @@ def test_bad_input_is_rejected_with_clear_errors():
 
 
 def test_committed_urdf_equals_generated_text():
-    from sim.urdf_gen import URDF_PATH
+    from vfd_sim.urdf_gen import URDF_PATH
 
     assert Path(URDF_PATH).read_text(encoding="utf-8") == M.urdf(), (
-        "sim/pa10.urdf is stale: run `python -m sim.urdf_gen`")
+        "sim/pa10.urdf is stale: run `python -m vfd_sim.urdf_gen`")
 
 
 def test_pybullet_fk_matches_the_model():
     p = pytest.importorskip("pybullet")
-    from sim.urdf_gen import URDF_PATH
+    from vfd_sim.urdf_gen import URDF_PATH
 
     cid = p.connect(p.DIRECT)
     try:

@@ -8,11 +8,11 @@ import pytest
 
 pytest.importorskip("pybullet")
 
-from sim.scenario import Scenario  # noqa: E402
-from vfd_hal import pa10_model  # noqa: E402
+from vfd_drivers.pa10 import model as pa10_model  # noqa: E402
 from vfd_hal.device import DeviceContext  # noqa: E402
 from vfd_hal.errors import BackendError  # noqa: E402
 from vfd_hal.registry import open_device  # noqa: E402
+from vfd_hal.scenario import Scenario  # noqa: E402
 from vfd_hal.types import LaserCommand, Twist  # noqa: E402
 
 F_D = 10.0

@@ -4,7 +4,8 @@ import cv2
 import numpy as np
 import pytest
 
-from sim.render import (
+from vfd_hal.surface import Surface
+from vfd_sim.render import (
     DEMO_LASER,
     DEMO_STANDOFF_M,
     SceneRenderer,
@@ -13,7 +14,6 @@ from sim.render import (
     look_down_pose,
     project_points,
 )
-from sim.surface import Surface
 
 
 def test_step_height_normals_and_face_hit():
@@ -83,7 +83,7 @@ def test_laser_off_leaves_every_pixel_below_threshold():
 
 
 def test_marks_are_painted():
-    from sim.render import Mark
+    from vfd_sim.render import Mark
     r = SceneRenderer(demo_intrinsics(), Surface(), [Mark((0.02, 0.0, 0.0), 0.01, grey=10)],
                       laser=DEMO_LASER)
     T = look_down_pose(0, 0, DEMO_STANDOFF_M)

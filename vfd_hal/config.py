@@ -15,6 +15,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from vfd_hal.calibration import NOMINAL, Calibration, load_calibration
 from vfd_hal.control.visual_force import ControlConfig
 from vfd_hal.errors import BackendError, ConfigError
 from vfd_hal.fusion.force import ForceDetectorConfig
@@ -85,6 +86,14 @@ class CellConfig(_Model):
     seed: int = 0
     duration_s: float | None = Field(None, gt=0, description="default: the scenario's path")
     scenario: str | None = Field(None, description="scenario file (relative to this file)")
+    calibration: list[str] = Field(
+        default_factory=list, description="calibration files (relative to this file), "
+        "merged in order over the nominal cell geometry")
+
+    @field_validator("calibration", mode="before")
+    @classmethod
+    def _one_or_many(cls, v):
+        return [v] if isinstance(v, str) else v
     transport: TransportConfig = TransportConfig()
     devices: DevicesConfig
     detector: DetectorConfig = DetectorConfig()
@@ -101,6 +110,7 @@ class LoadedConfig:
     locator: Locator
     scenario_path: Path | None
     device_params: dict[str, Any]  # device name -> validated backend params model
+    geometry: Calibration = NOMINAL  # nominal mounts with the calibration files merged in
 
     @property
     def base_dir(self) -> Path:
@@ -126,9 +136,16 @@ def load_config(path: str | Path, *, load_backends: bool = True) -> LoadedConfig
         if not scenario_path.is_file():
             raise ConfigError(f"scenario file not found: {scenario_path}", file=str(path),
                               line=loc.line(("scenario",)), key="scenario")
-        from sim.scenario import load_scenario  # validates the scenario file itself
+        from vfd_hal.scenario import load_scenario  # validates the scenario file itself
 
         load_scenario(scenario_path)
+    geometry = NOMINAL
+    for i, name in enumerate(model.calibration):
+        cal_path = resolve(base, name)
+        if not cal_path.is_file():
+            raise ConfigError(f"calibration file not found: {cal_path}", file=str(path),
+                              line=loc.line(("calibration", i)), key=f"calibration.{i}")
+        geometry = geometry.merged(load_calibration(cal_path))
     params: dict[str, Any] = {}
     if load_backends:
         from vfd_hal import registry
@@ -142,4 +159,4 @@ def load_config(path: str | Path, *, load_backends: bool = True) -> LoadedConfig
                 raise ConfigError(str(exc), file=str(path), line=loc.line(prefix + ("backend",)),
                                   key=".".join(prefix + ("backend",))) from None
             params[name] = validate(cls.Params, dev.params, loc, path, prefix + ("params",))
-    return LoadedConfig(path, model, loc, scenario_path, params)
+    return LoadedConfig(path, model, loc, scenario_path, params, geometry)

@@ -4,7 +4,7 @@ A chain is a list of revolute joints in URDF semantics: joint i's frame is its p
 times a fixed `origin` transform times a rotation of `q[i]` about the joint's `axis` (in the
 joint frame). After the last joint, a fixed `flange` transform and named attachments relative
 to the flange (tool tip, sensor, camera, ...) complete the chain. The same data generate the
-URDF (see `vfd_hal.pa10_model.urdf`), so PyBullet and this module agree by construction.
+URDF (see `vfd_drivers.pa10.model.urdf`), so PyBullet and this module agree by construction.
 
 Conventions: poses are 4×4 homogeneous matrices in the chain's base frame; the geometric
 Jacobian is 6×n, linear rows first, angular rows second, both in the base frame, for the

@@ -35,30 +35,34 @@ class BackendSpec:
 
 
 _BUILTIN: tuple[BackendSpec, ...] = (
-    BackendSpec("arm", "mock", "sim.mock_backends:MockArm", (), summary="kinematic PA-10"),
-    BackendSpec("arm", "pybullet", "sim.pybullet_backends:PyBulletArm", ("pybullet",),
+    BackendSpec("arm", "mock", "vfd_sim.mock_backends:MockArm", (), summary="kinematic PA-10"),
+    BackendSpec("arm", "pybullet", "vfd_sim.pybullet_backends:PyBulletArm", ("pybullet",),
                 summary="PA-10 in PyBullet"),
-    BackendSpec("arm", "pa10", "drivers.pa10.driver:PA10Arm", (),
+    BackendSpec("arm", "pa10", "vfd_drivers.pa10.driver:PA10Arm", (),
                 summary="PA-10 servo controller over ARCNET (or UDP)"),
-    BackendSpec("camera", "mock", "sim.mock_backends:MockCamera", ("cv2",),
+    BackendSpec("camera", "mock", "vfd_sim.mock_backends:MockCamera", ("cv2",),
                 summary="pinhole render of marks and laser rings"),
-    BackendSpec("camera", "pybullet", "sim.pybullet_backends:PyBulletCamera", ("pybullet",),
+    BackendSpec("camera", "pybullet", "vfd_sim.pybullet_backends:PyBulletCamera", ("pybullet",),
                 summary="eye-in-hand camera in PyBullet"),
-    BackendSpec("camera", "photonfocus", "drivers.photonfocus.driver:PhotonfocusCamera",
+    BackendSpec("camera", "photonfocus", "vfd_drivers.photonfocus.driver:PhotonfocusCamera",
                 ("harvesters", "genicam"),
                 summary="Photonfocus CameraLink via GenTL + clser"),
-    BackendSpec("ft", "mock", "sim.mock_backends:MockForceTorque", (),
+    BackendSpec("ft", "mock", "vfd_sim.mock_backends:MockForceTorque", (),
                 summary="contact force from the scenario"),
-    BackendSpec("ft", "pybullet", "sim.pybullet_backends:PyBulletForceTorque", ("pybullet",),
+    BackendSpec("ft", "pybullet", "vfd_sim.pybullet_backends:PyBulletForceTorque", ("pybullet",),
                 summary="wrist joint reaction in PyBullet"),
-    BackendSpec("ft", "ati-netcan", "drivers.ati_netcan.driver:AtiNetCanSensor", ("can",),
+    BackendSpec("ft", "ati-netcan", "vfd_drivers.ati_netcan.driver:AtiNetCanSensor", ("can",),
                 summary="ATI Net CAN OEM over python-can"),
-    BackendSpec("laser", "mock", "sim.mock_backends:MockLaser", (), summary="on/off flag"),
-    BackendSpec("laser", "pybullet", "sim.pybullet_backends:PyBulletLaser", ("pybullet",),
+    BackendSpec("laser", "mock", "vfd_sim.mock_backends:MockLaser", (), summary="on/off flag"),
+    BackendSpec("laser", "pybullet", "vfd_sim.pybullet_backends:PyBulletLaser", ("pybullet",),
                 summary="laser rings in PyBullet"),
-    BackendSpec("laser", "lasiris", "drivers.lasiris.driver:LasirisLaser", (),
+    BackendSpec("laser", "lasiris", "vfd_drivers.lasiris.driver:LasirisLaser", (),
                 summary="LASIRIS SNF through a TTL line (gpiod or serial RTS/DTR)"),
 )
+
+# Plants: the wiring that feeds device emulators from a simulated world (hardware in the
+# loop). Lazy import paths, like the backends, so that the core imports no simulator.
+_PLANTS: dict[str, str] = {"hil": "vfd_sim.hil:install"}
 
 _plugin_cache: list[BackendSpec] | None = None
 
@@ -129,6 +133,16 @@ def load(kind: str, name: str) -> type[Device]:
         )
     cls.backend_name = name
     return cls
+
+
+def load_plant(name: str):
+    """The plant installer `name` (`install(context, device_params)`), imported on demand."""
+    try:
+        target = _PLANTS[name]
+    except KeyError:
+        raise BackendError(f"unknown plant {name!r}; plants: {', '.join(_PLANTS)}") from None
+    module_name, _, attr = target.partition(":")
+    return getattr(importlib.import_module(module_name), attr)
 
 
 def _pip_name(module: str) -> str:

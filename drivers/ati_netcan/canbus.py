@@ -6,7 +6,7 @@ from typing import Any
 
 import can
 
-from drivers.ati_netcan.protocol import Frame
+from vfd_drivers.ati_netcan.protocol import Frame
 
 # udp_multicast leaves the loopback interface: it is never used by vfd-hal.
 FORBIDDEN_INTERFACES = frozenset({"udp_multicast"})

@@ -24,9 +24,9 @@ import can
 import numpy as np
 from pydantic import Field, field_validator, model_validator
 
-from drivers.ati_netcan import protocol as p
-from drivers.ati_netcan.canbus import FORBIDDEN_INTERFACES, open_bus, to_frame, to_message
-from drivers.ati_netcan.emulator import AtiNetCanEmulator
+from vfd_drivers.ati_netcan import protocol as p
+from vfd_drivers.ati_netcan.canbus import FORBIDDEN_INTERFACES, open_bus, to_frame, to_message
+from vfd_drivers.ati_netcan.emulator import AtiNetCanEmulator
 from vfd_hal.device import ForceTorqueSensor, Params, State
 from vfd_hal.errors import DeviceFault, DeviceTimeout, LifecycleError
 from vfd_hal.types import Header, Wrench

@@ -18,8 +18,8 @@ from collections.abc import Callable, Sequence
 import can
 import numpy as np
 
-from drivers.ati_netcan import protocol as p
-from drivers.ati_netcan.canbus import open_bus, to_message
+from vfd_drivers.ati_netcan import protocol as p
+from vfd_drivers.ati_netcan.canbus import open_bus, to_message
 
 WrenchSource = Callable[[], Sequence[float] | np.ndarray]
 

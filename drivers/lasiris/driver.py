@@ -22,7 +22,7 @@ import weakref
 
 from pydantic import field_validator
 
-from drivers.lasiris.lines import TtlLine, open_line, parse_line_spec
+from vfd_drivers.lasiris.lines import TtlLine, open_line, parse_line_spec
 from vfd_hal.device import Laser, Params
 from vfd_hal.errors import DeviceFault
 from vfd_hal.types import Header, LaserCommand, LaserState

@@ -29,7 +29,7 @@ import importlib
 from pathlib import Path
 from typing import Protocol
 
-from drivers.lasiris.emulator import EmulatedLine, get_line
+from vfd_drivers.lasiris.emulator import EmulatedLine, get_line
 from vfd_hal.errors import BackendError, DeviceFault
 
 CONSUMER = "vfd-hal-lasiris"

@@ -7,7 +7,7 @@ Lifecycle:
   10 ms without one. Until activation those packets hold: brakes on, speed zero.
 * activate: 'T' (brake release), setpoint reset to zero speed at the current angles.
 * write(Twist): a tool-tip twist in the base frame becomes joint speeds through the one
-  PA-10 model (vfd_hal.pa10_model: damped least squares, joint-limit and speed-limit
+  PA-10 model (vfd_drivers.pa10.model: damped least squares, joint-limit and speed-limit
   handling). The sender repeats the latest speeds. If no write comes for
   `command_timeout_s`, it sends zero speed: the driver's own command watchdog.
 * read(): ArmState from the latest reply: angles, speeds, torques and the tool pose (FK).
@@ -29,12 +29,12 @@ import time
 import numpy as np
 from pydantic import Field, field_validator
 
-from drivers.pa10 import protocol as P
-from drivers.pa10.link import Link, open_link
+from vfd_drivers.pa10 import protocol as P
+from vfd_drivers.pa10.link import Link, open_link
+from vfd_drivers.pa10.model import JOINT_NAMES, PA10, QDOT_MAX
 from vfd_hal.device import Arm, Params
 from vfd_hal.errors import DeviceFault, DeviceTimeout
 from vfd_hal.kinematics import matrix_to_quaternion
-from vfd_hal.pa10_model import JOINT_NAMES, PA10, QDOT_MAX
 from vfd_hal.types import ArmState, Header, JointState, Pose, Twist
 
 BASE_FRAMES = ("", "base", "base_link", "pa10_base")
@@ -188,7 +188,7 @@ class PA10Arm(Arm):
     def _on_configure(self) -> None:
         link = self.params.link
         if self.params.emulate:
-            from drivers.pa10.emulator import PA10Emulator
+            from vfd_drivers.pa10.emulator import PA10Emulator
 
             # a hardware-in-the-loop plant (sim/hil.py) may give the start angles and wants
             # the emulator's joints
@@ -196,7 +196,7 @@ class PA10Arm(Arm):
             if q0 is None:
                 q0 = self.context.shared.get("pa10.emulate_q0")
             if self.params.emulate_process:
-                from drivers.pa10.emulator import EmulatorProcess
+                from vfd_drivers.pa10.emulator import EmulatorProcess
 
                 self.emulator = EmulatorProcess(q0, self.params.emulate_watchdog_s)
             else:

@@ -30,8 +30,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers.pa10 import protocol as P
-from vfd_hal.pa10_model import PA10, READY_Q
+from vfd_drivers.pa10 import protocol as P
+from vfd_drivers.pa10.model import PA10, READY_Q
 
 CYCLE_S = 0.002
 WATCHDOG_S = 0.010
@@ -238,7 +238,7 @@ class EmulatorProcess:
         import subprocess
         import sys
 
-        cmd = [sys.executable, "-m", "drivers.pa10.emulator", "--watchdog-s", str(watchdog_s)]
+        cmd = [sys.executable, "-m", "vfd_drivers.pa10.emulator", "--watchdog-s", str(watchdog_s)]
         if q0 is not None:
             cmd += ["--q0", ",".join(repr(float(v)) for v in q0)]
         self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,

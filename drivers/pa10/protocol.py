@@ -157,7 +157,7 @@ class ArmReply:
 
     def alarms(self) -> list[str]:
         """Human-readable alarms of the comm CPU and of every axis (empty when healthy)."""
-        from vfd_hal.pa10_model import JOINT_NAMES
+        from vfd_drivers.pa10.model import JOINT_NAMES
 
         out = []
         code = self.comm_status & ALARM_MASK

@@ -1,5 +1,5 @@
 """Photonfocus CameraLink camera: GenTL (harvesters) image path, clser register control."""
 
-from drivers.photonfocus.driver import PhotonfocusCamera, PhotonfocusParams
+from vfd_drivers.photonfocus.driver import PhotonfocusCamera, PhotonfocusParams
 
 __all__ = ["PhotonfocusCamera", "PhotonfocusParams"]

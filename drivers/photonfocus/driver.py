@@ -34,10 +34,10 @@ import numpy as np
 import yaml
 from pydantic import Field, model_validator
 
-from drivers.photonfocus.clser import ClSerialPort, SerialPort
-from drivers.photonfocus.emulator import ClRegisterFileEmulator
-from drivers.photonfocus.genicam_acq import GenTLAcquisition, RawFrame, fit_to
-from drivers.photonfocus.registers import RegisterClient, RegisterMap, Roi
+from vfd_drivers.photonfocus.clser import ClSerialPort, SerialPort
+from vfd_drivers.photonfocus.emulator import ClRegisterFileEmulator
+from vfd_drivers.photonfocus.genicam_acq import GenTLAcquisition, RawFrame, fit_to
+from vfd_drivers.photonfocus.registers import RegisterClient, RegisterMap, Roi
 from vfd_hal.device import Camera, Params
 from vfd_hal.errors import BackendError, DeviceFault
 from vfd_hal.types import CameraIntrinsics, Header, Image

@@ -16,8 +16,8 @@ from __future__ import annotations
 import struct
 import threading
 
-from drivers.photonfocus.clser import InProcessPort
-from drivers.photonfocus.registers import (
+from vfd_drivers.photonfocus.clser import InProcessPort
+from vfd_drivers.photonfocus.registers import (
     ACK,
     NAK,
     NAK_INVALID_COMMAND,

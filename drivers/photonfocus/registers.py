@@ -30,7 +30,7 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass, fields
 
-from drivers.photonfocus.clser import SerialPort
+from vfd_drivers.photonfocus.clser import SerialPort
 from vfd_hal.errors import DeviceFault, DeviceTimeout
 
 ACK = 0x06

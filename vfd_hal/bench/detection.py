@@ -61,7 +61,7 @@ def with_scenario(loaded: LoadedConfig, scenario_path: str | Path,
                   cell: str | None = None) -> LoadedConfig:
     """A copy of `loaded` that runs `scenario_path` (validated here) instead of its own
     scenario, optionally under another cell name (the key prefix on the bus)."""
-    from sim.scenario import load_scenario
+    from vfd_hal.scenario import load_scenario
 
     path = Path(scenario_path).resolve()
     load_scenario(path)  # errors name the file, line and key
@@ -85,8 +85,8 @@ def run_scenario(config_path: str, scenario_path: str, index: int = 0) -> dict[s
     t0 = time.perf_counter()
     row: dict[str, Any] = {"file": str(scenario_path), "name": Path(scenario_path).stem}
     try:
-        from sim.scenario import load_scenario
         from vfd_hal.runtime.runner import CellRun
+        from vfd_hal.scenario import load_scenario
 
         sc = load_scenario(scenario_path)
         row.update(name=sc.name, kind=describe(sc))
@@ -107,13 +107,11 @@ def run_scenario(config_path: str, scenario_path: str, index: int = 0) -> dict[s
 def describe(sc) -> str:
     """Short label: the kind and what the tool meets along its path (step height change
     from start to end, crease angle, or flat)."""
-    from sim.world import surface_of
-
     d = sc.surface.discontinuity
     if d.kind == "flat":
         label = "flat"
     elif d.kind == "step":
-        surf = surface_of(sc)
+        surf = sc.surface_model()
         (x0, y0), (x1, y1) = sc.path.start_m, sc.path.end_m
         dz = 1e3 * float(surf.height(x1, y1) - surf.height(x0, y0))
         label = f"step {dz:+g}mm"

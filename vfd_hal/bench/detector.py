@@ -82,11 +82,11 @@ def _time_frames(fn, imgs: list, frames: int) -> np.ndarray:
 
 def bench_light(frames: int, seed: int) -> dict:
     """The paper's pipeline (default config) on the demo ring images (step, crease, flat)."""
-    from sim.render import demo_ring_image
     from vfd_hal.fusion.light import StructuredLightDetector
+    from vfd_sim.render import demo_ring_image
 
     det = StructuredLightDetector()
-    out: dict = {"images": "sim.render.demo_ring_image: step, crease, flat"}
+    out: dict = {"images": "vfd_sim.render.demo_ring_image: step, crease, flat"}
     for w, h in FRAME_SIZES:
         key = f"{w}x{h}"
         imgs = [demo_ring_image(w, h, kind=kind, seed=seed + i)[0]
@@ -99,14 +99,15 @@ def bench_light(frames: int, seed: int) -> dict:
 def bench_light_cell(frames: int, seed: int) -> dict:
     """The light path as the cell runs it: the cell's geometry and config, with the crease
     stage (triangulation) on, on step, crease and flat frames of the mock cell (320×240)."""
-    from sim.render import mock_cell_intrinsics, mock_ring_image
+    from vfd_hal.calibration import NOMINAL
     from vfd_hal.fusion.light import LightConfig, StructuredLightDetector
     from vfd_hal.runtime.app_nodes import cell_light_config
+    from vfd_sim.render import mock_cell_intrinsics, mock_ring_image
 
-    cfg = cell_light_config(LightConfig(laser_side=(0.0, 1.0), crease_check_breaks=True))
+    cfg = cell_light_config(LightConfig(laser_side=(0.0, 1.0), crease_check_breaks=True), NOMINAL)
     det = StructuredLightDetector(cfg)
     det.set_camera(mock_cell_intrinsics().matrix())
-    out: dict = {"images": "sim.render.mock_ring_image 320x240, crease stage on"}
+    out: dict = {"images": "vfd_sim.render.mock_ring_image 320x240, crease stage on"}
     for kind in ("step", "crease", "flat"):
         imgs = [mock_ring_image(kind=kind, seed=seed + i, edge_deg=60.0 + 15 * i)[0]
                 for i in range(3)]

@@ -119,9 +119,7 @@ def _raycast_frame_us(scenario, seed: int, width: int, height: int, frames: int 
 
 def _tiny_renderer_us(scenario, seed: int, width: int, height: int, frames: int) -> dict:
     """PyBullet's getCameraImage (ER_TINY_RENDERER) from the camera link, same intrinsics."""
-    import pybullet as p
-
-    from sim.pybullet_world import PyBulletWorld
+    from vfd_sim.pybullet_world import PyBulletWorld, p
 
     world = PyBulletWorld(scenario, seed)
     T = world.world_pose("camera")
@@ -142,7 +140,7 @@ def _tiny_renderer_us(scenario, seed: int, width: int, height: int, frames: int)
 
 
 def run(args: argparse.Namespace) -> int:
-    from sim.scenario import load_scenario
+    from vfd_hal.scenario import load_scenario
 
     sc = load_scenario(args.scenario)
     size = f"{args.width}x{args.height}"

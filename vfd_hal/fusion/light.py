@@ -68,6 +68,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from vfd_hal.calibration import paper_half_angles
 from vfd_hal.fusion.triangulation import CreaseFinder, CreaseParams, RingLaserCalibration
 
 
@@ -287,7 +288,7 @@ class StructuredLightDetector:
         self.crease_finder: CreaseFinder | None = None
         c = self.config
         if c.laser_offset_m is not None and c.laser_axis is not None:
-            angles = c.ring_half_angles_deg or tuple(0.77 * k for k in range(1, 8))
+            angles = c.ring_half_angles_deg or paper_half_angles()
             self.crease_finder = CreaseFinder(
                 RingLaserCalibration.create(c.laser_offset_m, c.laser_axis, angles),
                 CreaseParams(n_rays=c.crease_rays, threshold=float(c.threshold),

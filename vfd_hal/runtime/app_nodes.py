@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from vfd_hal import pa10_model
+from vfd_hal.calibration import Calibration
 from vfd_hal.control.features import extract_marks
 from vfd_hal.control.trajectory import ImageTrajectory
 from vfd_hal.control.visual_force import VisualForceController
@@ -29,18 +29,16 @@ from vfd_hal.runtime.node import Inbox, Node
 from vfd_hal.transport import key
 from vfd_hal.types import Header, Image, Pose, Twist, Wrench
 
-# The camera frame relative to the tool tip, from the one PA-10 model.
-T_TOOL_CAM = np.linalg.inv(pa10_model.ATTACHMENTS["tool_tip"]) @ pa10_model.ATTACHMENTS["camera"]
-# The surface normal the force loop pushes along: the tool axis, in the camera frame.
-NORMAL_CAM = T_TOOL_CAM[:3, :3].T @ np.array([0.0, 0.0, 1.0])
 
-
-def cell_light_config(cfg: LightConfig) -> LightConfig:
-    """The light config with the laser's calibration from the arm model's mount when the
-    config gives none (the crease stage triangulates with it)."""
-    if cfg.laser_offset_m is not None:
+def cell_light_config(cfg: LightConfig, geometry: Calibration) -> LightConfig:
+    """The light config with the laser's calibration (apex, axis, ring angles) taken from
+    the cell's geometry where the config gives none (the crease stage triangulates with it)."""
+    if cfg.laser_offset_m is not None or geometry.laser is None:
         return cfg
-    return cfg.with_laser_mount(pa10_model.camera_to_laser())
+    cfg = cfg.with_laser_mount(geometry.T_camera_laser())
+    if cfg.ring_half_angles_deg is None:
+        cfg = cfg.model_copy(update={"ring_half_angles_deg": geometry.laser.half_angles_deg})
+    return cfg
 
 
 def contact_force(w: Wrench) -> float:
@@ -52,8 +50,10 @@ class PlannerMixin:
     """What the controller and the detector share: the camera, wrench and pose inputs, and
     s_d(t), built lazily once the camera intrinsics are known (from `camera/info`)."""
 
-    def _init_planner(self, make_trajectory) -> None:
+    def _init_planner(self, make_trajectory, geometry: Calibration) -> None:
         self._make_trajectory = make_trajectory
+        self.geometry = geometry
+        self.T_tool_cam = geometry.T_tool_camera()
         self.trajectory: ImageTrajectory | None = None
         self.info_inbox = Inbox()
         self.image_inbox, self.wrench_inbox, self.pose_inbox = Inbox(), Inbox(), Inbox()
@@ -67,16 +67,21 @@ class PlannerMixin:
     def _update_planner(self, t: float) -> None:
         info: CameraInfo | None = self.info_inbox.latest(t)
         if info is not None and self.trajectory is None:
-            self.trajectory = self._make_trajectory(info.intrinsics.matrix())
+            cam = self.geometry.camera  # a calibration beats what the camera reports
+            K = (cam.scaled_to(info.intrinsics.width, info.intrinsics.height).matrix()
+                 if cam is not None else info.intrinsics.matrix())
+            self.trajectory = self._make_trajectory(K)
 
 
 class ControllerNode(Node, PlannerMixin):
     name = "controller"
 
-    def __init__(self, cell: str, cfg, make_trajectory) -> None:
+    def __init__(self, cell: str, cfg, make_trajectory, geometry: Calibration) -> None:
         super().__init__(cfg.rate_hz)
         self.cell, self.cfg = cell, cfg
-        self._init_planner(make_trajectory)
+        self._init_planner(make_trajectory, geometry)
+        # the force loop pushes along the tool axis, expressed in the camera frame
+        self.normal_cam = self.T_tool_cam[:3, :3].T @ np.array([0.0, 0.0, 1.0])
         self.law: VisualForceController | None = None
         self.s: np.ndarray | None = None
         self.pose: Pose | None = None
@@ -112,10 +117,10 @@ class ControllerNode(Node, PlannerMixin):
             return
         R_base_tool = self.pose.rotation_matrix()
         twist = self.law.compute(self.s, s_d, traj.ds_d(t), traj.depths(t), self.force_n,
-                                 NORMAL_CAM)
-        R_base_cam = R_base_tool @ T_TOOL_CAM[:3, :3]
+                                 self.normal_cam)
+        R_base_cam = R_base_tool @ self.T_tool_cam[:3, :3]
         v_cam, w_cam = R_base_cam @ twist[:3], R_base_cam @ twist[3:]
-        r_cam_to_tip = R_base_tool @ (-T_TOOL_CAM[:3, 3])  # tip − camera, base frame
+        r_cam_to_tip = R_base_tool @ (-self.T_tool_cam[:3, 3])  # tip − camera, base frame
         v_tip = v_cam + np.cross(w_cam, r_cam_to_tip)
         self._seq += 1
         self.pub.put(Twist(v_tip, w_cam, Header(t, self._seq, "base")))
@@ -125,15 +130,16 @@ class DetectorNode(Node, PlannerMixin):
     name = "detector"
 
     def __init__(self, cell: str, cfg, make_trajectory, camera_rate_hz: float,
-                 base_to_world: np.ndarray, feature_threshold: int) -> None:
+                 base_to_world: np.ndarray, feature_threshold: int,
+                 geometry: Calibration) -> None:
         super().__init__(cfg.rate_hz)
         self.feature_threshold = feature_threshold
         self.cell, self.cfg = cell, cfg
-        self._init_planner(make_trajectory)
+        self._init_planner(make_trajectory, geometry)
         self.camera_dt = 1.0 / camera_rate_hz
         self.base_to_world = base_to_world
         self.force = ForceJumpDetector(cfg.force)
-        self.light = StructuredLightDetector(cell_light_config(cfg.light))
+        self.light = StructuredLightDetector(cell_light_config(cfg.light, geometry))
         self.gate = FusionGate(cfg.gate)
         self.tracker: LineTracker | None = None
         self.p_c: np.ndarray | None = None

@@ -28,7 +28,7 @@ from vfd_hal.control.trajectory import ImageTrajectory
 from vfd_hal.device import DeviceContext
 from vfd_hal.errors import ConfigError
 from vfd_hal.messages import DetectionEvent, GlrSample, LineObservation
-from vfd_hal.runtime.app_nodes import T_TOOL_CAM, ControllerNode, DetectorNode
+from vfd_hal.runtime.app_nodes import ControllerNode, DetectorNode
 from vfd_hal.runtime.clock import SimClock, WallClock
 from vfd_hal.runtime.device_nodes import ArmNode, CameraNode, FtNode, LaserNode
 from vfd_hal.runtime.evaluation import evaluate
@@ -125,7 +125,7 @@ class CellRun:
         cfg = self.cfg = loaded.model
         self.scenario = None
         if loaded.scenario_path is not None:
-            from sim.scenario import load_scenario
+            from vfd_hal.scenario import load_scenario
 
             self.scenario = load_scenario(loaded.scenario_path)
         if duration_s is None:
@@ -190,12 +190,11 @@ class CellRun:
             raise ConfigError("the controller and detector need the task's marks and path: "
                               "name a scenario file in the config (`scenario:`)",
                               file=str(self.loaded.path))
-        from sim.world import marks_world, surface_of
-
-        marks = marks_world(sc, surface_of(sc))
+        marks = sc.marks_world()
+        T_tool_cam = self.loaded.geometry.T_tool_camera()
 
         def make(K: np.ndarray) -> ImageTrajectory:
-            return ImageTrajectory(K, marks, sc.tool_xy, T_TOOL_CAM)
+            return ImageTrajectory(K, marks, sc.tool_xy, T_tool_cam)
 
         return make
 
@@ -211,9 +210,8 @@ class CellRun:
                                      base_dir=self.loaded.base_dir, seed=cfg.seed)
         if self.scenario is not None and any(getattr(p, "emulate", False)
                                              for p in self.loaded.device_params.values()):
-            from sim import hil
-
-            hil.install(self.context, self.loaded.device_params)  # the scenario's models
+            # the emulators of the real drivers are fed by the scenario's models
+            registry.load_plant("hil")(self.context, self.loaded.device_params)
         self.bus = Bus(self.transport, cell=cfg.cell)
         c = cfg.cell
         devs = cfg.devices
@@ -237,9 +235,11 @@ class CellRun:
         if self._hosted("detector"):
             made["detector"] = DetectorNode(c, cfg.detector, self._trajectory_factory(),
                                             devs.camera.rate_hz, self._base_to_world(),
-                                            cfg.controller.feature_threshold)
+                                            cfg.controller.feature_threshold,
+                                            self.loaded.geometry)
         if self._hosted("controller"):
-            made["controller"] = ControllerNode(c, cfg.controller, self._trajectory_factory())
+            made["controller"] = ControllerNode(c, cfg.controller, self._trajectory_factory(),
+                                                self.loaded.geometry)
         self.nodes = {n: made[n] for n in NODE_ORDER if n in made}
         for node in self.nodes.values():
             node.setup(self.bus, self.clock)

@@ -15,6 +15,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from vfd_hal.surface import Surface as SurfaceGeometry
 from vfd_hal.yamlio import load_yaml, validate
 
 
@@ -151,6 +152,28 @@ class Scenario(_Model):
             if math.dist(xy[:2], p.center_m) <= p.radius_m:
                 mu = max(mu, p.friction)
         return mu
+
+    def surface_model(self) -> SurfaceGeometry:
+        """The surface geometry (heights, normals, ray casting) of this scenario."""
+        d = self.surface.discontinuity
+        kw: dict = {}
+        if d.kind == "step":
+            kw["height_m"] = d.height_mm * 1e-3
+        elif d.kind == "crease":
+            kw["angle_rad"] = math.radians(d.angle_deg)
+        return SurfaceGeometry(kind=d.kind, point=tuple(d.point_m),
+                       direction_rad=math.radians(d.direction_deg), **kw)
+
+    def base_transform(self) -> np.ndarray:
+        """World pose of the robot base (a translation: the base stands level)."""
+        T = np.eye(4)
+        T[:3, 3] = self.robot_base_m
+        return T
+
+    def marks_world(self) -> np.ndarray:
+        """4×3 world positions of the mark centres, on the surface."""
+        xy = self.mark_centers()
+        return np.column_stack([xy, self.surface_model().height(xy[:, 0], xy[:, 1])])
 
     def mark_centers(self) -> np.ndarray:
         """4×2 mark centres on the base plane, ordered counter-clockwise from (-,-)."""
