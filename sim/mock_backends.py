@@ -101,12 +101,12 @@ class MockForceTorque(ForceTorqueSensor):
 
 
 class MockCameraParams(Params):
-    width: int = Field(320, ge=16, le=4096)
-    height: int = Field(240, ge=16, le=4096)
-    fx: float = Field(400.0, gt=0)
-    fy: float = Field(400.0, gt=0)
-    cx: float | None = Field(None, description="default: image centre")
-    cy: float | None = None
+    width: int = Field(320, ge=16, le=4096, description="image width (px)")
+    height: int = Field(240, ge=16, le=4096, description="image height (px)")
+    fx: float = Field(400.0, gt=0, description="focal length along u (px)")
+    fy: float = Field(400.0, gt=0, description="focal length along v (px)")
+    cx: float | None = Field(None, description="principal point u (px); default: image centre")
+    cy: float | None = Field(None, description="principal point v (px); default: image centre")
     ring_thickness_deg: float = Field(0.3, gt=0, description="angular width of a ring")
 
     def intrinsics(self) -> CameraIntrinsics:

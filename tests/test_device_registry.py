@@ -81,7 +81,7 @@ def test_device_fault_raised_by_a_backend_faults_the_device(ctx):
     ft._read = broken
     with pytest.raises(DeviceFault):
         ft.read()
-    assert ft.state is State.FAULT and ft.fault_reason == "checksum mismatch"
+    assert ft.state is State.FAULT and ft.fault_reason == "ft:mock: checksum mismatch"
 
 
 def test_unknown_backend_and_kind_and_bad_params(ctx):
@@ -156,3 +156,67 @@ def test_importing_vfd_hal_imports_no_hardware_library_no_pybullet_no_sim_no_dri
             "print(bad); sys.exit(1 if bad else 0)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+def _install_entry_points(tmp_path, monkeypatch, lines: list[str]) -> None:
+    """A fake installed distribution `acme-ft` whose entry points are `lines`."""
+    pkg = tmp_path / "acme_ft"
+    pkg.mkdir(exist_ok=True)
+    (pkg / "__init__.py").write_text(textwrap.dedent('''
+        from vfd_hal.device import ForceTorqueSensor
+
+        class AcmeFt(ForceTorqueSensor):
+            """Acme six-axis sensor, the documented way."""
+
+            def _read(self):
+                raise NotImplementedError
+    '''))
+    dist = tmp_path / "acme_ft-1.0.dist-info"
+    dist.mkdir(exist_ok=True)
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: acme-ft\nVersion: 1.0\n")
+    (dist / "entry_points.txt").write_text("[vfd_hal.backends]\n" + "\n".join(lines) + "\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    registry.refresh()
+
+
+def test_a_plugin_may_not_shadow_a_built_in_and_malformed_names_are_reported(
+        tmp_path, monkeypatch, capsys):
+    from vfd_hal.cli.main import main
+
+    _install_entry_points(tmp_path, monkeypatch, [
+        "ft.mock = acme_ft:AcmeFt", "gripper.x = acme_ft:AcmeFt", "ftnodot = acme_ft:AcmeFt",
+        "ft.acme = acme_ft:AcmeFt", "ft.nocolon = acme_ft.AcmeFt"])
+    try:
+        assert registry.load("ft", "mock").__module__ == "vfd_sim.mock_backends"
+        assert registry.spec("ft", "acme").origin == "plugin (acme-ft)"
+        reasons = dict(registry.rejected_plugins())
+        assert reasons == {
+            "ft.mock = acme_ft:AcmeFt (acme-ft)": "shadows the built-in backend ft.mock",
+            "gripper.x = acme_ft:AcmeFt (acme-ft)":
+                "unknown kind 'gripper' (kinds: arm, camera, ft, laser)",
+            "ftnodot = acme_ft:AcmeFt (acme-ft)":
+                "name must be <kind>.<backend>, e.g. ft.my-sensor",
+            "ft.nocolon = acme_ft.AcmeFt (acme-ft)": "value must be package.module:Class",
+        }
+        assert main(["backends"]) == 0
+        out = capsys.readouterr().out
+        ft_rows = out.split("ft:\n")[1].split("laser:")[0]
+        assert [r.split()[0] for r in ft_rows.splitlines() if r.strip()].count("mock") == 1
+        assert "acme           ok  plugin (acme-ft)" in out
+        assert "Acme six-axis sensor, the documented way" in out  # docstring as summary
+        assert "ft.mock = acme_ft:AcmeFt (acme-ft): shadows the built-in backend ft.mock" in out
+        assert "gripper.x = acme_ft:AcmeFt (acme-ft): unknown kind 'gripper'" in out
+    finally:
+        sys.modules.pop("acme_ft", None)
+        monkeypatch.undo()
+        registry.refresh()
+
+
+def test_backends_params_prints_every_param(capsys):
+    from vfd_hal.cli.main import main
+
+    assert main(["backends", "--params", "camera", "mock"]) == 0
+    out = capsys.readouterr().out
+    assert "  width (int; default 320; >= 16, <= 4096)" in out
+    assert main(["backends", "--params", "camera", "nope"]) == 2
+    assert "unknown camera backend 'nope'" in capsys.readouterr().err

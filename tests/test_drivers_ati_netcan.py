@@ -253,7 +253,7 @@ def test_no_sensor_on_bus_fails_configure(channel):
                              timeout_s=0.02)
     with pytest.raises(DeviceTimeout, match="set active calibration"):
         ft.configure()
-    assert ft.state is State.FAULT
+    assert ft.state is State.UNCONFIGURED  # a failed configure is undone (retry allowed)
     ft.close()
     assert ft.state is State.FINALIZED
 

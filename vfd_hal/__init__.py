@@ -12,6 +12,7 @@ from vfd_hal.errors import (
     DeviceTimeout,
     InputError,
     LifecycleError,
+    ParamsError,
     VfdError,
 )
 from vfd_hal.registry import open_device
@@ -21,5 +22,5 @@ __version__ = "0.1.0"
 __all__ = [
     "Arm", "Camera", "ForceTorqueSensor", "Laser", "DeviceContext", "State", "open_device",
     "VfdError", "ConfigError", "BackendError", "LifecycleError", "DeviceFault",
-    "DeviceTimeout", "InputError", "__version__",
+    "DeviceTimeout", "InputError", "ParamsError", "__version__",
 ]

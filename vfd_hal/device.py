@@ -1,25 +1,48 @@
 """Device interfaces and their lifecycle.
 
 Every backend subclasses one of `Arm`, `Camera`, `ForceTorqueSensor` or `Laser` and fills in
-the `_on_*` hooks and `_read` / `_write`. The base class enforces the lifecycle, so backends
-cannot get it wrong:
+the `_on_*` hooks and `_read` / `_write`. The base class enforces the lifecycle (after
+ros2_control's hardware components), so backends cannot get it wrong:
 
     UNCONFIGURED --configure--> INACTIVE --activate--> ACTIVE
     ACTIVE --deactivate--> INACTIVE;  any --close--> FINALIZED
-    any --fault(reason)--> FAULT --recover--> INACTIVE
+    any --fault(reason)--> FAULT --recover--> INACTIVE (UNCONFIGURED if never configured)
 
 * `read()` works in INACTIVE and ACTIVE; `write()` only in ACTIVE.
-* A `DeviceFault` raised by a hook faults the device: `_safe_stop()` runs (arm: zero velocity
-  and hold; laser: off) and the fault is re-raised. Leaving FAULT takes an explicit
-  `recover()`, and commands need a new `activate()`, which resets the command setpoint to the
-  current state so an arm never jumps.
-* `with device:` configures and activates, and on exit deactivates and closes.
+* A failed `configure()` undoes what it did (`_on_close`, which must tolerate half-built
+  state) and stays UNCONFIGURED, so it can be retried.
+* Any exception a hook raises while configured (`_on_activate`, `_on_deactivate`, `_read`,
+  `_write`) faults the device: `_safe_stop()` runs (arm: zero velocity and hold; laser:
+  off), and the exception is re-raised as a `DeviceFault` that keeps its type (an `OSError`
+  from a socket is both, see `vfd_hal.errors.as_device_fault`) and carries the
+  ``kind:backend`` prefix. Leaving FAULT takes an explicit `recover()`, and commands need a
+  new `activate()`, which resets the command setpoint to the current state so an arm never
+  jumps.
+* `with device:` configures and activates (LifecycleError if it cannot reach ACTIVE, e.g.
+  a closed or faulted device), and on exit deactivates and closes.
+* Safety net: an actuator that was not closed is stopped at interpreter exit, and any
+  device that is garbage-collected unclosed is closed, with a warning (python-can's
+  ``BusABC.__del__`` does the same for buses).
+
+Hooks raise; the base class maps:
+
+| hook            | raises                       | state afterwards            |
+|-----------------|------------------------------|-----------------------------|
+| `_on_configure` | anything                     | UNCONFIGURED (undone)       |
+| `_on_activate`  | anything                     | FAULT (safe stop ran)       |
+| `_on_deactivate`| anything                     | FAULT (safe stop ran)       |
+| `_read`/`_write`| anything                     | FAULT (safe stop ran)       |
+| `_on_recover`   | anything                     | FAULT (still)               |
+| `_on_close`     | anything (logged)            | FINALIZED                   |
 """
 
 from __future__ import annotations
 
+import atexit
 import enum
+import logging
 import threading
+import weakref
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -28,8 +51,10 @@ from typing import Any, ClassVar
 
 from pydantic import BaseModel, ConfigDict
 
-from vfd_hal.errors import DeviceFault, LifecycleError
+from vfd_hal.errors import LifecycleError, as_device_fault
 from vfd_hal.types import ArmState, Image, LaserCommand, LaserState, Twist, Wrench
+
+log = logging.getLogger(__name__)
 
 
 class State(enum.Enum):
@@ -89,12 +114,15 @@ class Device(ABC):
 
     kind: ClassVar[str] = ""
     Params: ClassVar[type[Params]] = Params
+    summary: ClassVar[str] = ""
+    """One line for `vfd backends` (plugins set it; default: the class docstring's first line)."""
 
     def __init__(self, params: Params | None = None, context: DeviceContext | None = None):
         self.params = params if params is not None else self.Params()
         self.context = context if context is not None else DeviceContext()
         self._state = State.UNCONFIGURED
         self._fault_reason: str | None = None
+        self._configured = False  # _on_configure succeeded and _on_close has not run
         self._lock = threading.RLock()
 
     # -- lifecycle -------------------------------------------------------------------------
@@ -107,26 +135,39 @@ class Device(ABC):
         return self._fault_reason
 
     def configure(self) -> None:
+        """Open the connection and check the device answers.
+
+        Raises:
+            DeviceFault: the device did not come up; the device stays UNCONFIGURED (what the
+                hook opened is closed again) and `configure()` may be retried.
+            LifecycleError: the device is not UNCONFIGURED.
+        """
         with self._lock:
             self._require(State.UNCONFIGURED, "configure")
-            self._guard(self._on_configure)
+            try:
+                self._on_configure()
+            except Exception as exc:
+                self._undo_configure()
+                raise as_device_fault(exc, self.describe()) from exc
+            self._configured = True
+            self._fault_reason = None
             self._state = State.INACTIVE
 
     def activate(self) -> None:
+        """Start streaming / enable commands. Raises DeviceFault (device then in FAULT)."""
         with self._lock:
             self._require(State.INACTIVE, "activate")
             self._guard(self._on_activate)
             self._state = State.ACTIVE
 
     def deactivate(self) -> None:
+        """Stop safely and stop streaming; a no-op unless ACTIVE."""
         with self._lock:
             if self._state is not State.ACTIVE:
                 return
-            try:
-                self._safe_stop()
-            finally:
-                self._guard(self._on_deactivate)
-                self._state = State.INACTIVE
+            self._guard(self._safe_stop)
+            self._guard(self._on_deactivate)
+            self._state = State.INACTIVE
 
     def close(self) -> None:
         """Stop safely and release the device. Idempotent; never raises DeviceFault."""
@@ -136,13 +177,16 @@ class Device(ABC):
             try:
                 if self._state in (State.ACTIVE, State.FAULT):
                     self._safe_stop()
-            except Exception:  # noqa: BLE001 - closing must finish even if the stop failed
-                pass
+            except Exception as exc:  # noqa: BLE001 - closing must finish even if the stop failed
+                log.error("%s: safe stop on close failed: %s", self.describe(), exc)
             finally:
                 try:
-                    if self._state is not State.UNCONFIGURED:
+                    if self._configured:
                         self._on_close()
+                except Exception as exc:  # noqa: BLE001 - the device is gone either way
+                    log.error("%s: close failed: %s", self.describe(), exc)
                 finally:
+                    self._configured = False
                     self._state = State.FINALIZED
 
     def fault(self, reason: str) -> None:
@@ -158,18 +202,28 @@ class Device(ABC):
                 self._fault_reason = f"{reason}; safe stop also failed: {exc}"
 
     def recover(self) -> None:
-        """Leave FAULT after the cause is gone; the device is INACTIVE afterwards."""
+        """Leave FAULT after the cause is gone: INACTIVE afterwards (UNCONFIGURED if the
+        device was never configured). Raises DeviceFault if the device's alarm cannot be
+        cleared (it stays in FAULT)."""
         with self._lock:
             self._require(State.FAULT, "recover")
-            self._on_recover()
+            if self._configured:
+                try:
+                    self._on_recover()
+                except Exception as exc:
+                    self._fault_reason = f"{self._fault_reason}; recover failed: {exc}"
+                    raise as_device_fault(exc, self.describe()) from exc
             self._fault_reason = None
-            self._state = State.INACTIVE
+            self._state = State.INACTIVE if self._configured else State.UNCONFIGURED
 
     def __enter__(self):
         if self._state is State.UNCONFIGURED:
             self.configure()
         if self._state is State.INACTIVE:
             self.activate()
+        if self._state is not State.ACTIVE:
+            raise LifecycleError(f"{self.describe()}: cannot be used in `with`: state is "
+                                 f"{self._state.value}" + self._why())
         return self
 
     def __exit__(self, *exc) -> None:
@@ -178,71 +232,132 @@ class Device(ABC):
         finally:
             self.close()
 
+    def __repr__(self) -> str:
+        return f"<{type(self).__name__} {self.describe()} {self._state.value}{self._why()}>"
+
+    def __del__(self) -> None:
+        # Not closed by its owner: release it (the arm stops, the laser goes off first).
+        state = getattr(self, "_state", State.FINALIZED)
+        if state is not State.FINALIZED and state is not State.UNCONFIGURED:
+            log.warning("%s was not properly shut down", self.describe())
+            try:
+                self.close()
+            except Exception:  # noqa: BLE001 - nothing to raise to in a finalizer
+                pass
+
     # -- data ------------------------------------------------------------------------------
     def read(self):
-        """The latest sample or state. Allowed while INACTIVE or ACTIVE."""
+        """The latest sample or state. Allowed while INACTIVE or ACTIVE.
+
+        Raises:
+            LifecycleError: the device is not INACTIVE or ACTIVE.
+            DeviceFault: the read failed (the device is then in FAULT, safely stopped).
+        """
         with self._lock:
             if self._state not in (State.INACTIVE, State.ACTIVE):
                 raise LifecycleError(
                     f"{self.describe()}: read() needs an inactive or active device, state is "
-                    f"{self._state.value}"
-                    + (f" ({self._fault_reason})" if self._fault_reason else "")
-                )
+                    f"{self._state.value}" + self._why())
             return self._guard(self._read)
 
     def describe(self) -> str:
+        """The device's prefix in messages: ``kind:backend``."""
         return f"{self.kind}:{getattr(self, 'backend_name', type(self).__name__)}"
 
     # -- helpers ---------------------------------------------------------------------------
+    def _why(self) -> str:
+        return f" ({self._fault_reason})" if self._fault_reason else ""
+
     def _require(self, state: State, op: str) -> None:
         if self._state is not state:
             raise LifecycleError(
                 f"{self.describe()}: {op}() needs state {state.value}, state is "
-                f"{self._state.value}" + (f" ({self._fault_reason})" if self._fault_reason else "")
-            )
+                f"{self._state.value}" + self._why())
 
     def _guard(self, fn: Callable[..., Any], *args: Any) -> Any:
+        """Run a hook; any exception faults the device (safe stop) and is re-raised as a
+        DeviceFault of its own type."""
         try:
             return fn(*args)
-        except DeviceFault as exc:
-            self.fault(str(exc))
-            raise
+        except Exception as exc:
+            fault = as_device_fault(exc, self.describe())
+            self.fault(str(fault))
+            if fault is exc:
+                raise
+            raise fault from exc
+
+    def _undo_configure(self) -> None:
+        """After a failed `_on_configure`: bring what it opened to the safe state and close
+        it; never raises."""
+        for step in (self._safe_stop, self._on_close):
+            try:
+                step()
+            except Exception as exc:  # noqa: BLE001 - undoing half-built state, best effort
+                log.debug("%s: undoing a failed configure: %s", self.describe(), exc)
 
     # -- hooks for backends ----------------------------------------------------------------
     def _on_configure(self) -> None:
-        """Open the connection and check the device answers."""
+        """Open the connection and check the device answers. Raise on failure (the base class
+        then calls `_on_close` to undo a partial configure)."""
 
     def _on_activate(self) -> None:
         """Start streaming / enable motion. Actuators reset setpoints to the current state."""
 
     def _on_deactivate(self) -> None:
-        """Stop streaming / disable motion."""
+        """Stop streaming / disable motion (after `_safe_stop`)."""
 
     def _on_close(self) -> None:
-        """Release the connection."""
+        """Release the connection. Called once, also after a failed configure: tolerate
+        half-built state. Exceptions are logged, not raised."""
 
     def _on_recover(self) -> None:
-        """Clear the device's alarm, if it has one."""
+        """Clear the device's alarm, if it has one (raise if it cannot be cleared)."""
 
     def _safe_stop(self) -> None:
-        """Bring the device to its safe state (actuators override this)."""
+        """Bring the device to its safe state (actuators override this). May be called in any
+        state, also before configure finished: tolerate missing connections."""
 
     @abstractmethod
     def _read(self):
         """Return the latest sample."""
 
 
+_OPEN_ACTUATORS: weakref.WeakSet = weakref.WeakSet()
+
+
+def _stop_open_actuators() -> None:
+    """At interpreter exit: every actuator still configured stops (arm holds, laser off)."""
+    for dev in list(_OPEN_ACTUATORS):
+        if dev.state not in (State.FINALIZED, State.UNCONFIGURED):
+            log.warning("%s still open at exit: stopping it", dev.describe())
+            try:
+                dev.close()
+            except Exception:  # noqa: BLE001 - keep stopping the others
+                pass
+
+
+atexit.register(_stop_open_actuators)
+
+
 class Actuator(Device):
-    """A device that accepts commands (only while ACTIVE)."""
+    """A device that accepts commands (only while ACTIVE); stopped at exit if left open."""
+
+    def configure(self) -> None:
+        super().configure()
+        _OPEN_ACTUATORS.add(self)
 
     def write(self, command) -> None:
+        """Send one command.
+
+        Raises:
+            LifecycleError: the device is not ACTIVE.
+            DeviceFault: the command failed (the device is then in FAULT, safely stopped).
+        """
         with self._lock:
             if self._state is not State.ACTIVE:
                 raise LifecycleError(
                     f"{self.describe()}: write() needs an active device, state is "
-                    f"{self._state.value}"
-                    + (f" ({self._fault_reason})" if self._fault_reason else "")
-                )
+                    f"{self._state.value}" + self._why())
             self._guard(self._write, command)
 
     @abstractmethod

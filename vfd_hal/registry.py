@@ -18,7 +18,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from vfd_hal.device import KINDS, Device, DeviceContext
-from vfd_hal.errors import BackendError
+from vfd_hal.errors import BackendError, ParamsError
 
 ENTRY_POINT_GROUP = "vfd_hal.backends"
 
@@ -64,22 +64,52 @@ _BUILTIN: tuple[BackendSpec, ...] = (
 # loop). Lazy import paths, like the backends, so that the core imports no simulator.
 _PLANTS: dict[str, str] = {"hil": "vfd_sim.hil:install"}
 
-_plugin_cache: list[BackendSpec] | None = None
+_plugin_cache: tuple[list[BackendSpec], list[tuple[str, str]]] | None = None
+
+
+def _scan_plugins() -> tuple[list[BackendSpec], list[tuple[str, str]]]:
+    """Accepted plugin backends, and the rejected entry points with the reason."""
+    builtin = {(s.kind, s.name) for s in _BUILTIN}
+    found: list[BackendSpec] = []
+    rejected: list[tuple[str, str]] = []
+    for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
+        dist = ep.dist.name if ep.dist is not None else "?"
+        label = f"{ep.name} = {ep.value} ({dist})"
+        kind, dot, name = ep.name.partition(".")
+        if not dot or not name or not kind:
+            rejected.append((label, "name must be <kind>.<backend>, e.g. ft.my-sensor"))
+            continue
+        if kind not in KINDS:
+            rejected.append((label, f"unknown kind {kind!r} (kinds: {', '.join(KINDS)})"))
+            continue
+        if ":" not in ep.value:
+            rejected.append((label, "value must be package.module:Class"))
+            continue
+        if (kind, name) in builtin:
+            # A plugin may not replace a built-in: `open_device` would silently give one or
+            # the other. Publish it under another name.
+            rejected.append((label, f"shadows the built-in backend {kind}.{name}"))
+            continue
+        twin = next((s for s in found if (s.kind, s.name) == (kind, name)), None)
+        if twin is not None:
+            rejected.append((label, f"{kind}.{name} is already provided by {twin.origin}"))
+            continue
+        found.append(BackendSpec(kind, name, ep.value, (), origin=f"plugin ({dist})", _ep=ep))
+    return found, rejected
 
 
 def _plugins() -> list[BackendSpec]:
     global _plugin_cache
     if _plugin_cache is None:
-        found: list[BackendSpec] = []
-        for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
-            kind, _, name = ep.name.partition(".")
-            if kind not in KINDS or not name:
-                continue  # malformed names are reported by `vfd backends`
-            dist = ep.dist.name if ep.dist is not None else "?"
-            found.append(BackendSpec(kind, name, ep.value, (), origin=f"plugin ({dist})",
-                                     _ep=ep))
-        _plugin_cache = found
-    return _plugin_cache
+        _plugin_cache = _scan_plugins()
+    return _plugin_cache[0]
+
+
+def rejected_plugins() -> list[tuple[str, str]]:
+    """Entry points of the `vfd_hal.backends` group that were refused, with the reason."""
+    _plugins()
+    assert _plugin_cache is not None
+    return list(_plugin_cache[1])
 
 
 def refresh() -> None:
@@ -109,7 +139,12 @@ def missing_requirements(s: BackendSpec) -> list[str]:
 
 
 def load(kind: str, name: str) -> type[Device]:
-    """Import and return the backend class, or raise a BackendError that says why not."""
+    """Import and return the backend class.
+
+    Raises:
+        BackendError: unknown kind or backend, missing vendor package, or a target that is
+            not a subclass of the kind's interface.
+    """
     s = spec(kind, name)
     missing = missing_requirements(s)
     if missing:
@@ -152,7 +187,11 @@ def _pip_name(module: str) -> str:
 
 
 def make_params(cls: type[Device], params: dict[str, Any]):
-    """Validate `params` against the backend's params model."""
+    """Validate `params` against the backend's params model.
+
+    Raises:
+        ParamsError: naming each bad parameter.
+    """
     try:
         return cls.Params(**params)
     except ValidationError as exc:
@@ -161,12 +200,82 @@ def make_params(cls: type[Device], params: dict[str, Any]):
             loc = ".".join(str(p) for p in err["loc"])
             msg = "unknown parameter" if err["type"] == "extra_forbidden" else err["msg"]
             lines.append(f"{loc}: {msg}")
-        raise BackendError(f"{cls.kind} backend {cls.backend_name!r}: " + "; ".join(lines)) from exc
+        name = getattr(cls, "backend_name", cls.__name__)
+        raise ParamsError(f"{cls.kind} backend {name!r}: " + "; ".join(lines)) from exc
+
+
+def summary_of(s: BackendSpec, cls: type[Device] | None = None) -> str:
+    """The one-line description of a backend: the registry's, else the class's `summary`,
+    else the first line of its docstring."""
+    if s.summary:
+        return s.summary
+    if cls is None:
+        return ""
+    doc = (cls.__doc__ or "").strip().splitlines()
+    return cls.summary or (doc[0].rstrip(".") if doc else "")
+
+
+def params_reference(cls: type[Device]) -> list[dict[str, Any]]:
+    """Every param of a backend: name (dotted for nested models), type, default, range,
+    description, from its pydantic model."""
+    return _model_fields(cls.Params, "")
+
+
+def _model_fields(model, prefix: str) -> list[dict[str, Any]]:
+    import annotated_types as at
+    from pydantic import BaseModel
+
+    rows = []
+    for name, f in model.model_fields.items():
+        ann = f.annotation
+        nested = _nested_model(ann)
+        bounds = []
+        for m in f.metadata:
+            for attr, sym in (("ge", ">="), ("gt", ">"), ("le", "<="), ("lt", "<")):
+                v = getattr(m, attr, None)
+                if v is not None and isinstance(m, (at.Ge, at.Gt, at.Le, at.Lt, at.Interval)):
+                    bounds.append(f"{sym} {v}")
+        default = None if f.is_required() else f.get_default(call_default_factory=True)
+        if isinstance(default, BaseModel):
+            default = default.model_dump(mode="json")
+        rows.append({"name": prefix + name, "type": _type_name(ann),
+                     "required": f.is_required(), "default": default,
+                     "range": ", ".join(bounds), "description": f.description or ""})
+        if nested is not None:
+            rows += _model_fields(nested, f"{prefix}{name}.")
+    return rows
+
+
+def _nested_model(ann):
+    import typing
+
+    from pydantic import BaseModel
+
+    for a in (ann, *typing.get_args(ann)):
+        if isinstance(a, type) and issubclass(a, BaseModel):
+            return a
+    return None
+
+
+def _type_name(ann) -> str:
+    import typing
+
+    if isinstance(ann, type):
+        return ann.__name__
+    text = str(ann).replace("typing.", "")
+    origin = typing.get_origin(ann)
+    if origin is typing.Literal:
+        return " | ".join(repr(a) for a in typing.get_args(ann))
+    return text
 
 
 def create(kind: str, backend: str, params: dict[str, Any] | None = None,
            context: DeviceContext | None = None) -> Device:
-    """Build an (unconfigured) device."""
+    """Build an (unconfigured) device.
+
+    Raises:
+        BackendError: unknown backend or missing package; ParamsError: bad params.
+    """
     cls = load(kind, backend)
     return cls(make_params(cls, params or {}), context or DeviceContext())
 
@@ -177,5 +286,9 @@ def open_device(kind: str, backend: str, *, context: DeviceContext | None = None
 
     The returned device is UNCONFIGURED; entering it as a context manager configures and
     activates it, leaving deactivates and closes it.
+
+    Raises:
+        BackendError: the kind or backend is unknown, or its vendor package is missing.
+        ParamsError: a param is unknown or invalid (the message names each one).
     """
     return create(kind, backend, params, context)
