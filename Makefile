@@ -1,10 +1,10 @@
-# `make run` and `make test` each create .venv on first use and install the project.
+# `make run`, `make test` and `make docs` each create .venv on first use and install the project.
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test lint bench clean
+.PHONY: run test lint docs bench clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -24,5 +24,10 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
+# The docs site (mkdocs + Material + mkdocstrings) into site/; tests/test_docs.py builds the
+# same with --strict. NO_MKDOCS_2_WARNING silences Material's banner about MkDocs 2.0.
+docs: $(STAMP)
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict
+
 clean:
-	rm -rf $(VENV) runs
+	rm -rf $(VENV) runs site
