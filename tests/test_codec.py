@@ -17,6 +17,7 @@ from vfd_hal.messages import (
     DetectionEvent,
     GlrSample,
     LineObservation,
+    RunEvent,
 )
 from vfd_hal.types import (
     CameraIntrinsics,
@@ -61,6 +62,9 @@ def _samples() -> list:
                        float("nan"), h(1.0)),
         ClockTick(h(0.123, 0, "detector")),
         ClockTick(h(2.5, 0, "controller"), ["vfd/c/ft/wrench", "vfd/c/camera/image"], [2501, 251]),
+        RunEvent("controller", "contact", "reached 9.8 N at the path start", "info",
+                 h(0.75, 0, "")),
+        RunEvent("supervisor", "node_lost", "node arm: liveliness token gone", "fatal", h(3.0)),
     ]
 
 
@@ -284,6 +288,11 @@ def _to_rosbags(store, msg):
     if isinstance(msg, ClockTick):
         return T["vfd_msgs/msg/ClockTick"](header=hdr, keys=msg.keys,
                                            counts=np.array(msg.counts, dtype=np.uint32))
+    if isinstance(msg, RunEvent):
+        return T["vfd_msgs/msg/RunEvent"](header=hdr, source=msg.source, kind=msg.kind,
+                                          detail=msg.detail,
+                                          severity=("info", "warning", "fatal").index(
+                                              msg.severity))
     raise AssertionError(type(msg))
 
 

@@ -38,11 +38,13 @@ from vfd_hal.errors import VfdError
 from vfd_hal.messages import (
     EVENT_KINDS,
     LINE_KINDS,
+    SEVERITIES,
     CameraInfo,
     ClockTick,
     DetectionEvent,
     GlrSample,
     LineObservation,
+    RunEvent,
 )
 from vfd_hal.types import (
     CameraIntrinsics,
@@ -106,6 +108,15 @@ MSG_DEFINITIONS: dict[str, str] = {
         "float64 distance_px              # contact point to line (px, NaN if none)\n"),
     "vfd_msgs/msg/LaserState": "std_msgs/Header header\nbool on\n",
     "vfd_msgs/msg/LaserCommand": "std_msgs/Header header\nbool on\n",
+    "vfd_msgs/msg/RunEvent": (
+        "uint8 SEVERITY_INFO=0\n"
+        "uint8 SEVERITY_WARNING=1\n"
+        "uint8 SEVERITY_FATAL=2   # ends the run with the status named by kind\n"
+        "std_msgs/Header header\n"
+        "string source            # the reporting node\n"
+        "string kind              # e.g. contact, features_lost, protective_stop, node_lost\n"
+        "string detail            # a sentence for a person\n"
+        "uint8 severity\n"),
     "vfd_msgs/msg/ClockTick": (
         "std_msgs/Header header  # stamp: tick time (s, < 0: stop); frame_id: the node\n"
         "string[] keys           # keys the sender has published on\n"
@@ -304,6 +315,16 @@ def _enc_event(m: DetectionEvent) -> bytes:
     w.f64_seq(m.jump)
     w.f64_array(m.position)
     w.f64(m.distance_px)
+    return w.result()
+
+
+def _enc_run_event(m: RunEvent) -> bytes:
+    w = _Writer()
+    w.header(m.header)
+    w.string(m.source)
+    w.string(m.kind)
+    w.string(m.detail)
+    w.u8(SEVERITIES.index(m.severity))
     return w.result()
 
 
@@ -536,6 +557,15 @@ def _dec_event(r: _Reader) -> DetectionEvent:
                           r.f64("distance_px"), h)
 
 
+def _dec_run_event(r: _Reader) -> RunEvent:
+    h = r.header()
+    source, kind, detail = r.string("source"), r.string("kind"), r.string("detail")
+    sev = r.u8("severity")
+    if sev >= len(SEVERITIES):
+        r.fail(f"severity {sev} unknown (0 info, 1 warning, 2 fatal)")
+    return RunEvent(source, kind, detail, SEVERITIES[sev], h)
+
+
 # --------------------------------------------------------------------------- registry
 
 _CODECS: dict[str, tuple[type, Callable[[Any], bytes], Callable[[_Reader], Any]]] = {
@@ -551,6 +581,7 @@ _CODECS: dict[str, tuple[type, Callable[[Any], bytes], Callable[[_Reader], Any]]
     "vfd_msgs/msg/LineObservation": (LineObservation, _enc_line, _dec_line),
     "vfd_msgs/msg/DetectionEvent": (DetectionEvent, _enc_event, _dec_event),
     "vfd_msgs/msg/ClockTick": (ClockTick, _enc_tick, _dec_tick),
+    "vfd_msgs/msg/RunEvent": (RunEvent, _enc_run_event, _dec_run_event),
 }
 
 #: Wire type name ↔ Python class.

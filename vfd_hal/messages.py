@@ -19,6 +19,7 @@ LineKind = Literal["detected", "tracked"]
 EventKind = Literal["fused", "force_only"]
 LINE_KINDS: tuple[str, ...] = ("detected", "tracked")
 EVENT_KINDS: tuple[str, ...] = ("fused", "force_only")
+SEVERITIES: tuple[str, ...] = ("info", "warning", "fatal")
 
 
 def _vec(v, n: int | None, name: str) -> np.ndarray:
@@ -127,3 +128,25 @@ class ClockTick:
     def __post_init__(self) -> None:
         if len(self.keys) != len(self.counts):
             raise ValueError("ClockTick: keys and counts differ in length")
+
+
+@dataclass(slots=True)
+class RunEvent:
+    """Something a node reports about the run: health (features acquired or lost, contact
+    reached or lost, a pre-flight check), safety (a protective stop, an e-stop, a lost
+    node) or a fault. `source` is the reporting node, `kind` a short machine-readable name
+    (e.g. ``contact``, ``features_lost``, ``protective_stop``), `detail` a sentence for a
+    person. A ``fatal`` event ends the run with the status named by `kind`."""
+
+    source: str
+    kind: str
+    detail: str = ""
+    severity: str = "info"
+    header: Header = field(default_factory=Header)
+
+    def __post_init__(self) -> None:
+        self.severity = _kind(self.severity, SEVERITIES, "RunEvent.severity")
+
+    @property
+    def fatal(self) -> bool:
+        return self.severity == "fatal"
