@@ -9,6 +9,10 @@ the emulators are fed by the mock cell's models.
   (`context.shared["ft.wrench_source"]`), which the driver then reads over CAN.
 * The laser driver switches an emulated TTL line; the mock camera draws the rings while
   that line is on.
+* In a supervised multi-process run each process has its own copy of this plant: where the
+  arm or the laser runs in another process, its joints / its on-off state come from the
+  bus (`arm/state`, `laser/state`: `context.shared["pa10.joints"]`, `["laser.on"]`, set by
+  vfd_hal.runtime.runner), as the real devices are coupled by the physical world.
 * The camera stays the mock renderer (a GenTL simulator producer cannot show this scene);
   the photonfocus driver runs against TLSimu in its own tests.
 """
@@ -25,7 +29,9 @@ def install(context, device_params: dict) -> None:
     world = shared_world(context)
     laser = device_params.get("laser")
     spec = getattr(laser, "line", "")
-    if spec.startswith("emulated:"):
+    if "laser.on" in context.shared:  # the laser is in another process: its laser/state
+        world.laser_source = context.shared["laser.on"]
+    elif spec.startswith("emulated:"):
         from vfd_drivers.lasiris.emulator import get_line
 
         name, active_low = spec.partition(":")[2], laser.active_low

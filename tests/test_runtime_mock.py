@@ -110,11 +110,14 @@ def test_force_limit_stops_the_arm():
     kinds = [e["kind"] for e in s["safety"]]
     assert "force_warning" in kinds and "protective_stop" in kinds
     t_stop = next(e["t_s"] for e in s["safety"] if e["kind"] == "protective_stop")
+    # a latched stop ends the run with its name, at once, and the arm holds
+    assert s["status"] == "protective_stop" and s["exit_code"] == 11
+    assert "> 8.0 N" in s["reason"]
+    assert s["duration_s"] < t_stop + 0.01
     path = np.array(cell.recorder.path)
-    after = path[path[:, 0] > t_stop + 0.003]
-    assert len(after) > 100 and np.ptp(after[:, 1:], axis=0).max() < 1e-9
-    f = -np.array([p[1] for p in cell.recorder.fz if p[0] > t_stop + 0.01])
-    assert f.max() < 9.5  # it never pressed harder once stopped
+    after = path[path[:, 0] > t_stop + 0.001]
+    assert np.ptp(after[:, 1:], axis=0).max() < 1e-9 if len(after) else True
+    assert not np.any(world(cell).qdot) and s["shutdown"]["arm_stopped"]
 
 
 def test_estop_key_stops_the_arm():
@@ -135,6 +138,7 @@ def test_estop_key_stops_the_arm():
     s = cell.run()
     es = [e for e in s["safety"] if e["kind"] == "estop"]
     assert es and 0.8 <= es[0]["t_s"] <= 0.802  # this tick or the arm's next one
+    assert s["status"] == "estop" and not np.any(world(cell).qdot)
 
 
 def test_a_device_that_stops_answering_faults_the_run_and_stops_the_arm():
@@ -153,24 +157,32 @@ def test_a_device_that_stops_answering_faults_the_run_and_stops_the_arm():
     assert world(cell).laser_on is False and not np.any(world(cell).qdot)
 
 
-def test_malformed_payloads_are_counted_and_dropped():
+def test_bad_payloads_are_counted_and_dropped_and_the_run_goes_on():
+    import zenoh
+
     cell = mock_cell(duration_s=0.6, small_camera=True)
 
     def hook(c):
-        raw = c.bus.session.declare_publisher(key(c.cfg.cell, "ft", "wrench"))
+        k = key(c.cfg.cell, "ft", "wrench")
+        typed = c.bus.session.declare_publisher(
+            k, encoding=zenoh.Encoding.APPLICATION_CDR.with_schema(
+                "geometry_msgs/msg/WrenchStamped"))
+        untyped = c.bus.session.declare_publisher(k)
         ft = c.nodes["ft"]
         step = ft.step
 
         def step_and_garbage(t):
             step(t)
             if int(round(t * 1000)) % 100 == 50:
-                raw.put(b"\x00\x01\x00\x00garbage")
+                typed.put(b"\x00\x01\x00\x00garbage")
+                untyped.put(b"\x00\x01\x00\x00garbage")
         ft.step = step_and_garbage
 
     cell.build = _wrap_build(cell, hook)
     s = cell.run()
-    assert s["status"] == "ok"
-    assert s["dropped_payloads"][key("cell1", "ft", "wrench")] >= 4 * 6  # 4 subscribers
+    assert s["status"] == "ok", s["reason"]
+    drops = s["dropped_payloads"][key("cell1", "ft", "wrench")]
+    assert drops["malformed"] >= 4 * 6 and drops["wrong_type"] >= 4 * 6  # 4 subscribers
 
 
 # -- helpers --------------------------------------------------------------------------------

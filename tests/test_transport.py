@@ -153,16 +153,18 @@ def test_malformed_payload_is_counted_dropped_and_does_not_stop_delivery(bus: Bu
                                                                        caplog) -> None:
     got: list[Wrench] = []
     bus.subscribe("vfd/t/ft/wrench", Wrench, got.append)
-    # Foreign garbage (no attachment) and a wrong type from this bus (a LaserState payload
-    # is too short for a WrenchStamped): both malformed for this subscriber.
+    # Foreign garbage without an encoding, garbage that claims to be a wrench, and another
+    # type from this bus (its encoding names it): all dropped, each counted by reason.
     bus.session.put("vfd/t/ft/wrench", b"\x00\x01\x00\x00garbage")
+    bus.session.put("vfd/t/ft/wrench", b"\x00\x01\x00\x00garbage",
+                    encoding="application/cdr;geometry_msgs/msg/WrenchStamped")
     bus.publisher("vfd/t/ft/wrench", LaserState).put(LaserState(True, Header(1.0)))
     bus.publisher("vfd/t/ft/wrench", LaserState).put(LaserState(False, Header(2.0)))
     bus.publisher("vfd/t/ft/wrench", Wrench).put(_wrench(7))
-    assert bus.wait_delivered(5.0)  # malformed local messages are accounted for too
+    assert bus.wait_delivered(5.0)  # dropped local messages are accounted for too
     assert [m.header.seq for m in got] == [7]
     st = bus.stats()["vfd/t/ft/wrench"]
-    assert (st.received, st.malformed, st.callback_errors) == (1, 3, 0)
+    assert (st.received, st.malformed, st.wrong_type, st.callback_errors) == (1, 1, 3, 0)
     warnings = [r for r in caplog.records if "malformed" in r.getMessage()]
     assert len(warnings) == 1  # logged once per key, then only counted
 

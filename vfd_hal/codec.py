@@ -610,6 +610,25 @@ def message_class(msg_type: type | str) -> type:
     return MESSAGE_TYPES[type_name(msg_type)]
 
 
+# Fields that must be finite for a message to be acted on (device streams and commands;
+# the detector's own messages use NaN for "none").
+_FINITE_FIELDS: dict[type, tuple[str, ...]] = {
+    Wrench: ("force", "torque"), Twist: ("linear", "angular"),
+    Pose: ("position", "orientation"), JointState: ("position",),
+}
+
+
+def nonfinite_fields(msg: Any) -> list[str]:
+    """The fields of `msg` that hold NaN or Inf where a number is required."""
+    bad = [f for f in _FINITE_FIELDS.get(type(msg), ())
+           if not np.isfinite(getattr(msg, f)).all()]
+    if isinstance(msg, CameraInfo):
+        k = msg.intrinsics
+        if not all(math.isfinite(v) for v in (k.fx, k.fy, k.cx, k.cy)):
+            bad.append("intrinsics")
+    return bad
+
+
 def encode(msg: Any) -> bytes:
     """Serialize a message to CDR bytes (with the encapsulation header)."""
     enc = _ENCODERS.get(type(msg))

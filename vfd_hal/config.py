@@ -21,6 +21,7 @@ from vfd_hal.errors import BackendError, ConfigError
 from vfd_hal.fusion.force import ForceDetectorConfig
 from vfd_hal.fusion.gate import GateConfig
 from vfd_hal.fusion.light import LightConfig
+from vfd_hal.runtime.realtime import RealtimeConfig
 from vfd_hal.transport import TransportConfig
 from vfd_hal.yamlio import Locator, load_yaml, validate
 
@@ -34,6 +35,7 @@ class DeviceConfig(_Model):
     rate_hz: float = Field(gt=0, description="rate at which the device node runs")
     timeout_ms: float = Field(100.0, gt=0, description="no sample for this long faults the node")
     params: dict[str, Any] = {}
+    realtime: RealtimeConfig = RealtimeConfig()
 
 
 class DevicesConfig(_Model):
@@ -54,6 +56,7 @@ class DetectorConfig(_Model):
         "measured", description="move the line by the homography between the features of "
         "consecutive images (measured) or, as the paper, from the current to the next "
         "desired features (desired)")
+    realtime: RealtimeConfig = RealtimeConfig()
 
 
 class ControllerConfig(_Model):
@@ -61,6 +64,27 @@ class ControllerConfig(_Model):
     control: ControlConfig = ControlConfig()
     feature_threshold: int = Field(
         32, ge=1, le=254, description="the grey marks are the blobs darker than this")
+    realtime: RealtimeConfig = RealtimeConfig()
+
+
+class SupervisorConfig(_Model):
+    """How a wall-clock run is split into processes and supervised."""
+
+    processes: Literal["auto", "one", "per-node"] = Field(
+        "auto", description="auto: a process per real-time node on the wall clock, one "
+        "process on the sim clock; one: every node in this process (threads); per-node")
+    start_timeout_s: float = Field(30.0, gt=0, le=600,
+                                   description="a node process must be up within this")
+    stop_timeout_s: float = Field(5.0, gt=0, le=60,
+                                  description="a node process must exit within this")
+    max_clock_skew_ms: float = Field(
+        5.0, gt=0, le=100, description="refuse a node whose clock offset to the supervisor "
+        "is known less well than this")
+    keys_dir: str | None = Field(
+        None, description="the cell's credentials (vfd keys init); default "
+        "$VFD_KEYS_DIR/<cell> or ~/.local/share/vfd/keys/<cell>")
+    listen: str = Field("tls/127.0.0.1:0", description="the supervisor's router endpoint "
+                        "(port 0: a free port, passed to the node processes)")
 
 
 class SafetyConfig(_Model):
@@ -99,6 +123,7 @@ class CellConfig(_Model):
     detector: DetectorConfig = DetectorConfig()
     controller: ControllerConfig = ControllerConfig()
     safety: SafetyConfig = SafetyConfig()
+    supervisor: SupervisorConfig = SupervisorConfig()
 
 
 @dataclass

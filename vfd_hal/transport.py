@@ -137,14 +137,31 @@ class TransportConfig(BaseModel):
             raise ValueError("mode client needs at least one `connect` endpoint")
         return self
 
-    def zenoh_config(self) -> zenoh.Config:
-        """The zenoh config: our endpoints, and scouting/gossip forced off."""
+    def zenoh_config(self, *, mode: str | None = None, credential: Any = None,
+                     access_control: dict | None = None) -> zenoh.Config:
+        """The zenoh config: our endpoints, and scouting/gossip forced off.
+
+        `mode` overrides the config's (the supervisor's session is a `router`);
+        `credential` (a `vfd_hal.keys.Credential`) turns on mutual TLS with the cell's CA for
+        `tls/` endpoints, both listening and connecting; `access_control` is a zenoh ACL
+        (see `vfd_hal.runtime.acl`)."""
         c = zenoh.Config()
-        c.insert_json5("mode", json.dumps(self.mode))
+        c.insert_json5("mode", json.dumps(mode or self.mode))
         c.insert_json5("listen/endpoints", json.dumps(self.listen))
         c.insert_json5("connect/endpoints", json.dumps(self.connect))
         c.insert_json5("scouting/multicast/enabled", "false")
         c.insert_json5("scouting/gossip/enabled", "false")
+        if credential is not None:
+            c.insert_json5("transport/link/tls", json.dumps({
+                "root_ca_certificate": str(credential.ca),
+                "listen_certificate": str(credential.cert),
+                "listen_private_key": str(credential.key),
+                "connect_certificate": str(credential.cert),
+                "connect_private_key": str(credential.key),
+                "enable_mtls": True,
+            }))
+        if access_control is not None:
+            c.insert_json5("access_control", json.dumps(access_control))
         return c
 
 
@@ -152,15 +169,16 @@ class TransportError(VfdError):
     """A zenoh session cannot be opened (e.g. a client cannot reach its router/peer)."""
 
 
-def open_session(cfg: TransportConfig | None = None) -> zenoh.Session:
+def open_session(cfg: TransportConfig | None = None, **secure: Any) -> zenoh.Session:
     """Open a zenoh session with the safe defaults; `TransportError` if zenoh refuses.
 
-    A peer whose `connect` endpoints are not up yet opens anyway and keeps retrying in the
-    background; a client fails at once.
+    `secure` passes `mode`, `credential` and `access_control` to
+    `TransportConfig.zenoh_config`. A peer whose `connect` endpoints are not up yet opens
+    anyway and keeps retrying in the background; a client fails at once.
     """
     cfg = cfg or TransportConfig()
     try:
-        return zenoh.open(cfg.zenoh_config())
+        return zenoh.open(cfg.zenoh_config(**secure))
     except zenoh.ZError as exc:
         raise TransportError(f"cannot open a zenoh {cfg.mode} session (listen {cfg.listen}, "
                              f"connect {cfg.connect}): {exc}") from exc
@@ -169,13 +187,45 @@ def open_session(cfg: TransportConfig | None = None) -> zenoh.Session:
 # --------------------------------------------------------------------------- bus
 
 
+DROP_REASONS = ("malformed", "wrong_type", "non_finite", "stale", "future", "out_of_order",
+                "callback_errors")
+
+
 @dataclass(slots=True)
 class KeyStats:
-    """Per received key: messages delivered, malformed payloads, callbacks that raised."""
+    """Per received key: messages delivered, and those dropped by reason.
+
+    malformed: the payload does not decode; wrong_type: its encoding names another type
+    (or none); non_finite: NaN/Inf in a device stream or command; stale / future: stamped
+    more than `max_age_s` before / `max_future_s` after the receiver's clock; out_of_order:
+    stamped before the last accepted message on that key; callback_errors: the subscriber
+    raised."""
 
     received: int = 0
     malformed: int = 0
+    wrong_type: int = 0
+    non_finite: int = 0
+    stale: int = 0
+    future: int = 0
+    out_of_order: int = 0
     callback_errors: int = 0
+
+    def drops(self) -> dict[str, int]:
+        return {r: getattr(self, r) for r in DROP_REASONS if getattr(self, r)}
+
+    @property
+    def arrived(self) -> int:
+        """Every message that reached the subscription, delivered or dropped."""
+        return self.received + sum(getattr(self, r) for r in DROP_REASONS)
+
+
+@dataclass(frozen=True, slots=True)
+class StampPolicy:
+    """Which stamps a subscription accepts, against the receiving node's clock `now()`."""
+
+    now: Callable[[], float]
+    max_age_s: float = 0.25
+    max_future_s: float = 0.05
 
 
 class Publisher:
@@ -213,14 +263,23 @@ class Publisher:
 class Subscription:
     """A decoded subscription; `undeclare()` stops it."""
 
-    def __init__(self, bus: Bus, key_expr: str, msg_type: type | str,
-                 callback: Callable[[Any], None]) -> None:
+    def __init__(self, bus: Bus, key_expr: str, msg_type: type | str | None,
+                 callback: Callable[[Any], None], stamps: StampPolicy | None = None) -> None:
         self.bus, self.key = bus, key_expr
-        self.type_name = codec.type_name(msg_type)
+        self.type_name = codec.type_name(msg_type) if msg_type is not None else None
+        self._encoding = (f"application/cdr;{self.type_name}" if self.type_name is not None
+                          else None)
         self.callback = callback
+        self.stamps = stamps
+        self._last_stamp: dict[str, float] = {}
         self.ke = zenoh.KeyExpr(key_expr)
         self._warned: set[tuple[str, str]] = set()
         self._sub = bus.session.declare_subscriber(self.ke, self._on_sample)
+
+    def _drop(self, k: str, reason: str, detail: str) -> None:
+        self.bus._count(k, reason)
+        self._warn_once(k, reason, f"{k}: dropping a message ({reason}: {detail}); further "
+                        "ones are only counted")
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # Runs on a zenoh thread: nothing may escape from here.
@@ -235,12 +294,26 @@ class Subscription:
                 if len(raw) == _ATTACHMENT.size:
                     seq, origin = _ATTACHMENT.unpack(raw)
                     local = origin == bus.origin
+            if self.type_name is None:  # raw: any payload (e.g. the e-stop)
+                bus._count(k, "received")
+                self.callback(sample)
+                return
+            enc = str(sample.encoding)
+            if enc != self._encoding:
+                # the type travels in the encoding: a Twist payload (same layout as a
+                # Wrench) on a wrench key is not a wrench
+                self._drop(k, "wrong_type", f"encoding {enc!r}, expected {self._encoding!r}")
+                return
             try:
                 msg = codec.decode(self.type_name, sample.payload.to_bytes())
             except codec.CodecError as exc:
-                bus._count(k, "malformed")
-                self._warn_once(k, "malformed", f"{k}: dropping malformed payload ({exc}); "
-                                "further ones are only counted")
+                self._drop(k, "malformed", str(exc))
+                return
+            bad = codec.nonfinite_fields(msg)
+            if bad:
+                self._drop(k, "non_finite", f"NaN/Inf in {', '.join(bad)}")
+                return
+            if self.stamps is not None and not self._stamp_ok(k, msg.header.stamp):
                 return
             msg.header.seq = seq
             bus._count(k, "received")
@@ -257,6 +330,22 @@ class Subscription:
         finally:
             if local:
                 bus._delivered(1)
+
+    def _stamp_ok(self, k: str, stamp: float) -> bool:
+        pol = self.stamps
+        now = pol.now()
+        if stamp < now - pol.max_age_s:
+            self._drop(k, "stale", f"stamped {now - stamp:.3f} s before now")
+            return False
+        if stamp > now + pol.max_future_s:
+            self._drop(k, "future", f"stamped {stamp - now:.3f} s after now")
+            return False
+        last = self._last_stamp.get(k)
+        if last is not None and stamp < last:
+            self._drop(k, "out_of_order", f"stamped {last - stamp:.6f} s before the last one")
+            return False
+        self._last_stamp[k] = stamp
+        return True
 
     def _warn_once(self, k: str, what: str, message: str) -> None:
         if (what, k) not in self._warned:
@@ -292,10 +381,10 @@ class Bus:
     """
 
     def __init__(self, cfg: TransportConfig | None = None, *, cell: str = "cell1",
-                 session: zenoh.Session | None = None) -> None:
+                 session: zenoh.Session | None = None, **secure: Any) -> None:
         self.cell = _segment(cell, "cell")
         self._owns = session is None
-        self.session = open_session(cfg) if session is None else session
+        self.session = open_session(cfg, **secure) if session is None else session
         # Unique per Bus, across processes: the session id is random per session.
         zid = str(self.session.info.zid()).encode()
         digest = hashlib.blake2b(zid + str(next(_bus_ids)).encode(), digest_size=8).digest()
@@ -346,14 +435,19 @@ class Bus:
         self.publishers.append(pub)
         return pub
 
-    def subscribe(self, key_expr: str, msg_type: type | str,
-                  callback: Callable[[Any], None]) -> Subscription:
+    def subscribe(self, key_expr: str, msg_type: type | str | None,
+                  callback: Callable[[Any], None], *,
+                  stamps: StampPolicy | None = None) -> Subscription:
         """Call `callback(msg)` for each message on `key_expr` (wildcards allowed).
 
-        Malformed payloads are counted in `stats()`, logged once per key and dropped;
-        exceptions from `callback` likewise. Neither ever reaches zenoh.
+        Bad input is data, not a fault: a payload whose encoding names another type, that
+        does not decode, that carries NaN/Inf in a device stream or command, or (with
+        `stamps`) whose stamp is stale, in the future or older than the last one on its key
+        is dropped, counted per key and reason (`stats()`, `dropped()`) and logged once;
+        exceptions from `callback` likewise. None of it ever reaches zenoh or the node.
+        `msg_type=None` subscribes raw: `callback(sample)` for any payload.
         """
-        sub = Subscription(self, key_expr, msg_type, callback)
+        sub = Subscription(self, key_expr, msg_type, callback, stamps)
         with self._cv:
             self._subs.append(sub)
         return sub
@@ -381,9 +475,14 @@ class Bus:
 
     def stats(self) -> dict[str, KeyStats]:
         """Per received key: a snapshot of its `KeyStats`."""
+        import copy
+
         with self._stats_lock:
-            return {k: KeyStats(s.received, s.malformed, s.callback_errors)
-                    for k, s in self._stats.items()}
+            return {k: copy.copy(s) for k, s in self._stats.items()}
+
+    def dropped(self) -> dict[str, dict[str, int]]:
+        """Per key with drops: the count of each reason (summary.json `dropped_payloads`)."""
+        return {k: d for k, s in sorted(self.stats().items()) if (d := s.drops())}
 
     def close(self) -> None:
         _OPEN_BUSES.discard(self)

@@ -12,9 +12,10 @@ import importlib
 import sys
 
 from vfd_hal.errors import BackendError, ConfigError, InputError, VfdError
+from vfd_hal.keys import KeysError
 
 # Sub-command modules, in the order `vfd --help` lists them.
-COMMANDS = ("run", "check", "backends", "echo", "analyze", "bench")
+COMMANDS = ("run", "check", "backends", "echo", "analyze", "bench", "keys")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -41,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         rc = args.func(args)
-    except (ConfigError, InputError, BackendError) as exc:
+    except (ConfigError, InputError, BackendError, KeysError) as exc:
         print(f"vfd: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

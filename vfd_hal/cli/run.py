@@ -34,21 +34,31 @@ def run(args) -> int:
     from vfd_hal.config import load_config
     from vfd_hal.runtime.report import print_report
     from vfd_hal.runtime.runner import CellRun, write_outputs
+    from vfd_hal.runtime.status import exit_code
+    from vfd_hal.runtime.supervisor import Supervisor, use_supervisor
 
     loaded = load_config(args.config)
     out = Path(args.out) if args.out else Path("runs") / Path(args.config).stem
     if args.record:
         out.mkdir(parents=True, exist_ok=True)
-    cell = CellRun(loaded, duration_s=args.duration, only_node=args.node,
-                   remote=tuple(args.remote), progress=not args.quiet,
-                   listen=args.listen, connect=args.connect,
-                   record=out / "bag" if args.record else None)
+    record = out / "bag" if args.record else None
+    if use_supervisor(loaded, args.node, tuple(args.remote)):
+        cell = Supervisor(loaded, duration_s=args.duration, progress=not args.quiet,
+                          record=record)
+        how = "one process per node (supervised)"
+    else:
+        cell = CellRun(loaded, duration_s=args.duration, only_node=args.node,
+                       remote=tuple(args.remote), progress=not args.quiet,
+                       listen=args.listen, connect=args.connect, record=record)
+        how = "one process" if not cell.split else "split"
     print(f"vfd run {args.config}: cell {loaded.model.cell}, clock {loaded.model.clock}, "
-          f"{cell.duration_s:g} s", file=sys.stderr)
+          f"{cell.duration_s:g} s, {how}", file=sys.stderr)
     summary = cell.run()
     if args.node is not None:
         print(f"node {args.node}: {summary['status']}", file=sys.stderr)
-        return {"ok": 0, "interrupted": 130}.get(summary["status"], 1)
+        return exit_code(summary["status"])
     files = write_outputs(cell, summary, out, plots=not args.no_plots)
     print_report(summary, files)
-    return {"ok": 0, "interrupted": 130}.get(summary["status"], 1)
+    if summary["status"] != "ok":
+        print(f"vfd: run ended {summary['status']}: {summary['reason']}", file=sys.stderr)
+    return exit_code(summary["status"])

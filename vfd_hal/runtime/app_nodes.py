@@ -87,6 +87,8 @@ class ControllerNode(Node, PlannerMixin):
         self.pose: Pose | None = None
         self.force_n = 0.0
         self._seq = 0
+        self._contact = False
+        self.law_force_desired = float(cfg.control.force_desired_n)
 
     def setup(self, bus, clock) -> None:
         super().setup(bus, clock)
@@ -101,6 +103,9 @@ class ControllerNode(Node, PlannerMixin):
         wrenches = self.wrench_inbox.drain(t)
         if wrenches:  # mean over the samples since the last step: less noise in the loop
             self.force_n = float(np.mean([contact_force(w) for w in wrenches]))
+        if not self._contact and self.force_n >= 0.5 * self.law_force_desired:
+            self._contact = True
+            self.emit(t, "contact", f"contact force {self.force_n:.1f} N")
         img = self.image_inbox.latest(t)
         traj = self.trajectory
         if traj is None or self.pose is None:
@@ -112,6 +117,8 @@ class ControllerNode(Node, PlannerMixin):
             s = extract_marks(img.data, self.cfg.feature_threshold,
                               reference=self.s if self.s is not None else s_d)
             if s is not None:  # marks not all seen: keep the last features
+                if self.s is None:
+                    self.emit(t, "features", "the four marks are in view")
                 self.s = s
         if self.s is None:
             return

@@ -30,7 +30,11 @@ class SimClock:
 
 
 class WallClock:
-    """Monotonic wall time from the start of the run, with precise wake-ups.
+    """CLOCK_MONOTONIC from the start of the run, with precise wake-ups.
+
+    `epoch_ns` is the run's start in the cell's time base and `offset_ns` this process's
+    offset to it (vfd_hal.runtime.timebase): every process of a cell then stamps with the
+    same clock. One process alone starts its epoch when the clock is made.
 
     `sleep_until` sleeps (coarse, cheap) until `spin_s` before the deadline, then spins
     (precise): the OS timer alone wakes up 50–100 µs late, spinning the last stretch keeps
@@ -41,16 +45,27 @@ class WallClock:
 
     kind = "wall"
 
-    def __init__(self, spin_s: float = 0.0, yield_gil: bool = True) -> None:
-        self._t0 = time.perf_counter_ns()
+    def __init__(self, spin_s: float = 0.0, yield_gil: bool = True, *,
+                 epoch_ns: int | None = None, offset_ns: int = 0) -> None:
+        self.offset_ns = int(offset_ns)
+        self._t0 = (time.monotonic_ns() + self.offset_ns) if epoch_ns is None else int(epoch_ns)
         self.spin_s = spin_s
         self.yield_gil = yield_gil
 
+    @property
+    def epoch_ns(self) -> int:
+        return self._t0
+
+    def set_epoch(self, epoch_ns: int) -> None:
+        """Start the run's time at `epoch_ns` (the cell's time base, e.g. the supervisor's
+        announced start)."""
+        self._t0 = int(epoch_ns)
+
     def now(self) -> float:
-        return (time.perf_counter_ns() - self._t0) * 1e-9
+        return (time.monotonic_ns() + self.offset_ns - self._t0) * 1e-9
 
     def now_ns(self) -> int:
-        return time.perf_counter_ns() - self._t0
+        return time.monotonic_ns() + self.offset_ns - self._t0
 
     def sleep_until_ns(self, deadline_ns: int) -> int:
         """Block until the deadline; returns the lateness in ns (>= 0)."""

@@ -8,6 +8,7 @@ shutdown the arm stops and the laser goes off.
 from __future__ import annotations
 
 import logging
+import threading
 
 import numpy as np
 
@@ -16,7 +17,7 @@ from vfd_hal.errors import DeviceTimeout
 from vfd_hal.messages import CameraInfo
 from vfd_hal.runtime.node import Inbox, Node
 from vfd_hal.runtime.safety import ArmSafety
-from vfd_hal.transport import key
+from vfd_hal.transport import StampPolicy, key
 from vfd_hal.types import (
     ArmState,
     Header,
@@ -119,7 +120,8 @@ class LaserNode(DeviceNode):
     def setup(self, bus, clock) -> None:
         super().setup(bus, clock)
         self.pub = bus.publisher(self.key("state"), LaserState)
-        bus.subscribe(self.key("cmd"), LaserCommand, self.inbox.put)
+        bus.subscribe(self.key("cmd"), LaserCommand, self.inbox.put,
+                      stamps=StampPolicy(clock.now))
 
     def start_device(self) -> None:
         super().start_device()
@@ -128,6 +130,12 @@ class LaserNode(DeviceNode):
 
     def step(self, t: float) -> None:
         cmd = self.inbox.latest(t)
+        lost = self.lost_nodes()
+        if lost and not getattr(self, "_orphaned", False):
+            self._orphaned = True  # the detector that wanted the rings is gone: off, for good
+            self.emit(t, "node_lost", f"{', '.join(lost)} gone: laser switched off", "fatal")
+        if getattr(self, "_orphaned", False):
+            cmd = LaserCommand(False)
         if cmd is not None:
             self.device.write(LaserCommand(bool(cmd.on)))
         st = self.device.read()
@@ -156,22 +164,33 @@ class ArmNode(DeviceNode):
         self.estop_stream = estop_stream
         self.cmd_inbox = Inbox()
         self.force_inbox = Inbox()
-        self.estop_inbox = Inbox()
+        self._estop = threading.Event()  # set by any message on the e-stop key
         self._last_twist: np.ndarray | None = None
         self.state: ArmState | None = None
+        self._reported = 0  # safety events published so far
 
     def setup(self, bus, clock) -> None:
         super().setup(bus, clock)
         self.state_pub = bus.publisher(self.key("state"), JointState)
         self.pose_pub = bus.publisher(self.key("pose"), Pose)
-        bus.subscribe(self.key("cmd/twist"), Twist, self.cmd_inbox.put)
-        bus.subscribe(key(self.cell, "ft", "wrench"), Wrench, self.force_inbox.put)
-        bus.subscribe(f"vfd/{self.cell}/{self.estop_stream}", LaserCommand, self.estop_inbox.put)
+        fresh = StampPolicy(clock.now)
+        bus.subscribe(self.key("cmd/twist"), Twist, self.cmd_inbox.put, stamps=fresh)
+        bus.subscribe(key(self.cell, "ft", "wrench"), Wrench, self.force_inbox.put,
+                      stamps=fresh)
+        # any message on the e-stop key stops the arm, whatever its type or content (only
+        # authorised identities can put there on a secured bus)
+        bus.subscribe(f"vfd/{self.cell}/{self.estop_stream}", None, self._on_estop)
+
+    def _on_estop(self, sample) -> None:
+        self._estop.set()
 
     def step(self, t: float) -> None:
         # an e-stop acts at once, whatever its stamp says (a button has no lockstep clock)
-        if self.estop_inbox.drain():
+        if self._estop.is_set():
             self.safety.estop(t, f"e-stop on vfd/{self.cell}/{self.estop_stream}")
+        lost = self.lost_nodes()
+        if lost:  # the controller's process is gone: stop now, not after the watchdog
+            self.safety.estop(t, f"node lost: {', '.join(lost)}")
         for w in self.force_inbox.drain(t):
             self.safety.check_force(t, w.force)
         cmds = self.cmd_inbox.drain(t)
@@ -190,6 +209,16 @@ class ArmNode(DeviceNode):
         st.tool_pose.header = h
         self.state_pub.put(st.joints)
         self.pose_pub.put(st.tool_pose)
+        self._report_safety(t)
+
+    def _report_safety(self, t: float) -> None:
+        """Publish the safety filter's new events; a latched stop ends the run."""
+        events = self.safety.events
+        for e in events[self._reported:]:
+            fatal = e.kind in ("protective_stop", "estop")
+            kind = "node_lost" if e.detail.startswith("node lost") else e.kind
+            self.emit(e.t_s, kind, e.detail, "fatal" if fatal else "warning")
+        self._reported = len(events)
 
     def shutdown(self) -> None:
         try:

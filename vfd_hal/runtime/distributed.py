@@ -26,11 +26,16 @@ import time
 
 import zenoh
 
+from vfd_hal.errors import VfdError
 from vfd_hal.messages import ClockTick
 from vfd_hal.transport import KeyStats, alive_key
 from vfd_hal.types import Header
 
 _NONE = KeyStats()
+
+
+class PeerLost(VfdError):
+    """A process of a split run stopped answering (killed, stopped, or its link is down)."""
 
 ACK_TIMEOUT_S = 10.0
 JOIN_TIMEOUT_S = 60.0
@@ -48,12 +53,12 @@ def _wait_received(bus, tick: ClockTick, timeout_s: float) -> None:
     deadline = time.monotonic() + timeout_s
     while True:
         stats = bus.stats()
-        if all(stats.get(k, _NONE).received >= c for k, c in wanted):
+        if all(stats.get(k, _NONE).arrived >= c for k, c in wanted):
             return
         if time.monotonic() > deadline:
-            missing = [k for k, c in wanted if stats.get(k, _NONE).received < c]
-            raise RuntimeError(f"lockstep: messages on {', '.join(missing)} did not arrive "
-                               f"within {timeout_s:.0f} s")
+            missing = [k for k, c in wanted if stats.get(k, _NONE).arrived < c]
+            raise PeerLost(f"lockstep: messages on {', '.join(missing)} did not arrive "
+                           f"within {timeout_s:.0f} s")
         time.sleep(20e-6)
 
 
@@ -94,7 +99,7 @@ class RemoteNodes:
                 if any(r.ok is not None for r in replies):
                     break
                 if time.monotonic() > deadline:
-                    raise RuntimeError(
+                    raise PeerLost(
                         f"remote node {n!r} did not join within {timeout_s:.0f} s: start it "
                         f"with `vfd run CONFIG --node {n}` (connecting to this process)")
         time.sleep(0.2)  # let the worker's subscriptions propagate before the first tick
@@ -105,8 +110,8 @@ class RemoteNodes:
             ok = self._cv.wait_for(lambda: self._acked[name] >= t_ns, timeout=ACK_TIMEOUT_S)
             ack = self._acks.get(name)
         if not ok:
-            raise RuntimeError(f"remote node {name!r} did not acknowledge t = {t_ns * 1e-9:.3f} s "
-                               f"within {ACK_TIMEOUT_S:.0f} s")
+            raise PeerLost(f"node {name!r} (remote) did not acknowledge t = {t_ns * 1e-9:.3f} s "
+                           f"within {ACK_TIMEOUT_S:.0f} s")
         _wait_received(self.bus, ack, ACK_TIMEOUT_S)
         self.cycles[name] += 1
 
@@ -132,8 +137,8 @@ def run_worker(node, bus, clock, cell: str, stop_event: threading.Event,
     while not stop_event.is_set():
         with cv:
             if not cv.wait_for(lambda: ticks or stop_event.is_set(), timeout=idle_timeout_s):
-                raise RuntimeError(f"node {node.name!r}: no tick from the coordinator for "
-                                   f"{idle_timeout_s:.0f} s")
+                raise PeerLost(f"node {node.name!r}: no tick from the coordinator for "
+                               f"{idle_timeout_s:.0f} s")
             if stop_event.is_set():
                 return
             tick = ticks.pop(0)

@@ -102,6 +102,51 @@ class Node:
     def setup(self, bus, clock) -> None:
         """Declare publishers and subscriptions. Called once before the first step."""
         self.bus, self.clock = bus, clock
+        self._events_pub = None
+        self._watched: dict[str, str] = {}  # node → "unseen" | "alive" | "lost"
+        self._watch_lock = threading.Lock()
+
+    def emit(self, t: float, kind: str, detail: str = "", severity: str = "info") -> None:
+        """Publish a RunEvent on `vfd/<cell>/<node>/events`."""
+        from vfd_hal.messages import RunEvent
+        from vfd_hal.transport import key
+        from vfd_hal.types import Header
+
+        if self._events_pub is None:
+            self._events_pub = self.bus.publisher(key(self.bus.cell, self.name, "events"),
+                                                  RunEvent)
+        self._events_pub.put(RunEvent(self.name, kind, detail, severity, Header(t, 0, "")))
+
+    def watch(self, node: str) -> None:
+        """Follow the liveliness token of `node` (in another process): `lost_nodes()` names
+        it once its token, seen before, goes away."""
+        from vfd_hal.transport import alive_key
+
+        self._watched[node] = "unseen"
+        k = alive_key(self.bus.cell, node)
+
+        def on_token(sample) -> None:
+            import zenoh
+
+            with self._watch_lock:
+                alive = sample.kind != zenoh.SampleKind.DELETE
+                if alive:
+                    self._watched[node] = "alive"
+                elif self._watched[node] == "alive":
+                    self._watched[node] = "lost"
+
+        self._watch_sub = self.bus.session.liveliness().declare_subscriber(
+            k, on_token, history=True)
+
+    run_end_s: float = float("inf")  # set by the runner: tokens that go at the end are fine
+    END_SLACK_S = 0.05
+
+    def lost_nodes(self) -> list[str]:
+        """Watched nodes whose token went away before the end of the run."""
+        if self.clock is not None and self.clock.now() >= self.run_end_s - self.END_SLACK_S:
+            return []
+        with self._watch_lock:
+            return [n for n, st in self._watched.items() if st == "lost"]
 
     def step(self, t: float) -> None:
         """One cycle at time t (seconds since the start of the run)."""

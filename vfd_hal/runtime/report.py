@@ -7,7 +7,7 @@ from pathlib import Path
 
 def print_report(summary: dict, files: list[Path]) -> None:
     ev = summary["evaluation"]
-    print(f"status: {summary['status']}" + (f" ({summary['fault']})" if summary["fault"] else ""))
+    print(f"status: {summary['status']}" + (f" ({summary['reason']})" if summary["reason"] else ""))
     print(f"simulated {summary['duration_s']:.2f} s in {summary['wall_time_s']:.1f} s wall "
           f"(real-time factor {summary['real_time_factor']})")
     for g in summary["ground_truth"]:
@@ -24,6 +24,9 @@ def print_report(summary: dict, files: list[Path]) -> None:
               f"GLR {d['glr']:.0f}")
     for s in summary["safety"]:
         print(f"  safety: {s['kind']} at {s['t_s']:.3f} s: {s['detail']}")
+    for e in summary["events"]:
+        if e["severity"] != "info":
+            print(f"  {e['severity']}: {e['source']} {e['kind']} at {e['t_s']} s: {e['detail']}")
     print("nodes:  " + "  ".join(
         f"{n} {v['cycles']}×{v['rate_hz']:g}Hz " + (
             "(remote)" if v.get("remote") else f"exec p50 {v['exec_p50_us']:.0f}µs")

@@ -1,21 +1,26 @@
-"""`vfd run`: build the cell from a config, run it, score it, write summary.json and plots.
+"""`vfd run`: build the nodes of a cell from a config, run them, score the run.
 
-One process by default: every node on one zenoh session, talking through zenoh all the
-same. With `node=NAME` only that node runs here (a worker); with `remote=[NAME…]` this
-process runs the others and expects NAME over zenoh (lockstep ticks on
-`vfd/<cell>/clock/tick/<node>`, acknowledged on `vfd/<cell>/clock/ack/<node>` after the
-node's own messages, which zenoh delivers in order on the one link).
+`CellRun` hosts nodes in this process, all of them by default, every node on one zenoh
+session, talking through zenoh all the same. It is also the building block of the other
+arrangements:
+
+* lockstep split (`vfd run --node NAME` / `--remote NAME`): a coordinator hosts every node
+  but NAME and ticks it over zenoh (`vfd_hal.runtime.distributed`);
+* supervised wall-clock runs (`clock: wall`): the supervisor (`vfd_hal.runtime.supervisor`)
+  starts one process per real-time node; each hosts its node(s) in a `CellRun`
+  (`vfd_hal.runtime.worker`).
+
+Where a hosted device node depends on a node in another process, it watches that node's
+liveliness token: the arm stops (latched) when its controller goes, the laser goes off
+when the detector goes.
 """
 
 from __future__ import annotations
 
-import json
-import math
 import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -27,64 +32,24 @@ from vfd_hal.config import LoadedConfig
 from vfd_hal.control.trajectory import ImageTrajectory
 from vfd_hal.device import DeviceContext
 from vfd_hal.errors import ConfigError
-from vfd_hal.messages import DetectionEvent, GlrSample, LineObservation
 from vfd_hal.runtime.app_nodes import ControllerNode, DetectorNode
 from vfd_hal.runtime.clock import SimClock, WallClock
 from vfd_hal.runtime.device_nodes import ArmNode, CameraNode, FtNode, LaserNode
-from vfd_hal.runtime.evaluation import evaluate
+from vfd_hal.runtime.distributed import PeerLost
 from vfd_hal.runtime.node import Node
+from vfd_hal.runtime.recorder import Recorder
 from vfd_hal.runtime.safety import ArmSafety
 from vfd_hal.runtime.scheduler import Scheduler
-from vfd_hal.transport import Bus, key
-from vfd_hal.types import Pose, Wrench
+from vfd_hal.runtime.summary import assemble, without_wall_times, write_outputs  # noqa: F401
+from vfd_hal.transport import Bus
 
 # Order of the nodes within one lockstep tick: sensors, then their consumers, then the arm.
 NODE_ORDER = ("ft", "camera", "laser", "detector", "controller", "arm")
+DEVICE_NODES = ("ft", "camera", "laser", "arm")
+SIMULATED = ("mock", "pybullet")
 BARRIER_TIMEOUT_S = 5.0
-
-
-@dataclass
-class Recorder:
-    """What the coordinating process keeps for the summary and the plots."""
-
-    events: list[DetectionEvent] = field(default_factory=list)
-    glr: list[tuple[float, float, bool]] = field(default_factory=list)
-    wrench: list[tuple[float, ...]] = field(default_factory=list)  # t, fx, fy, fz, tx, ty, tz
-    path: list[tuple[float, float, float, float]] = field(default_factory=list)
-    lines: list[LineObservation] = field(default_factory=list)
-    lock: threading.Lock = field(default_factory=threading.Lock)
-
-    @property
-    def fz(self) -> list[tuple[float, float]]:
-        """(t, f_z) of every wrench sample."""
-        return [(w[0], w[3]) for w in self.wrench]
-
-    def attach(self, bus: Bus, cell: str) -> None:
-        def on_event(m: DetectionEvent) -> None:
-            with self.lock:
-                self.events.append(m)
-
-        def on_glr(m: GlrSample) -> None:
-            with self.lock:
-                self.glr.append((m.header.stamp, m.glr, m.alarm))
-
-        def on_wrench(m: Wrench) -> None:
-            with self.lock:
-                self.wrench.append((m.header.stamp, *m.force.tolist(), *m.torque.tolist()))
-
-        def on_pose(m: Pose) -> None:
-            with self.lock:
-                self.path.append((m.header.stamp, *map(float, m.position)))
-
-        def on_line(m: LineObservation) -> None:
-            with self.lock:
-                self.lines.append(m)
-
-        bus.subscribe(key(cell, "detector", "event"), DetectionEvent, on_event)
-        bus.subscribe(key(cell, "detector", "glr"), GlrSample, on_glr)
-        bus.subscribe(key(cell, "ft", "wrench"), Wrench, on_wrench)
-        bus.subscribe(key(cell, "arm", "pose"), Pose, on_pose)
-        bus.subscribe(key(cell, "detector", "line"), LineObservation, on_line)
+# a hosted device node watches the node it takes orders from, when that one is elsewhere
+WATCHES = {"arm": "controller", "laser": "detector"}
 
 
 class Progress:
@@ -114,48 +79,86 @@ class Progress:
             self.stream.write("\n")
 
 
+def run_duration(loaded: LoadedConfig, scenario, duration_s: float | None) -> float:
+    """--duration, else the config's duration_s, else the scenario's path plus 0.5 s."""
+    if duration_s is None:
+        duration_s = loaded.model.duration_s
+    if duration_s is None:
+        if scenario is None:
+            raise ConfigError("no duration: give --duration or `duration_s:`, or a scenario",
+                              file=str(loaded.path))
+        duration_s = round(scenario.path_duration_s + 0.5, 3)
+    return float(duration_s)
+
+
+def load_run_scenario(loaded: LoadedConfig):
+    if loaded.scenario_path is None:
+        return None
+    from vfd_hal.scenario import load_scenario
+
+    return load_scenario(loaded.scenario_path)
+
+
 class CellRun:
-    """A cell built from a validated config: devices, nodes, bus, scheduler."""
+    """The nodes of a cell hosted in this process: devices, nodes, bus, scheduler."""
 
     def __init__(self, loaded: LoadedConfig, *, duration_s: float | None = None,
                  only_node: str | None = None, remote: tuple[str, ...] = (),
+                 hosted: tuple[str, ...] | None = None,
                  progress: bool = True, listen: list[str] | None = None,
-                 connect: list[str] | None = None, record: Path | None = None) -> None:
+                 connect: list[str] | None = None, record: Path | None = None,
+                 clock: SimClock | WallClock | None = None,
+                 secure: dict[str, Any] | None = None, bus: Bus | None = None,
+                 worker: bool = False) -> None:
         self.loaded = loaded
         cfg = self.cfg = loaded.model
-        self.scenario = None
-        if loaded.scenario_path is not None:
-            from vfd_hal.scenario import load_scenario
-
-            self.scenario = load_scenario(loaded.scenario_path)
-        if duration_s is None:
-            duration_s = cfg.duration_s
-        if duration_s is None:
-            if self.scenario is None:
-                raise ConfigError("no duration: give --duration or `duration_s:`, or a scenario",
-                                  file=str(loaded.path))
-            duration_s = round(self.scenario.path_duration_s + 0.5, 3)
-        self.duration_s = float(duration_s)
-        self.clock = SimClock() if cfg.clock == "sim" else WallClock()
-        for name in (only_node,) + tuple(remote):
+        self.scenario = load_run_scenario(loaded)
+        self.duration_s = run_duration(loaded, self.scenario, duration_s)
+        if clock is None:
+            clock = SimClock() if cfg.clock == "sim" else WallClock()
+        self.clock = clock
+        for name in (only_node,) + tuple(remote) + tuple(hosted or ()):
             if name is not None and name not in NODE_ORDER:
                 raise ConfigError(f"unknown node {name!r}; nodes: {', '.join(NODE_ORDER)}")
         self.only_node, self.remote = only_node, tuple(remote)
-        for name in (only_node,) + tuple(remote):
-            if name in ("arm", "ft", "camera", "laser"):
-                backend = getattr(cfg.devices, name).backend
-                if backend in ("mock", "pybullet"):
-                    raise ConfigError(
-                        f"node {name!r} uses the {backend} backend, whose devices share one "
-                        f"simulated world: it cannot run in another process (split the "
-                        f"detector or the controller instead)")
+        if hosted is None:
+            hosted = (only_node,) if only_node else tuple(n for n in NODE_ORDER
+                                                          if n not in self.remote)
+        self.hosted = tuple(n for n in NODE_ORDER if n in hosted)
+        self._check_split()
         self.transport = self._transport(listen, connect)
+        self.secure = secure or {}
         self.record_path = record
         self.bag = None
         self.recorder = Recorder()
         self.progress = Progress(enabled=progress)
-        self.bus: Bus | None = None
+        self.bus: Bus | None = bus
+        self.worker = worker  # a supervised node process: no recorder, no summary
         self.nodes: dict[str, Node] = {}
+        self.scheduler: Scheduler | None = None
+        self.lost: list[str] = []
+        self.shutdown_errors: list[str] = []
+        self.remote_nodes = None
+
+    @property
+    def split(self) -> bool:
+        """Some nodes of the cell run in other processes."""
+        return len(self.hosted) < len(NODE_ORDER)
+
+    def _check_split(self) -> None:
+        if not self.split:
+            return
+        backends = {n: getattr(self.cfg.devices, n).backend for n in DEVICE_NODES}
+        world = [n for n in DEVICE_NODES if backends[n] in SIMULATED]
+        if backends["arm"] in SIMULATED:
+            here = [n for n in world if n in self.hosted]
+            if here and len(here) != len(world):
+                raise ConfigError(
+                    f"nodes {', '.join(world)} use simulated backends that share one "
+                    f"simulated world (the simulated arm's): they must run in one process "
+                    f"(split the detector or the controller instead)")
+        if "pybullet" in backends.values() and backends["arm"] != "pybullet":
+            raise ConfigError("pybullet devices need the pybullet arm in the same process")
 
     # -- building --------------------------------------------------------------------------
     def _transport(self, listen: list[str] | None, connect: list[str] | None):
@@ -175,14 +178,10 @@ class CellRun:
             return TransportConfig(**t)
         except ValidationError as exc:
             err = exc.errors()[0]
-            raise ConfigError(f"transport.{'.'.join(map(str, err['loc']))}: "
-                              f"{err['msg'].removeprefix('Value error, ')}",
+            option = {"listen": "--listen", "connect": "--connect"}.get(
+                str(err["loc"][0]) if err["loc"] else "", "transport")
+            raise ConfigError(f"{option}: {err['msg'].removeprefix('Value error, ')}",
                               file=str(self.loaded.path)) from None
-
-    def _hosted(self, name: str) -> bool:
-        if self.only_node is not None:
-            return name == self.only_node
-        return name not in self.remote
 
     def _trajectory_factory(self):
         sc = self.scenario
@@ -204,20 +203,30 @@ class CellRun:
             T[:3, 3] = self.scenario.robot_base_m
         return T
 
+    def _rate(self, name: str) -> float:
+        if name == "detector":
+            return self.cfg.detector.rate_hz
+        if name == "controller":
+            return self.cfg.controller.rate_hz
+        return getattr(self.cfg.devices, name).rate_hz
+
     def build(self) -> None:
         cfg = self.cfg
         self.context = DeviceContext(clock=self.clock.now, scenario=self.scenario,
                                      base_dir=self.loaded.base_dir, seed=cfg.seed)
-        if self.scenario is not None and any(getattr(p, "emulate", False)
-                                             for p in self.loaded.device_params.values()):
+        if self.bus is None:
+            self.bus = Bus(self.transport, cell=cfg.cell, **self.secure)
+        if self.split:
+            self._remote_state()
+        if self.scenario is not None and any(getattr(self.loaded.device_params.get(n), "emulate",
+                                                     False) for n in self.hosted):
             # the emulators of the real drivers are fed by the scenario's models
             registry.load_plant("hil")(self.context, self.loaded.device_params)
-        self.bus = Bus(self.transport, cell=cfg.cell)
         c = cfg.cell
         devs = cfg.devices
         made: dict[str, Node] = {}
-        for name in ("ft", "camera", "laser", "arm"):
-            if not self._hosted(name):
+        for name in DEVICE_NODES:
+            if name not in self.hosted:
                 continue
             dc = getattr(devs, name)
             cls = registry.load(name, dc.backend)
@@ -232,74 +241,114 @@ class CellRun:
                 made[name] = ArmNode(c, name, device, dc.rate_hz, dc.timeout_ms,
                                      safety=ArmSafety.from_config(cfg.safety),
                                      estop_stream=cfg.safety.estop_key)
-        if self._hosted("detector"):
+        if "detector" in self.hosted:
             made["detector"] = DetectorNode(c, cfg.detector, self._trajectory_factory(),
                                             devs.camera.rate_hz, self._base_to_world(),
                                             cfg.controller.feature_threshold,
                                             self.loaded.geometry)
-        if self._hosted("controller"):
+        if "controller" in self.hosted:
             made["controller"] = ControllerNode(c, cfg.controller, self._trajectory_factory(),
                                                 self.loaded.geometry)
         self.nodes = {n: made[n] for n in NODE_ORDER if n in made}
         for node in self.nodes.values():
             node.setup(self.bus, self.clock)
+        if self.split:
+            for name, node in self.nodes.items():
+                boss = WATCHES.get(name)
+                if boss is not None and boss not in self.hosted:
+                    node.watch(boss)
         if self.record_path is not None:
             from vfd_hal.recording import BagRecorder
 
             self.bag = BagRecorder(self.bus.session, c, self.record_path)
-        if self.only_node is None:
+        if self.only_node is None and not self.worker:
+            self.recorder.on_fatal = lambda m: self.request_stop()
             self.recorder.attach(self.bus, c)
-            for node in self.nodes.values():
-                self.bus.declare_alive(node.name)
-        self.remote_nodes = None
         if self.remote and isinstance(self.clock, SimClock):
             from vfd_hal.runtime.distributed import RemoteNodes
 
             self.remote_nodes = RemoteNodes(self.bus, c, self.remote)
 
-    def _rate(self, name: str) -> float:
-        if name == "detector":
-            return self.cfg.detector.rate_hz
-        if name == "controller":
-            return self.cfg.controller.rate_hz
-        return getattr(self.cfg.devices, name).rate_hz
+    def _remote_state(self) -> None:
+        """What the hosted simulated devices' world needs from devices hosted elsewhere:
+        the arm's joints (`arm/state`) and whether the laser emits (`laser/state`). A
+        simulated camera in its own process renders the scene the arm's process moves."""
+        from vfd_hal.transport import key
+        from vfd_hal.types import JointState, LaserState
+
+        latest: dict[str, Any] = {}
+        if "arm" not in self.hosted:
+            self.bus.subscribe(key(self.cfg.cell, "arm", "state"), JointState,
+                               lambda m: latest.__setitem__("arm", m))
+
+            def joints():
+                m = latest.get("arm")
+                return None if m is None else (m.position.copy(), m.velocity.copy())
+
+            self.context.shared["pa10.joints"] = joints
+        if "laser" not in self.hosted:
+            self.bus.subscribe(key(self.cfg.cell, "laser", "state"), LaserState,
+                               lambda m: latest.__setitem__("laser", m))
+            self.context.shared["laser.on"] = lambda: bool(
+                latest["laser"].on) if "laser" in latest else False
+
+    def start_devices(self) -> None:
+        """Configure and activate the hosted devices, then declare the hosted nodes alive
+        (a liveliness token means: up and ready)."""
+        for node in self.nodes.values():
+            start = getattr(node, "start_device", None)
+            if start is not None:
+                start()
+        if self.only_node is None:
+            for node in self.nodes.values():
+                self.bus.declare_alive(node.name)
+
+    def request_stop(self) -> None:
+        if self.scheduler is not None:
+            self.scheduler.request_stop()
+        else:
+            self._stop_early = True
 
     # -- running ---------------------------------------------------------------------------
     def _barrier(self) -> None:
         if not self.bus.wait_delivered(BARRIER_TIMEOUT_S):
-            raise RuntimeError(f"lockstep: {self.bus.pending()} message(s) not delivered "
-                               f"within {BARRIER_TIMEOUT_S} s")
+            raise PeerLost(f"lockstep: {self.bus.pending()} message(s) not delivered "
+                           f"within {BARRIER_TIMEOUT_S} s")
+
+    def make_scheduler(self) -> Scheduler:
+        remote = self.remote_nodes
+        sched = Scheduler(list(self.nodes.values()), self.clock, barrier=self._barrier,
+                          remote={n: self._rate(n) for n in self.remote} if remote else None,
+                          remote_step=remote.step if remote else None,
+                          progress=self.progress if self.only_node is None else None)
+        if getattr(self, "_stop_early", False):
+            sched.request_stop()
+        for node in self.nodes.values():
+            node.run_end_s = self.duration_s
+        self.scheduler = sched
+        return sched
 
     def run(self) -> dict[str, Any]:
+        """Run to the end (or a stop) and return the summary."""
         try:
             self.build()
         except BaseException:
             if self.bus is not None:
                 self.bus.close()
             raise
-        remote = self.remote_nodes
-        sched = Scheduler(list(self.nodes.values()), self.clock, barrier=self._barrier,
-                          remote={n: self._rate(n) for n in self.remote} if remote else None,
-                          remote_step=remote.step if remote else None,
-                          progress=self.progress if self.only_node is None else None)
-        self.scheduler = sched
+        sched = self.make_scheduler()
         interrupted = False
-        previous = signal.getsignal(signal.SIGINT)
         wall0 = time.perf_counter()
 
-        def on_sigint(signum, frame) -> None:
+        def on_signal(signum, frame) -> None:
             nonlocal interrupted
             interrupted = True
             sched.request_stop()
 
-        in_main = threading.current_thread() is threading.main_thread()
-        if in_main:
-            signal.signal(signal.SIGINT, on_sigint)
+        previous = _install_signals(on_signal)
+        remote = self.remote_nodes
         try:
-            for node in self.nodes.values():
-                start = getattr(node, "start_device", None)
-                if start is not None:
-                    start()
+            self.start_devices()
             if self.only_node is not None and isinstance(self.clock, SimClock):
                 from vfd_hal.runtime.distributed import run_worker
 
@@ -315,10 +364,11 @@ class CellRun:
                         remote.stop()
             else:
                 sched.run_wall(self.duration_s)
+        except PeerLost as exc:  # a lost peer: stop safely, then report
+            self.lost.append(str(exc))
         finally:
             self.shutdown()
-            if in_main:
-                signal.signal(signal.SIGINT, previous)
+            _restore_signals(previous)
             self.progress.done()
         wall = time.perf_counter() - wall0
         if self.bag is not None:
@@ -342,92 +392,51 @@ class CellRun:
         self.shutdown_errors = errors
 
     # -- results ---------------------------------------------------------------------------
-    def summary(self, wall_s: float, interrupted: bool) -> dict[str, Any]:
-        cfg = self.cfg
-        rec = self.recorder
-        sim_t = self.clock.now()
-        truth = self.scenario.ground_truth() if self.scenario is not None else []
+    def node_figures(self) -> dict[str, dict]:
+        out = {n: node.stats.summary() for n, node in self.nodes.items()}
+        for n in self.remote:
+            out[n] = {"rate_hz": self._rate(n), "remote": True,
+                      "cycles": self.remote_nodes.cycles[n] if self.remote_nodes else None}
+        return out
 
-        def ev(kind: str) -> list[dict]:
-            return [{"t_s": round(e.t_s, 6),
-                     "position_m": [round(float(x), 6) for x in e.position],
-                     "glr": round(e.glr, 3),
-                     "jump_n": round(float(e.jump[-1]), 4) if len(e.jump) else None,
-                     "distance_px": None if math.isnan(e.distance_px) else round(
-                         e.distance_px, 3)}
-                    for e in rec.events if e.kind == kind]
-
-        fused, force_only = ev("fused"), ev("force_only")
-        match_mm = self.scenario.match_distance_mm if self.scenario is not None else 10.0
-        failure = self.scheduler.failure
-        arm = self.nodes.get("arm")
-        summary: dict[str, Any] = {
-            "config": str(self.loaded.path),
-            "scenario": self.scenario.name if self.scenario is not None else None,
-            "clock": cfg.clock,
-            "seed": cfg.seed,
-            "duration_s": round(sim_t, 6),
-            "ground_truth": truth,
-            "detections": fused,
-            "force_only_alarms": force_only,
-            "evaluation": {
-                "match_distance_mm": match_mm,
-                "fused": evaluate(fused, truth, match_mm),
-                "force_only": evaluate(force_only, truth, match_mm),
-            },
-            "lines": {"detected": sum(1 for m in rec.lines if m.kind == "detected"),
-                      "tracked": sum(1 for m in rec.lines if m.kind == "tracked")},
-            "nodes": {**{n: node.stats.summary() for n, node in self.nodes.items()},
-                      **{n: {"rate_hz": self._rate(n), "remote": True,
-                             "cycles": self.remote_nodes.cycles[n] if self.remote_nodes else None}
-                         for n in self.remote}},
-            "safety": [e.as_dict() for e in arm.safety.events] if arm is not None else [],
-            "dropped_payloads": {k: s.malformed for k, s in self.bus.stats().items()
-                                 if s.malformed},
-            "recording": ({"path": str(self.bag.path), "messages": self.bag.count}
-                          if self.bag is not None else None),
-            "shutdown": {
-                "arm_stopped": bool(getattr(self.nodes.get("arm"), "stopped", False)),
-                "laser_off": bool(getattr(self.nodes.get("laser"), "switched_off", False)),
-                "errors": self.shutdown_errors,
-            },
-            "status": ("fault" if failure else "interrupted" if interrupted else "ok"),
-            "fault": str(failure) if failure else None,
-            "wall_time_s": round(wall_s, 3),
-            "real_time_factor": round(sim_t / wall_s, 3) if wall_s > 0 else None,
+    def shutdown_report(self) -> dict:
+        return {
+            "arm_stopped": bool(getattr(self.nodes.get("arm"), "stopped", False)),
+            "laser_off": bool(getattr(self.nodes.get("laser"), "switched_off", False)),
+            "errors": self.shutdown_errors,
         }
-        return summary
+
+    def dropped(self) -> dict[str, Any]:
+        return self.bus.dropped() if self.bus is not None else {}
+
+    def summary(self, wall_s: float, interrupted: bool) -> dict[str, Any]:
+        failure = self.scheduler.failure if self.scheduler is not None else None
+        arm = self.nodes.get("arm")
+        return assemble(
+            config=str(self.loaded.path), cfg=self.cfg, scenario=self.scenario,
+            rec=self.recorder, duration_s=self.clock.now(), wall_s=wall_s,
+            nodes=self.node_figures(),
+            safety=[e.as_dict() for e in arm.safety.events] if arm is not None else [],
+            dropped=self.dropped(),
+            recording=({"path": str(self.bag.path), "messages": self.bag.count}
+                       if self.bag is not None else None),
+            shutdown=self.shutdown_report(),
+            failure=str(failure) if failure else None, lost=self.lost,
+            interrupted=interrupted,
+            controller_ran="controller" in self.nodes or "controller" in self.remote)
 
 
-WALL_KEYS = ("wall_time_s", "real_time_factor")
-WALL_NODE_KEYS = ("exec_p50_us", "exec_p99_us", "lateness_p50_us", "lateness_p99_us")
+def _install_signals(handler) -> dict:
+    """SIGINT and SIGTERM → an orderly stop (only possible from the main thread)."""
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+    previous = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        previous[sig] = signal.getsignal(sig)
+        signal.signal(sig, handler)
+    return previous
 
 
-def without_wall_times(summary: dict) -> dict:
-    """The summary minus the fields that measure wall time (for determinism checks)."""
-    s = json.loads(json.dumps(summary))
-    for k in WALL_KEYS:
-        s.pop(k, None)
-    for node in s.get("nodes", {}).values():
-        for k in WALL_NODE_KEYS:
-            node.pop(k, None)
-    s.pop("config", None)
-    return s
-
-
-def write_outputs(run: CellRun, summary: dict, out_dir: Path, plots: bool = True) -> list[Path]:
-    out_dir.mkdir(parents=True, exist_ok=True)
-    written = [out_dir / "summary.json"]
-    written[0].write_text(json.dumps(summary, indent=2) + "\n")
-    if run.recorder.wrench:  # the force record, in the format `vfd analyze force` reads
-        path = out_dir / "wrench.csv"
-        rows = sorted(run.recorder.wrench)
-        with path.open("w") as f:
-            f.write("t,fx,fy,fz,tx,ty,tz\n")
-            f.writelines(",".join(f"{v:.9g}" for v in r) + "\n" for r in rows)
-        written.append(path)
-    if plots:
-        from vfd_hal.runtime.plots import write_plots
-
-        written += write_plots(run, summary, out_dir)
-    return written
+def _restore_signals(previous: dict) -> None:
+    for sig, h in previous.items():
+        signal.signal(sig, h)

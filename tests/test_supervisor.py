@@ -1,0 +1,100 @@
+"""Supervised wall-clock runs: a process per real-time node, one summary, fail-safe on loss.
+
+These run real processes on the wall clock (a few seconds each); bounds are generous so a
+busy 2-core machine passes them, and what they check is behaviour (which processes ran,
+which status, that the arm stopped and the laser went off), not timing figures (those are
+`vfd bench` figures).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+import yaml
+
+from tests.paths import CONFIGS
+from vfd_hal.config import load_config
+from vfd_hal.runtime.supervisor import Supervisor, plan, use_supervisor
+
+pytestmark = pytest.mark.slow
+
+
+def wall_mock_config(tmp_path, **supervisor) -> object:
+    cfg = yaml.safe_load((CONFIGS / "mock.yaml").read_text())
+    cfg["clock"] = "wall"
+    cfg["scenario"] = str(CONFIGS / "scenarios" / "step_3mm.yaml")
+    # a small camera keeps the simulated world's process light on a shared 2-core machine
+    cfg["devices"]["camera"]["params"] = {"width": 160, "height": 120, "fx": 200, "fy": 200}
+    cfg["supervisor"] = {"keys_dir": str(tmp_path / "keys"), "start_timeout_s": 120,
+                         **supervisor}
+    path = tmp_path / "mock_wall.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return load_config(path)
+
+
+def test_wall_clock_configs_are_supervised_and_planned_by_world(tmp_path):
+    loaded = wall_mock_config(tmp_path)
+    assert use_supervisor(loaded, None, ())
+    assert plan(loaded) == [("sim", ("ft", "camera", "laser", "arm")),
+                            ("detector", ("detector",)), ("controller", ("controller",))]
+    hil = load_config(CONFIGS / "hil.yaml")
+    assert [p[0] for p in plan(hil)] == ["camera", "ft", "laser", "arm", "detector",
+                                         "controller"]
+    assert not use_supervisor(load_config(CONFIGS / "mock.yaml"), None, ())  # lockstep
+
+
+def test_a_supervised_run_has_a_process_per_node_and_one_summary(tmp_path):
+    sup = Supervisor(wall_mock_config(tmp_path), duration_s=3.0, progress=False,
+                     work_dir=tmp_path / "work")
+    s = sup.run()
+    assert s["status"] == "ok", (s["reason"], s["processes"])
+    procs = s["processes"]
+    assert set(procs) == {"sim", "detector", "controller"}
+    pids = {p["pid"] for p in procs.values()}
+    assert len(pids) == 3 and os.getpid() not in pids
+    for p in procs.values():
+        assert p["exit_code"] == 0 and p["status"] == "ok", p
+        assert p["clock"]["uncertainty_us"] <= 5000
+    assert set(s["nodes"]) == {"ft", "camera", "laser", "arm", "detector", "controller"}
+    assert all(n["cycles"] > 0 for n in s["nodes"].values())
+    kinds = {(e["source"], e["kind"]) for e in s["events"]}
+    assert {("controller", "features"), ("controller", "contact")} <= kinds
+    assert s["shutdown"]["arm_stopped"] and s["shutdown"]["laser_off"]
+    assert len(sup.recorder.wrench) > 500  # the supervisor recorded the run over the bus
+
+
+def test_killing_a_node_process_stops_the_arm_and_the_laser_and_names_it(tmp_path):
+    sup = Supervisor(wall_mock_config(tmp_path), duration_s=30.0, progress=False,
+                     work_dir=tmp_path / "work")
+    killed: dict = {}
+
+    def kill_detector() -> None:
+        while getattr(sup, "_t0_ns", None) is None or time.monotonic_ns() < sup._t0_ns + 2e9:
+            time.sleep(0.05)
+        det = next(p for p in sup.procs if p.identity == "detector")
+        killed["t"] = (time.monotonic_ns() - sup._t0_ns) * 1e-9
+        os.kill(det.popen.pid, signal.SIGKILL)
+
+    threading.Thread(target=kill_detector, daemon=True).start()
+    s = sup.run()
+    assert s["status"] == "node_lost" and "detector" in s["reason"], s["reason"]
+    assert s["exit_code"] == 3
+    assert s["duration_s"] < killed["t"] + 5.0  # the run ended right after
+    # the arm stopped at once (the supervisor's e-stop, latched; the DESIGN figure is one
+    # watchdog period, the bound here is loose for a loaded machine) and held still
+    t_kill = killed["t"]
+    estop = next(e for e in s["safety"] if e["kind"] == "estop")
+    assert t_kill < estop["t_s"] < t_kill + 1.0, (t_kill, estop)
+    path = np.array(sup.recorder.path)
+    after = path[path[:, 0] > estop["t_s"] + 0.003]
+    assert np.ptp(after[:, 1:], axis=0).max() < 1e-9 if len(after) > 1 else True
+    # the laser went off: its node saw the detector go (and it is off after shutdown)
+    lost = [e for e in s["events"] if e["source"] == "laser" and e["kind"] == "node_lost"]
+    assert lost and "detector" in lost[0]["detail"]
+    assert not any(on for t, on in sup.recorder.laser if t >= lost[0]["t_s"])
+    assert s["shutdown"]["arm_stopped"] and s["shutdown"]["laser_off"]

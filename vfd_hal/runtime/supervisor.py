@@ -1,0 +1,423 @@
+"""The supervisor of a wall-clock cell: one process per real-time node, one summary.
+
+`vfd run` with `clock: wall` (and `supervisor.processes: auto | per-node`) runs this in the
+main process. It
+
+* owns the bus: a zenoh router on loopback, mutual TLS with the cell's certificates
+  (vfd_hal.keys) and access control (vfd_hal.runtime.acl): only the controller can command
+  the arm, only the device nodes publish their streams;
+* owns the time base: node processes measure their clock offset to it at connect
+  (vfd_hal.runtime.timebase) and all stamp with one clock;
+* starts the node processes in dependency order — devices first (a simulated world's devices
+  share one process), then the detector, then the controller — and waits for each node's
+  liveliness token (= configured, activated, ready) before the next; a node that does not
+  come up within `supervisor.start_timeout_s` fails the start with its own error;
+* announces one start instant; every node runs from it to the end of the run;
+* watches: every node's liveliness token, the processes themselves, fatal run events
+  (protective stop, e-stop, pre-flight failures, lost features or contact), Ctrl-C/SIGTERM;
+* on a lost node: e-stop and laser off at once (the arm's node also stops by itself when its
+  controller goes, and the PA-10's own 10 ms watchdog brakes if the arm's process itself
+  dies), then stops everything; status `node_lost`;
+* tears down (stop message, then SIGTERM, then SIGKILL after `stop_timeout_s`) and writes
+  one summary.json from what it recorded on the bus and the nodes' reports.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vfd_hal import keys
+from vfd_hal.config import LoadedConfig
+from vfd_hal.errors import ConfigError
+from vfd_hal.runtime.acl import SIM_GROUP, access_control
+from vfd_hal.runtime.recorder import Recorder
+from vfd_hal.runtime.runner import (
+    DEVICE_NODES,
+    NODE_ORDER,
+    SIMULATED,
+    Progress,
+    _install_signals,
+    _restore_signals,
+    load_run_scenario,
+    run_duration,
+)
+from vfd_hal.runtime.summary import assemble
+from vfd_hal.runtime.timebase import serve_time
+from vfd_hal.runtime.worker import START, start_key, stop_key
+from vfd_hal.transport import Bus, TransportConfig
+from vfd_hal.types import Header, LaserCommand
+
+START_MARGIN_S = 0.2  # the start instant lies this far ahead, so every node hears it first
+FAILSAFE_WAIT_S = 1.0  # at most this long for the arm's node to report the e-stop
+END_SLACK_NS = 20_000_000  # tokens that go this close to the end: the nodes ending on time
+
+
+@dataclass
+class Proc:
+    """One node process."""
+
+    identity: str
+    nodes: tuple[str, ...]
+    spec_path: Path
+    report_path: Path
+    log_path: Path
+    popen: subprocess.Popen | None = None
+    report: dict = field(default_factory=dict)
+
+    def read_report(self) -> dict:
+        try:
+            self.report = json.loads(self.report_path.read_text())
+        except (OSError, ValueError):
+            pass
+        return self.report
+
+    def log_tail(self, lines: int = 12) -> str:
+        try:
+            text = self.log_path.read_text(errors="replace").strip().splitlines()
+        except OSError:
+            return ""
+        return "\n".join(text[-lines:])
+
+
+def plan(loaded: LoadedConfig) -> list[tuple[str, tuple[str, ...]]]:
+    """The node processes in start order: (identity, nodes)."""
+    devs = loaded.model.devices
+    backends = {n: getattr(devs, n).backend for n in DEVICE_NODES}
+    out: list[tuple[str, tuple[str, ...]]] = []
+    if backends["arm"] in SIMULATED:  # one simulated world: its devices in one process
+        world = tuple(n for n in DEVICE_NODES if backends[n] in SIMULATED)
+        out.append((SIM_GROUP, world))
+        out += [(n, (n,)) for n in DEVICE_NODES if n not in world]
+    else:
+        if "pybullet" in backends.values():
+            raise ConfigError("pybullet devices need the pybullet arm (one physics world)",
+                              file=str(loaded.path), key="devices")
+        out += [(n, (n,)) for n in DEVICE_NODES]
+    # the arm before the controller that commands it; sensors first
+    out.sort(key=lambda p: (p[1][-1] == "arm", p[0]))
+    out += [("detector", ("detector",)), ("controller", ("controller",))]
+    return out
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Supervisor:
+    """Runs a wall-clock cell as one process per real-time node (see the module docstring).
+
+    Exposes what the plots need from a run: `recorder`, `cfg`, `scenario`, `nodes` (empty:
+    the nodes live in other processes) and `_base_to_world()`.
+    """
+
+    def __init__(self, loaded: LoadedConfig, *, duration_s: float | None = None,
+                 progress: bool = True, record: Path | None = None,
+                 work_dir: Path | None = None) -> None:
+        self.loaded = loaded
+        self.cfg = loaded.model
+        self.scenario = load_run_scenario(loaded)
+        self.duration_s = run_duration(loaded, self.scenario, duration_s)
+        self.progress = Progress(enabled=progress)
+        self.record_path = record
+        self.recorder = Recorder()
+        self.nodes: dict = {}
+        self.procs: list[Proc] = []
+        self.lost: list[str] = []
+        self.failure: str | None = None
+        self._stop = threading.Event()
+        self._alive: dict[str, str] = {}
+        self._alive_lock = threading.Lock()
+        self._fatal_seen = threading.Event()
+        self._exited: set[str] = set()
+        self.work_dir = Path(work_dir) if work_dir else Path(tempfile.mkdtemp(prefix="vfd-run-"))
+        self.work_dir.mkdir(parents=True, exist_ok=True)
+        sup = self.cfg.supervisor
+        self.keys_dir = (Path(sup.keys_dir).expanduser() if sup.keys_dir
+                         else keys.default_dir(self.cfg.cell))
+
+    def _base_to_world(self) -> np.ndarray:
+        T = np.eye(4)
+        if self.scenario is not None:
+            T[:3, 3] = self.scenario.robot_base_m
+        return T
+
+    # -- bus -------------------------------------------------------------------------------
+    def _open_bus(self) -> None:
+        cell = self.cfg.cell
+        if keys.ensure_keys(self.keys_dir, cell):
+            print(f"vfd: created the cell's credentials in {self.keys_dir} "
+                  "(vfd keys init)", file=sys.stderr)
+        listen = self.cfg.supervisor.listen
+        proto, _, rest = listen.partition("/")
+        host, _, port = rest.rpartition(":")
+        if port == "0":
+            listen = f"{proto}/{host}:{free_port()}"
+        self.endpoint = listen
+        self.bus = Bus(TransportConfig(listen=[listen]), cell=cell, mode="router",
+                       credential=keys.credential(self.keys_dir, "supervisor"),
+                       access_control=access_control(cell, self.cfg.safety.estop_key))
+        self._time = serve_time(self.bus.session, cell)
+        self.bus.declare_alive("supervisor")
+        self.recorder.on_fatal = lambda m: self._fatal_seen.set()
+        self.recorder.attach(self.bus, cell)
+        self._alive_sub = self.bus.session.liveliness().declare_subscriber(
+            f"vfd/{cell}/alive/*", self._on_token, history=True)
+        self._start_pub = self.bus.session.declare_publisher(start_key(cell))
+        self._stop_pub = self.bus.session.declare_publisher(stop_key(cell))
+        self._estop_pub = self.bus.session.declare_publisher(
+            f"vfd/{cell}/{self.cfg.safety.estop_key}")
+        self._laser_pub = self.bus.publisher(f"vfd/{cell}/laser/cmd", LaserCommand)
+        self.bag = None
+        if self.record_path is not None:
+            from vfd_hal.recording import BagRecorder
+
+            self.bag = BagRecorder(self.bus.session, cell, self.record_path)
+
+    def _on_token(self, sample) -> None:
+        import zenoh
+
+        node = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._alive_lock:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                if self._alive.get(node) == "alive" and not self._ending():
+                    self._alive[node] = "lost"
+                    self.lost.append(f"node {node}: its liveliness token went away")
+                    self._fail_safe(f"node {node} lost")
+            else:
+                self._alive[node] = "alive"
+
+    def _ending(self) -> bool:
+        """The run is over (stopped, or at its end: the nodes stop by themselves)."""
+        end = getattr(self, "_end_ns", None)
+        return self._stop.is_set() or (end is not None and time.monotonic_ns() >= end
+                                       - END_SLACK_NS)
+
+    def _fail_safe(self, why: str) -> None:
+        """E-stop and laser off now; the run stops right after."""
+        self._failsafe = True
+        try:
+            self._estop_pub.put(why.encode())
+            self._laser_pub.put(LaserCommand(False, Header(self._now(), 0, "supervisor")))
+        except Exception:  # noqa: BLE001 - the stop below happens anyway
+            pass
+        self._stop.set()
+
+    def _now(self) -> float:
+        return (time.monotonic_ns() - getattr(self, "_t0_ns", time.monotonic_ns())) * 1e-9
+
+    # -- processes -------------------------------------------------------------------------
+    def _spawn(self, identity: str, nodes: tuple[str, ...]) -> Proc:
+        d = self.work_dir
+        proc = Proc(identity, nodes, d / f"{identity}.spec.json", d / f"{identity}.report.json",
+                    d / f"{identity}.log")
+        spec = {"config": str(self.loaded.path), "nodes": list(nodes), "identity": identity,
+                "connect": self.endpoint, "keys_dir": str(self.keys_dir),
+                "report": str(proc.report_path), "duration_s": self.duration_s}
+        proc.spec_path.write_text(json.dumps(spec))
+        log = proc.log_path.open("wb")
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        proc.popen = subprocess.Popen(
+            [sys.executable, "-m", "vfd_hal.runtime.worker", str(proc.spec_path)],
+            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+            start_new_session=True)  # Ctrl-C reaches the supervisor, which stops them
+        log.close()
+        self.procs.append(proc)
+        return proc
+
+    def _wait_ready(self, proc: Proc) -> None:
+        deadline = time.monotonic() + self.cfg.supervisor.start_timeout_s
+        while True:
+            with self._alive_lock:
+                ready = all(self._alive.get(n) == "alive" for n in proc.nodes)
+            if ready:
+                return
+            code = proc.popen.poll()
+            if code is not None or time.monotonic() > deadline or self._stop.is_set():
+                rep = proc.read_report()
+                why = rep.get("reason") or (
+                    f"exited with code {code}" if code is not None else
+                    f"not up within {self.cfg.supervisor.start_timeout_s:g} s")
+                status = rep.get("status") if rep.get("status") not in (None, "starting",
+                                                                        "ready") else None
+                tail = proc.log_tail()
+                raise _StartFailed(status or "fault",
+                                   f"node process {proc.identity} ({', '.join(proc.nodes)}): "
+                                   f"{why}" + (f"\n{tail}" if tail and not rep else ""))
+            time.sleep(0.02)
+
+    def _await_arm_stop(self) -> None:
+        """After a fail-safe e-stop, give the arm's node the time to act on it (it reports
+        the latched stop as a run event) before the processes are told to end."""
+        if not getattr(self, "_failsafe", False) or not hasattr(self, "_t0_ns"):
+            return
+        deadline = time.monotonic() + FAILSAFE_WAIT_S
+        while time.monotonic() < deadline:
+            with self.recorder.lock:
+                if any(e["source"] == "arm" and e["kind"] in ("estop", "node_lost")
+                       for e in self.recorder.run_events):
+                    return
+            if all(p.popen.poll() is not None for p in self.procs if "arm" in p.nodes):
+                return  # the arm's process is gone: its controller's own watchdog brakes
+            time.sleep(0.005)
+
+    def _stop_all(self) -> None:
+        self._await_arm_stop()
+        try:
+            self._stop_pub.put(b"stop")
+        except Exception:  # noqa: BLE001
+            pass
+        deadline = time.monotonic() + self.cfg.supervisor.stop_timeout_s
+        # the controller first (no more commands), the arm and the laser last safe... all
+        # nodes stop on the message; escalate for any that does not exit
+        for sig_wait in (deadline, deadline + 2.0):
+            for p in self.procs:
+                if p.popen is None or p.popen.poll() is not None:
+                    continue
+                try:
+                    p.popen.wait(max(0.0, sig_wait - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    p.popen.terminate() if sig_wait == deadline else p.popen.kill()
+        for p in self.procs:
+            if p.popen is not None and p.popen.poll() is None:
+                p.popen.kill()
+                p.popen.wait(5.0)
+
+    # -- the run ---------------------------------------------------------------------------
+    def run(self) -> dict[str, Any]:
+        wall0 = time.perf_counter()
+        interrupted = False
+        previous = {}
+
+        def on_signal(signum, frame) -> None:
+            nonlocal interrupted
+            interrupted = True
+            self._stop.set()
+
+        self._open_bus()
+        try:
+            previous = _install_signals(on_signal)
+            try:
+                for identity, nodes in plan(self.loaded):
+                    self._wait_ready(self._spawn(identity, nodes))
+            except _StartFailed as exc:
+                self.failure = exc.reason
+                self._start_status = exc.status
+            else:
+                self._t0_ns = time.monotonic_ns() + int(START_MARGIN_S * 1e9)
+                self._end_ns = self._t0_ns + int(self.duration_s * 1e9)
+                self._start_pub.put(START.pack(self._t0_ns))
+                self._watch()
+        finally:
+            self._stop_all()
+            _restore_signals(previous)
+            self.progress.done()
+        for p in self.procs:
+            p.read_report()
+        wall = time.perf_counter() - wall0
+        if self.bag is not None:
+            self.bag.close()
+        summary = self.summary(wall, interrupted)
+        self.bus.close()
+        return summary
+
+    def _watch(self) -> None:
+        end = self._end_ns
+        while not self._stop.is_set():
+            now = time.monotonic_ns()
+            if now >= end + int(self.cfg.supervisor.stop_timeout_s * 1e9):
+                break  # every node should have ended by itself at `end`
+            if now >= end and all(p.popen.poll() is not None for p in self.procs):
+                break
+            if self._fatal_seen.is_set():
+                break
+            for p in self.procs:
+                code = p.popen.poll()
+                if code is not None and now < end and p.identity not in self._exited:
+                    self._exited.add(p.identity)
+                    rep = p.read_report()
+                    if rep.get("status") == "fault":
+                        self.failure = f"node process {p.identity}: {rep.get('reason')}"
+                        self._fail_safe(self.failure)
+                    elif not any(f"node {n}:" in x for n in p.nodes for x in self.lost):
+                        self.lost.append(f"node process {p.identity} exited (code {code})")
+                        self._fail_safe(f"{p.identity} exited")
+            self.progress(max(0.0, (now - self._t0_ns) * 1e-9), self.duration_s)
+            self._stop.wait(0.02)
+
+    def summary(self, wall_s: float, interrupted: bool) -> dict[str, Any]:
+        nodes: dict[str, dict] = {}
+        processes: dict[str, dict] = {}
+        safety: list[dict] = []
+        dropped: dict[str, Any] = {}
+        shutdown = {"arm_stopped": False, "laser_off": False, "errors": []}
+        for p in self.procs:
+            rep = p.report
+            nodes.update(rep.get("nodes_figures", {}))
+            processes[p.identity] = {
+                "nodes": list(p.nodes), "pid": p.popen.pid if p.popen else None,
+                "exit_code": p.popen.returncode if p.popen else None,
+                "status": rep.get("status"), "reason": rep.get("reason"),
+                "clock": rep.get("clock"), "realtime": rep.get("realtime")}
+            safety += rep.get("safety", [])
+            for k, v in rep.get("dropped", {}).items():
+                dropped[f"{p.identity}:{k}"] = v
+            sd = rep.get("shutdown", {})
+            shutdown["arm_stopped"] |= bool(sd.get("arm_stopped"))
+            shutdown["laser_off"] |= bool(sd.get("laser_off"))
+            shutdown["errors"] += [f"{p.identity}: {e}" for e in sd.get("errors", [])]
+        for k, v in self.bus.dropped().items():
+            dropped[f"supervisor:{k}"] = v
+        t_end = self._now() if hasattr(self, "_t0_ns") else 0.0
+        status_failure = self.failure
+        summary = assemble(
+            config=str(self.loaded.path), cfg=self.cfg, scenario=self.scenario,
+            rec=self.recorder, duration_s=max(0.0, min(t_end, self.duration_s)),
+            wall_s=wall_s, nodes=nodes, safety=safety, dropped=dropped,
+            recording=({"path": str(self.bag.path), "messages": self.bag.count}
+                       if self.bag is not None else None),
+            shutdown=shutdown, failure=status_failure, lost=self.lost,
+            interrupted=interrupted, controller_ran=hasattr(self, "_t0_ns"),
+            extra={"processes": processes})
+        start_status = getattr(self, "_start_status", None)
+        if start_status not in (None, "fault") and summary["status"] == "fault":
+            from vfd_hal.runtime.status import exit_code
+
+            summary["status"], summary["exit_code"] = start_status, exit_code(start_status)
+        return summary
+
+
+class _StartFailed(Exception):
+    def __init__(self, status: str, reason: str) -> None:
+        super().__init__(reason)
+        self.status, self.reason = status, reason
+
+
+def use_supervisor(loaded: LoadedConfig, node: str | None, remote: tuple[str, ...]) -> bool:
+    """Whether `vfd run` should supervise node processes for this config."""
+    if node is not None or remote:
+        return False
+    mode = loaded.model.supervisor.processes
+    if mode == "one":
+        return False
+    if mode == "per-node" and loaded.model.clock == "sim":
+        raise ConfigError("supervisor.processes: per-node needs clock: wall (the sim clock "
+                          "runs lockstep in one process; split it with --node/--remote)",
+                          file=str(loaded.path), key="supervisor.processes")
+    return loaded.model.clock == "wall"
+
+
+__all__ = ["NODE_ORDER", "Supervisor", "plan", "use_supervisor"]

@@ -1,0 +1,183 @@
+"""A supervised node process: `python -m vfd_hal.runtime.worker SPEC.json`.
+
+Started by the supervisor (vfd_hal.runtime.supervisor) for one real-time node (or for the
+devices of one simulated world). In order:
+
+1. connect to the supervisor's router over mutual TLS with this process's identity;
+2. measure the clock offset to the supervisor (vfd_hal.runtime.timebase): refuse to start
+   (status `clock`) if it cannot be bounded;
+3. apply the node's real-time settings (affinity, SCHED_FIFO, memory lock);
+4. build the node(s), configure and activate the devices, declare the liveliness tokens
+   (= ready);
+5. wait for the supervisor's start instant, run on the wall clock until the end of the run,
+   a stop from the supervisor, SIGTERM/SIGINT, or the loss of the supervisor itself
+   (a cell never runs unsupervised);
+6. stop safely (arm first, laser off) and write the report (JSON) the supervisor merges
+   into summary.json.
+
+The spec (JSON): config, nodes, identity, connect, keys_dir, report, duration_s.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import sys
+import threading
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+START = struct.Struct("<q")  # the start instant, supervisor clock (ns)
+
+
+def start_key(cell: str) -> str:
+    return f"vfd/{cell}/supervisor/start"
+
+
+def stop_key(cell: str) -> str:
+    return f"vfd/{cell}/supervisor/stop"
+
+
+def _report(path: Path, data: dict) -> None:
+    from vfd_hal.runtime.summary import write_json_atomic
+
+    write_json_atomic(path, data)
+
+
+def run(spec: dict[str, Any]) -> int:
+    from vfd_hal import keys
+    from vfd_hal.config import load_config
+    from vfd_hal.runtime import realtime
+    from vfd_hal.runtime.clock import WallClock
+    from vfd_hal.runtime.runner import CellRun, _install_signals, _restore_signals
+    from vfd_hal.runtime.status import exit_code
+    from vfd_hal.runtime.timebase import ClockSyncError, measure_offset
+    from vfd_hal.transport import Bus, TransportConfig, alive_key
+
+    report_path = Path(spec["report"])
+    nodes = tuple(spec["nodes"])
+    report: dict[str, Any] = {"nodes": list(nodes), "identity": spec["identity"],
+                              "status": "starting", "reason": None}
+    loaded = load_config(spec["config"])
+    cfg = loaded.model
+    cell = cfg.cell
+    cred = keys.credential(Path(spec["keys_dir"]), spec["identity"])
+    bus = Bus(TransportConfig(mode="client", connect=[spec["connect"]]), cell=cell,
+              credential=cred)
+    stop = threading.Event()
+    sup_alive = {"seen": False, "lost": False}
+
+    def on_supervisor(sample) -> None:
+        import zenoh
+
+        if sample.kind == zenoh.SampleKind.DELETE:
+            sup_alive["lost"] = sup_alive["seen"]
+            stop.set()
+        else:
+            sup_alive["seen"] = True
+
+    liveliness = bus.session.liveliness().declare_subscriber(  # noqa: F841 - kept alive
+        alive_key(cell, "supervisor"), on_supervisor, history=True)
+    start_ns: list[int] = []
+    started = threading.Event()
+
+    def on_start(sample) -> None:
+        start_ns.append(START.unpack(sample.payload.to_bytes()[:START.size])[0])
+        started.set()
+
+    bus.subscribe(start_key(cell), None, on_start)
+    bus.subscribe(stop_key(cell), None, lambda sample: stop.set())
+    cellrun = None
+    try:
+        try:
+            offset = measure_offset(bus.session, cell,
+                                    max_uncertainty_ms=cfg.supervisor.max_clock_skew_ms)
+        except ClockSyncError as exc:
+            report.update(status="clock", reason=str(exc))
+            return exit_code("clock")
+        report["clock"] = offset.as_dict()
+        rt = _realtime_of(cfg, nodes)
+        report["realtime"] = realtime.apply(rt)
+        clock = WallClock(offset_ns=offset.offset_ns)
+        cellrun = CellRun(loaded, duration_s=spec.get("duration_s"), hosted=nodes,
+                          progress=False, clock=clock, bus=bus, worker=True)
+        cellrun.build()
+        cellrun.start_devices()  # configured, activated, tokens declared: ready
+        report["status"] = "ready"
+        _report(report_path, report)
+        while not started.wait(0.05):
+            if stop.is_set():
+                report.update(status="interrupted", reason="stopped before the start")
+                return exit_code("interrupted")
+        clock.set_epoch(start_ns[0])
+        sched = cellrun.make_scheduler()
+        threading.Thread(target=lambda: (stop.wait(), sched.request_stop()),
+                         daemon=True, name="stop-watch").start()
+
+        def on_signal(signum, frame) -> None:
+            report["signal"] = signum
+            sched.request_stop()
+
+        previous = _install_signals(on_signal)
+        try:
+            delay = (start_ns[0] - (time.monotonic_ns() + offset.offset_ns)) * 1e-9
+            if delay > 0:
+                time.sleep(delay)
+            realtime.enter_hot_loop(rt)
+            sched.run_wall(cellrun.duration_s)
+        finally:
+            _restore_signals(previous)
+        failure = sched.failure
+        if failure is not None:
+            report.update(status="fault", reason=str(failure),
+                          traceback=sched.format_failure())
+        elif sup_alive["lost"]:
+            report.update(status="node_lost", reason="the supervisor went away")
+        elif "signal" in report or stop.is_set():
+            report.update(status="stopped", reason="stopped by the supervisor")
+        else:
+            report.update(status="ok")
+        return 0 if report["status"] in ("ok", "stopped") else exit_code(report["status"])
+    except Exception as exc:  # noqa: BLE001 - report why, stop safely, exit non-zero
+        report.update(status="fault", reason=f"{type(exc).__name__}: {exc}",
+                      traceback=traceback.format_exc())
+        return exit_code("fault")
+    finally:
+        if cellrun is not None:
+            cellrun.shutdown()
+            report["nodes_figures"] = cellrun.node_figures()
+            report["shutdown"] = cellrun.shutdown_report()
+            arm = cellrun.nodes.get("arm")
+            report["safety"] = [e.as_dict() for e in arm.safety.events] if arm else []
+        report["dropped"] = bus.dropped()
+        _report(report_path, report)
+        bus.close()
+
+
+def _realtime_of(cfg, nodes: tuple[str, ...]):
+    """The real-time settings of a process: its node's (the first one's for a group)."""
+    from vfd_hal.runtime.realtime import RealtimeConfig
+
+    for n in nodes:
+        if n in ("ft", "camera", "laser", "arm"):
+            return getattr(cfg.devices, n).realtime
+        if n == "detector":
+            return cfg.detector.realtime
+        if n == "controller":
+            return cfg.controller.realtime
+    return RealtimeConfig()
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) != 1:
+        print("usage: python -m vfd_hal.runtime.worker SPEC.json", file=sys.stderr)
+        return 2
+    spec = json.loads(Path(argv[0]).read_text())
+    return run(spec)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
