@@ -61,14 +61,16 @@ contour pipeline have `kind="break"`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
+from typing import Literal
 
 import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from vfd_hal.calibration import paper_half_angles
+from vfd_hal.fusion.ring_geometry import RingGeometry, ring_geometry
 from vfd_hal.fusion.triangulation import CreaseFinder, CreaseParams, RingLaserCalibration
 
 
@@ -79,7 +81,10 @@ class LightConfig(BaseModel):
 
     blur_ksize: int = Field(3, ge=1, description="Gaussian kernel size (odd), paper: 3")
     blur_sigma: float = Field(0.0, ge=0.0, description="Gaussian sigma; 0: from the size")
-    threshold: int = Field(70, ge=0, le=254, description="binarisation: pixel > threshold")
+    threshold: int | Literal["auto"] = Field(
+        70, description="binarisation: pixel > threshold (0..254); \"auto\": midway between "
+                        "the background (median) and the stripes' level (the brightest "
+                        "third of the stripe pixels the geometry predicts; needs K and laser)")
     min_contour_px: int = Field(12, ge=3, description="drop contours with fewer pixels (noise)")
     dp_epsilon_px: float = Field(1.5, gt=0.0, description="Douglas–Peucker tolerance ε")
     min_polyline_points: int = Field(3, ge=2, description="paper: poly-lines of ≥ 3 points")
@@ -118,13 +123,23 @@ class LightConfig(BaseModel):
     ring_half_angles_deg: tuple[float, ...] | None = Field(
         None, description="cone half-angle of each ring, innermost first; None: k·0.77°, k=1..7")
     crease_min_rings: int = Field(5, ge=1, description="closed rings needed to run the stage")
-    crease_rays: int = Field(120, ge=8, description="radial rays cast from the ring centre")
+    crease_rays: int | None = Field(
+        None, ge=8, description="radial rays cast from the ring centre; None: from the "
+                                "geometry (one per 2.5 px along the outer ring, 90..720)")
     crease_plane_tol_px: float = Field(0.35, gt=0.0,
                                        description="plane inlier distance (px along the ray)")
     crease_min_angle_deg: float = Field(3.0, ge=0.0, description="min angle between the planes")
     crease_check_breaks: bool = Field(
-        False, description="also run the crease stage on frames with break lines; a crease "
-                           "found replaces them (steep creases ≥ 45° kink enough to fake breaks)")
+        False, description="surface_stage \"fallback\" only: also run the surface stage on "
+                           "frames with break lines; a line it finds replaces them")
+    surface_stage: Literal["first", "fallback"] = Field(
+        "first", description="with a laser calibration and K: \"first\": the triangulation "
+                             "stage decides (flat: no line; a step or crease: its line) and "
+                             "the contour pipeline runs only where it cannot (too few rings "
+                             "seen); \"fallback\": the contour pipeline first, the stage on "
+                             "frames without a break line")
+    min_contrast: int = Field(20, ge=1, description="threshold \"auto\": stripes less than "
+                                                     "this above the background: no rings")
 
     def with_laser_mount(self, T_cam_laser: np.ndarray) -> LightConfig:
         """This config with the laser calibration (for the crease stage) taken from a mount:
@@ -133,7 +148,24 @@ class LightConfig(BaseModel):
         return self.model_copy(update={"laser_offset_m": tuple(map(float, T[:3, 3])),
                                        "laser_axis": tuple(map(float, T[:3, 2]))})
 
+    @classmethod
+    def for_geometry(cls, K, laser_offset_m, laser_axis, half_angles_deg=None,
+                     image_size: tuple[int, int] | None = None, **overrides) -> LightConfig:
+        """The config of a cell from its geometry alone: camera matrix K (px), the laser's
+        apex and axis in the camera frame and its ring half-angles (deg)."""
+        o = np.asarray(laser_offset_m, dtype=np.float64)
+        side = o[:2] / max(float(np.hypot(*o[:2])), 1e-12)
+        base = {"laser_offset_m": tuple(map(float, o)),
+                "laser_axis": tuple(map(float, laser_axis)),
+                "ring_half_angles_deg": None if half_angles_deg is None
+                else tuple(map(float, half_angles_deg)),
+                "laser_side": (float(side[0]), float(side[1])), "threshold": "auto"}
+        base.update(overrides)
+        return cls(**base)
+
     def model_post_init(self, __context) -> None:
+        if self.threshold != "auto" and not 0 <= self.threshold <= 254:
+            raise ValueError(f"threshold must be within 0..254 or \"auto\", got {self.threshold}")
         if self.blur_ksize % 2 == 0:
             raise ValueError(f"blur_ksize must be odd, got {self.blur_ksize}")
         if (self.laser_offset_m is None) != (self.laser_axis is None):
@@ -151,7 +183,7 @@ class DiscontinuityLine:
     direction: np.ndarray
     residual_px: float
     n_points: int
-    kind: str = "break"        # "break": broken/jogged rings (contours); "crease": two planes
+    kind: str = "break"   # "break": broken/jogged rings (contours); "crease", "step": surfaces
 
     @property
     def angle_deg(self) -> float:
@@ -286,22 +318,67 @@ class StructuredLightDetector:
         self.config = config or LightConfig()
         self.K: np.ndarray | None = None
         self.crease_finder: CreaseFinder | None = None
+        self.geometry: RingGeometry | None = None
+        self._laser: RingLaserCalibration | None = None
         c = self.config
         if c.laser_offset_m is not None and c.laser_axis is not None:
             angles = c.ring_half_angles_deg or paper_half_angles()
-            self.crease_finder = CreaseFinder(
-                RingLaserCalibration.create(c.laser_offset_m, c.laser_axis, angles),
-                CreaseParams(n_rays=c.crease_rays, threshold=float(c.threshold),
-                             plane_tol_px=c.crease_plane_tol_px,
-                             min_angle_deg=c.crease_min_angle_deg, seed=c.ransac_seed))
+            self._laser = RingLaserCalibration.create(c.laser_offset_m, c.laser_axis, angles)
+            self.crease_finder = CreaseFinder(self._laser, self._stage_params(None))
+        self._fixed_threshold = 70 if c.threshold == "auto" else int(c.threshold)
+
+    def _stage_params(self, geo: RingGeometry | None) -> CreaseParams:
+        """The surface stage's parameters: the config's, and where it gives none, derived
+        from the ring geometry (ray count, ray length, the usable depth sensitivity)."""
+        c = self.config
+        base = CreaseParams(threshold=70.0 if c.threshold == "auto" else float(c.threshold),
+                            plane_tol_px=c.crease_plane_tol_px,
+                            min_angle_deg=c.crease_min_angle_deg, seed=c.ransac_seed)
+        if geo is None:
+            return replace(base, n_rays=c.crease_rays or base.n_rays)
+        r_out = geo.outer_radius_px
+        n_rays = c.crease_rays or int(np.clip(2 * np.pi * r_out / 2.5, 90, 720))
+        # rays reach the outer ring however the surface tilts or steps (2×), and a ring
+        # crossing whose depth sensitivity is below a third of the best is dropped (its ray
+        # runs within ~20° of perpendicular to the baseline)
+        return replace(base, n_rays=n_rays, max_radius_px=2.0 * r_out + 10.0,
+                       max_sensitivity_m_px=3.0 * geo.depth_per_px_m,
+                       min_step_m=0.5e-3, boundary_tol_px=max(2.5, 0.5 * geo.spacing_px),
+                       clip_px=max(4.0, 0.75 * geo.spacing_px))
 
     def set_camera(self, K: np.ndarray | None) -> None:
-        """Camera matrix (3×3, px) for the crease stage; None disables it."""
+        """Camera matrix (3×3, px) for the surface stage; None disables it. With a laser
+        calibration this derives the stage's pixel scales from the geometry (once, here)."""
         if K is not None:
             K = np.asarray(K, dtype=np.float64)
             if K.shape != (3, 3) or not np.isfinite(K).all():
                 raise ValueError(f"camera matrix K must be a finite 3×3, got shape {K.shape}")
+            if self.K is not None and np.array_equal(K, self.K):
+                return
         self.K = K
+        if K is not None and self._laser is not None:
+            self.geometry = ring_geometry(K, self._laser.offset_m, self._laser.axis,
+                                          self._laser.half_angles_rad)
+            self.crease_finder.params = self._stage_params(self.geometry)
+        else:
+            self.geometry = None
+
+    def threshold_for(self, smooth: np.ndarray) -> int | None:
+        """The binarisation level of this frame: the configured one, or with "auto" midway
+        between the background (median) and the stripes' level; None: no stripes (less
+        than `min_contrast` above the background)."""
+        c = self.config
+        if c.threshold != "auto":
+            return int(c.threshold)
+        hist = cv2.calcHist([smooth], [0], None, [256], [0, 256]).ravel()
+        cum = np.cumsum(hist)
+        bg = int(np.searchsorted(cum, 0.5 * cum[-1]))
+        expect = self.geometry.stripe_pixels() if self.geometry is not None else 0.01 * cum[-1]
+        top = np.cumsum(hist[::-1])
+        peak = 255 - int(np.searchsorted(top, max(expect / 3.0, 8.0)))
+        if peak - bg < c.min_contrast:
+            return None
+        return int(min(254, bg + max(c.min_contrast // 2, (peak - bg) // 2)))
 
     # --- step 1: smoothing and binarisation -------------------------------------------------
     def binarize(self, gray: np.ndarray) -> np.ndarray:
@@ -314,7 +391,11 @@ class StructuredLightDetector:
             raise ValueError(f"expected a mono8 image (H×W uint8), got {gray.dtype} {gray.shape}")
         g = cv2.GaussianBlur(gray, (c.blur_ksize, c.blur_ksize), c.blur_sigma) \
             if c.blur_ksize > 1 else gray
-        _, b = cv2.threshold(g, c.threshold, 255, cv2.THRESH_BINARY)
+        thr = self.threshold_for(g)
+        self._frame_threshold = thr
+        if thr is None:                      # no stripes in the frame
+            return g, np.zeros_like(g)
+        _, b = cv2.threshold(g, thr, 255, cv2.THRESH_BINARY)
         return g, b
 
     # --- step 2: contours ----------------------------------------------------------------------
@@ -602,44 +683,61 @@ class StructuredLightDetector:
 
     def detect(self, gray: np.ndarray, K: np.ndarray | None = None) -> LightResult:
         """Run the whole pipeline on a mono8 image. With a laser calibration in the config
-        and a camera matrix (`K` here or `set_camera`), a frame without a break line but
-        with ≥ `crease_min_rings` closed rings also goes through the crease stage."""
+        and a camera matrix (`K` here or `set_camera`) the surface stage (triangulation)
+        runs: first (`surface_stage: first`: it decides flat / step / crease, the contour
+        pipeline only where it cannot), or on frames without a break line (`fallback`)."""
         if K is not None:
             self.set_camera(K)
-        smooth, binary = self._smooth_binary(gray)
-        # one contour search serves the interest points and the crease stage's ring centre
-        raw = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
-        polylines, P, T = self._polylines(binary, gray.shape, raw)
-        if len(P) < self.config.min_cluster_points:      # nothing can make a line
-            res = LightResult(polylines=polylines, interest_points=P, interest_theta=T,
-                              clusters=[np.arange(len(P))] if len(P) else [])
-        else:
-            clusters = self.cluster(P, T)
-            lines = self.lines_from_clusters(P, clusters, T)
-            res = LightResult(lines=lines, polylines=polylines, interest_points=P,
-                              interest_theta=T, clusters=clusters)
         c = self.config
-        if self.crease_finder is not None and self.K is not None and \
-                (not res.lines or c.crease_check_breaks) and \
-                (res.lines or sum(pl.closed for pl in polylines) >= c.crease_min_rings):
-            ln = self._crease(smooth, binary, raw)
+        smooth, binary = self._smooth_binary(gray)
+        # one contour search serves the interest points and the surface stage's ring centre
+        raw = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+        staged = self.crease_finder is not None and self.K is not None
+        if staged and c.surface_stage == "first":
+            trace: list[str] = []
+            ln = self._surface(smooth, binary, raw, trace)
+            if ln is not None:
+                return LightResult(lines=[ln])
+            if trace and trace[0].startswith("flat"):
+                return LightResult()             # the stage saw one plane: no discontinuity
+        res = self._contour_lines(binary, gray.shape, raw)
+        if staged and c.surface_stage == "fallback" and (not res.lines or c.crease_check_breaks) \
+                and (res.lines or sum(pl.closed for pl in res.polylines) >= c.crease_min_rings):
+            ln = self._surface(smooth, binary, raw)
             if ln is not None:
                 res.lines = [ln]
         return res
 
-    def crease_line(self, gray: np.ndarray) -> DiscontinuityLine | None:
-        """The crease stage alone (triangulation, two planes): a line of kind "crease"."""
-        if self.crease_finder is None or self.K is None:
-            raise ValueError("crease stage needs laser_offset_m/laser_axis and a camera K")
-        c = self.config
-        smooth = cv2.GaussianBlur(gray, (c.blur_ksize, c.blur_ksize), c.blur_sigma) \
-            if c.blur_ksize > 1 else gray
-        _, binary = cv2.threshold(smooth, c.threshold, 255, cv2.THRESH_BINARY)
-        return self._crease(smooth, binary)
+    def _contour_lines(self, binary: np.ndarray, shape, raw) -> LightResult:
+        """The paper's pipeline (steps 2–6) on a binarised frame."""
+        polylines, P, T = self._polylines(binary, shape, raw)
+        if len(P) < self.config.min_cluster_points:      # nothing can make a line
+            return LightResult(polylines=polylines, interest_points=P, interest_theta=T,
+                               clusters=[np.arange(len(P))] if len(P) else [])
+        clusters = self.cluster(P, T)
+        lines = self.lines_from_clusters(P, clusters, T)
+        return LightResult(lines=lines, polylines=polylines, interest_points=P,
+                           interest_theta=T, clusters=clusters)
 
-    def _crease(self, smooth: np.ndarray, binary: np.ndarray, raw: tuple | None = None
-                ) -> DiscontinuityLine | None:
-        fit = self.crease_finder.find(smooth, binary, self.K, contours=raw)
+    def crease_line(self, gray: np.ndarray, trace: list[str] | None = None
+                    ) -> DiscontinuityLine | None:
+        """The surface stage alone (triangulation): a line of kind "crease" or "step"."""
+        if self.crease_finder is None or self.K is None:
+            raise ValueError("the surface stage needs laser_offset_m/laser_axis and a camera K")
+        smooth, binary = self._smooth_binary(gray)
+        return self._surface(smooth, binary, None, trace)
+
+    def _surface(self, smooth: np.ndarray, binary: np.ndarray, raw: tuple | None = None,
+                 trace: list[str] | None = None) -> DiscontinuityLine | None:
+        thr = self._frame_threshold
+        if thr is None:
+            if trace is not None:
+                trace.append("no complete ray (no stripes)")
+            return None
+        f = self.crease_finder
+        if f.params.threshold != thr:
+            f.params = replace(f.params, threshold=float(thr))
+        fit = f.find(smooth, binary, self.K, trace=trace, contours=raw)
         if fit is None:
             return None
         d = fit.p2 - fit.p1
@@ -648,7 +746,7 @@ class StructuredLightDetector:
             d = -d
         return DiscontinuityLine(p1=fit.p1, p2=fit.p2, point=(fit.p1 + fit.p2) / 2, direction=d,
                                  residual_px=fit.residual_px,
-                                 n_points=int((fit.labels >= 0).sum()), kind="crease")
+                                 n_points=int((fit.labels >= 0).sum()), kind=fit.kind)
 
 
 def overlay(gray: np.ndarray, result: LightResult) -> np.ndarray:

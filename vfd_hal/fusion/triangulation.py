@@ -84,24 +84,36 @@ class CreaseParams:
     threshold: float = 70.0
     plane_tol_px: float = 0.35
     max_sensitivity_m_px: float = 3e-3
-    flat_fraction: float = 0.95
+    flat_fraction: float = 0.985
     two_plane_fraction: float = 0.9
-    min_side_fraction: float = 0.1
-    min_rings: int = 3
+    min_side_fraction: float = 0.03
+    min_side_points: int = 12
+    min_rings: int = 2
     min_angle_deg: float = 3.0
     ransac_iters: int = 120
     seed: int = 0
     clip_px: float = 4.0
+    min_boundary_points: int = 4
+    boundary_tol_px: float = 2.5
+    min_step_m: float = 0.5e-3
 
 
 @dataclass(slots=True)
 class Crossings:
-    """Stripe crossings of the kept rays: pixels (M, 2), ring index (M,) 0-based, ray (M,)."""
+    """Stripe crossings of the kept rays: pixels (M, 2), ring index (M,) 0-based, ray (M,),
+    and each crossing's rank on its ray (0: innermost) and its ray's crossing count."""
 
     uv: np.ndarray
     ring: np.ndarray
     ray: np.ndarray
     centre: np.ndarray
+    rank: np.ndarray | None = None
+    count: np.ndarray | None = None
+
+    def take(self, sel: np.ndarray) -> Crossings:
+        return Crossings(self.uv[sel], self.ring[sel], self.ray[sel], self.centre,
+                         None if self.rank is None else self.rank[sel],
+                         None if self.count is None else self.count[sel])
 
 
 def ring_centre(binary: np.ndarray, contours: tuple | None = None) -> np.ndarray | None:
@@ -235,9 +247,9 @@ def ring_crossings(smooth: np.ndarray, binary: np.ndarray, n_rings: int,
         keys = ri[hit] * n_rings + ring[hit]
         ring[hit[np.bincount(keys, minlength=p.n_rays * n_rings)[keys] > 1]] = -1
     keep = ring >= 0
-    ri, rad, ring = ri[keep], rad[keep], ring[keep]
+    ri, rad, ring, rank = ri[keep], rad[keep], ring[keep], rank[keep]
     uv = np.stack([centre[0] + rad * cos_phi[ri], centre[1] + rad * sin_phi[ri]], axis=1)
-    return Crossings(uv=uv, ring=ring, ray=ri, centre=centre)
+    return Crossings(uv=uv, ring=ring, ray=ri, centre=centre, rank=rank, count=count[ri])
 
 
 def axis_depth_hint(K: np.ndarray, uv: np.ndarray, laser: RingLaserCalibration) -> float:
@@ -353,10 +365,14 @@ def ransac_plane(X: np.ndarray, g: np.ndarray, tol_px: float, iters: int,
 
 
 @dataclass(slots=True)
-class CreaseFit:
-    """The two planes (n·x = c, camera frame), the labels of the points (0: A, 1: B, −1:
-    neither), the 3-D line (point, unit direction) and its image segment."""
+class SurfaceFit:
+    """Two surfaces and the line between them. `kind`: "crease" (two planes meeting on the
+    line: their intersection) or "step" (two near-parallel planes at different depths: the
+    line separating their points). Planes n·x = c in the camera frame; `labels` per point
+    (0: A, 1: B, −1: neither); the 3-D line (point, unit direction; for a step the line on
+    the upper plane) and its image segment p1–p2."""
 
+    kind: str
     planes: tuple[tuple[np.ndarray, float], tuple[np.ndarray, float]]
     labels: np.ndarray
     line_point: np.ndarray
@@ -365,6 +381,7 @@ class CreaseFit:
     p2: np.ndarray
     residual_px: float
     angle_deg: float
+    step_m: float = 0.0
 
 
 def _project(K: np.ndarray, X: np.ndarray) -> np.ndarray:
@@ -372,12 +389,58 @@ def _project(K: np.ndarray, X: np.ndarray) -> np.ndarray:
     return q[:, :2] / q[:, 2:3]
 
 
-def fit_crease(X: np.ndarray, g: np.ndarray, ring: np.ndarray, ray: np.ndarray,
-               uv: np.ndarray, K: np.ndarray, p: CreaseParams,
-               trace: list[str] | None = None) -> CreaseFit | None:
-    """Two planes through the triangulated points and their intersection, or None (flat,
-    or no convincing second plane). `g`: per-point depth sensitivity (m/px); residuals are
-    compared in pixels (|n·x − c| / g). `trace` (optional) receives why it stopped."""
+def _best_label(Xa: np.ndarray, ga: np.ndarray, plane: tuple[np.ndarray, float]
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Per point, the ring label whose triangulation lies nearest to `plane` (px along the
+    ray), and that distance: the label-free reading of a crossing (at a step the rings on
+    one side are shifted by up to several ring spacings, so a crossing's rank on its ray is
+    not always its ring)."""
+    n, c = plane
+    r = np.abs(Xa @ n - c) / ga                      # (N, R); invalid labels have ga = inf
+    r[~np.isfinite(ga)] = np.inf
+    k = np.argmin(r, axis=1)
+    return k, r[np.arange(len(r)), k]
+
+
+def _fit_line_tls(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    m = P.mean(axis=0)
+    _, _, vt = np.linalg.svd(P - m, full_matrices=False)
+    return m, vt[0] / np.linalg.norm(vt[0])
+
+
+def _ransac_line(P: np.ndarray, tol: float) -> np.ndarray:
+    """Inlier mask of the line through two of the points with the most points within tol
+    (all pairs: boundary points are few), refined by least squares."""
+    n = len(P)
+    i, j = np.triu_indices(n, 1)
+    d = P[j] - P[i]
+    ln = np.hypot(d[:, 0], d[:, 1])
+    ok = ln > 1e-9
+    i, d, ln = i[ok], d[ok], ln[ok]
+    if i.size == 0:
+        return np.ones(n, dtype=bool)
+    nx, ny = -d[:, 1] / ln, d[:, 0] / ln
+    dist = np.abs((P[None, :, 0] - P[i, 0, None]) * nx[:, None]
+                  + (P[None, :, 1] - P[i, 1, None]) * ny[:, None])
+    inl = dist <= tol
+    best = inl[int(np.argmax(inl.sum(axis=1) - dist.clip(0, tol).sum(axis=1) / (tol * n)))]
+    for _ in range(2):
+        if best.sum() < 2:
+            break
+        m, u = _fit_line_tls(P[best])
+        best = np.abs((P - m) @ np.array([-u[1], u[0]])) <= tol
+    return best
+
+
+def fit_surface(X: np.ndarray, g: np.ndarray, ring: np.ndarray, ray: np.ndarray,
+                uv: np.ndarray, K: np.ndarray, p: CreaseParams,
+                all_labels=None, trace: list[str] | None = None) -> SurfaceFit | None:
+    """Flat (None), or two surfaces — a crease or a step — and the line between them.
+    `X`, `g`: the points as labelled by rank (N, 3), their depth sensitivity (N,) (m/px);
+    residuals are compared in pixels (|n·x − c| / g). `all_labels()`: a callable giving
+    every point triangulated with every ring label, (N, R, 3) and (N, R) (inf where
+    invalid) and the ring of each reading (N, R), asked for only when the
+    frame is not flat. `trace` receives why it stopped."""
     def stop(why: str) -> None:
         if trace is not None:
             trace.append(why)
@@ -395,80 +458,162 @@ def fit_crease(X: np.ndarray, g: np.ndarray, ring: np.ndarray, ray: np.ndarray,
     if na / n >= p.flat_fraction:
         return stop("flat (RANSAC)")
     rest = np.flatnonzero(~inl_a)
-    if len(rest) < 3:
+    if len(rest) < 3 or na < 3:
         return stop("no outliers")
     inl_b = np.zeros(n, dtype=bool)
     inl_b[rest[ransac_plane(X[rest], g[rest], p.plane_tol_px, p.ransac_iters, rng,
                             w=w[rest])]] = True
-    if np.count_nonzero(inl_b) < 3 or na < 3:
+    if np.count_nonzero(inl_b) < 3:
         return stop("plane too small")
     pa, pb = _fit_plane_w(X[inl_a], w[inl_a]), _fit_plane_w(X[inl_b], w[inl_b])
-    labels = np.full(n, -1)
-    for _ in range(2):      # reassign to the nearer plane, refit (RANSAC's split is greedy)
-        da = np.abs(X @ pa[0] - pa[1]) / g
-        db = np.abs(X @ pb[0] - pb[1]) / g
+    Xa, ga, La = all_labels() if all_labels is not None else \
+        (X[:, None], g[:, None], ring[:, None])
+    idx = np.arange(n)
+    for _ in range(3):   # each point to the nearer plane with its best label, refit both
+        ka, da = _best_label(Xa, ga, pa)
+        kb, db = _best_label(Xa, ga, pb)
         a = da <= db
-        labels = np.where(a, 0, 1)
         none = np.minimum(da, db) > p.plane_tol_px
-        labels[none] = -1
         a &= ~none
         b = ~a & ~none
         if np.count_nonzero(a) < 3 or np.count_nonzero(b) < 3:
             return stop("plane lost")
-        pa, pb = _fit_plane_w(X[a], w[a]), _fit_plane_w(X[b], w[b])
+        XA, gA = Xa[idx[a], ka[a]], ga[idx[a], ka[a]]
+        XB, gB = Xa[idx[b], kb[b]], ga[idx[b], kb[b]]
+        pa, pb = _fit_plane_w(XA, 1 / gA ** 2), _fit_plane_w(XB, 1 / gB ** 2)
+    labels = np.where(a, 0, np.where(b, 1, -1))
+    lab_ring = np.where(a, La[idx, ka], La[idx, kb])
     frac = np.array([np.count_nonzero(a), np.count_nonzero(b)]) / n
-    if frac.min() < p.min_side_fraction or frac.sum() < p.two_plane_fraction:
+    if frac.min() < p.min_side_fraction or frac.sum() < p.two_plane_fraction or \
+            min(np.count_nonzero(a), np.count_nonzero(b)) < p.min_side_points:
         return stop(f"side fraction {frac.round(2)}")
-    if min(np.count_nonzero(np.bincount(ring[s])) for s in (a, b)) < p.min_rings:
+    if min(np.count_nonzero(np.bincount(lab_ring[s])) for s in (a, b)) < p.min_rings:
         return stop("rings per plane")
-    cosang = abs(float(pa[0] @ pb[0]))
-    ang = float(np.degrees(np.arccos(min(1.0, cosang))))
-    if ang < p.min_angle_deg:
-        return stop("angle")
-    # the planes' intersection: direction n_a × n_b, a point solving both plane equations
-    # nearest to the points' centroid (least norm in the offset from it)
+    # the points in space, with the labels chosen
+    P3 = np.where(a[:, None], Xa[idx, ka], Xa[idx, kb])
+    ang = float(np.degrees(np.arccos(min(1.0, abs(float(pa[0] @ pb[0]))))))
+    fit = None
+    if ang >= p.min_angle_deg:
+        fit = _crease_line(pa, pb, P3, labels, ray, lab_ring, uv, K, p, ang, trace)
+    if fit is None:
+        fit = _step_line(pa, pb, P3, labels, ray, lab_ring, uv, K, p, ang, trace)
+    return fit
+
+
+def _separated(side: np.ndarray, labels: np.ndarray, p: CreaseParams) -> bool:
+    """Does the image line (signed distances `side`) separate the two planes' points?
+    (Points within clip_px of the line fit both planes: they do not count.)"""
+    far = np.abs(side) > p.clip_px
+    sa, sb = side[(labels == 0) & far], side[(labels == 1) & far]
+    if len(sa) < 3 or len(sb) < 3:
+        return False
+    ma = np.median(sa)
+    if ma * np.median(sb) >= 0:
+        return False
+    sgn = np.sign(ma)
+    return bool((np.sign(sa) == sgn).mean() >= 0.9 and (np.sign(sb) == -sgn).mean() >= 0.9)
+
+
+def _boundary(labels: np.ndarray, ray: np.ndarray, ring: np.ndarray, uv: np.ndarray):
+    """Midpoints of consecutive crossings on one ray that change plane."""
+    order = np.lexsort((np.hypot(*(uv - uv.mean(0)).T), ray))
+    lo, hi = order[:-1], order[1:]
+    chg = (ray[lo] == ray[hi]) & (labels[lo] >= 0) & (labels[hi] >= 0) & \
+          (labels[lo] != labels[hi])
+    return (uv[lo[chg]] + uv[hi[chg]]) / 2
+
+
+def _segment(q0: np.ndarray, dir_px: np.ndarray, uv: np.ndarray, side: np.ndarray,
+             p: CreaseParams) -> tuple[np.ndarray, np.ndarray]:
+    near = np.abs(side) <= p.clip_px
+    t = (uv[near] if near.sum() >= 2 else uv) @ dir_px - q0 @ dir_px
+    return q0 + t.min() * dir_px, q0 + t.max() * dir_px
+
+
+def _crease_line(pa, pb, P3, labels, ray, ring, uv, K, p, ang, trace) -> SurfaceFit | None:
+    """The planes' intersection, projected, if it separates their points in the image."""
     u = _cross(pa[0][None], pb[0][None])[0]
     u /= np.linalg.norm(u)
-    m = X[labels >= 0].mean(axis=0)
-    A = np.stack([pa[0], pb[0], u])
-    x0 = np.linalg.solve(A, np.array([pa[1], pb[1], u @ m]))
+    m = P3[labels >= 0].mean(axis=0)
+    x0 = np.linalg.solve(np.stack([pa[0], pb[0], u]), np.array([pa[1], pb[1], u @ m]))
+    if x0[2] <= 0 or (x0 - 0.01 * u)[2] <= 0 or (x0 + 0.01 * u)[2] <= 0:
+        return None
     q = _project(K, np.stack([x0 - 0.01 * u, x0 + 0.01 * u]))
     dir_px = q[1] - q[0]
     dir_px /= np.linalg.norm(dir_px)
     nrm_px = np.array([-dir_px[1], dir_px[0]])
     side = (uv - q[0]) @ nrm_px
-    # the line must separate the planes' points in the image
-    # (points within clip_px of the line fit both planes: they do not count)
-    far = np.abs(side) > p.clip_px
-    sa, sb = side[(labels == 0) & far], side[(labels == 1) & far]
-    if len(sa) < 3 or len(sb) < 3:
-        return stop("not separated")
-    ma = np.median(sa)
-    if ma * np.median(sb) >= 0:
-        return stop("not separated")
-    sgn = np.sign(ma)
-    if (np.sign(sa) == sgn).mean() < 0.9 or (np.sign(sb) == -sgn).mean() < 0.9:
-        return stop("not separated")
-    # boundary points: where consecutive crossings on a ray change plane
-    order = np.lexsort((ring, ray))
-    lo, hi = order[:-1], order[1:]
-    chg = (ray[lo] == ray[hi]) & (labels[lo] >= 0) & (labels[hi] >= 0) & \
-          (labels[lo] != labels[hi])
-    bpts = (uv[lo[chg]] + uv[hi[chg]]) / 2
+    if not _separated(side, labels, p):
+        if trace is not None:
+            trace.append("crease: not separated")
+        return None
+    bpts = _boundary(labels, ray, ring, uv)
     resid = float(np.sqrt(np.mean(((bpts - q[0]) @ nrm_px) ** 2))) if len(bpts) else np.nan
-    near = np.abs(side) <= p.clip_px
-    t = (uv[near] if near.sum() >= 2 else uv) @ dir_px - q[0] @ dir_px
-    p1, p2 = q[0] + t.min() * dir_px, q[0] + t.max() * dir_px
-    return CreaseFit(planes=(pa, pb), labels=labels, line_point=x0, line_dir=u, p1=p1, p2=p2,
-                     residual_px=resid, angle_deg=ang)
+    p1, p2 = _segment(q[0], dir_px, uv, side, p)
+    return SurfaceFit("crease", (pa, pb), labels, x0, u, p1, p2, resid, ang)
+
+
+def _step_line(pa, pb, P3, labels, ray, ring, uv, K, p, ang, trace) -> SurfaceFit | None:
+    """Two near-parallel planes: the image line between their points, from the midpoints
+    where a ray passes from one plane to the other (RANSAC, then least squares)."""
+    def stop(why: str) -> None:
+        if trace is not None:
+            trace.append(why)
+
+    bpts = _boundary(labels, ray, ring, uv)
+    if len(bpts) < p.min_boundary_points:
+        return stop("step: too few boundary points")
+    inl = _ransac_line(bpts, p.boundary_tol_px)
+    if inl.sum() < p.min_boundary_points:
+        return stop("step: no boundary line")
+    m, d = _fit_line_tls(bpts[inl])
+    if d[0] < 0 or (d[0] == 0 and d[1] < 0):
+        d = -d
+    nrm_px = np.array([-d[1], d[0]])
+    side = (uv - m) @ nrm_px
+    if not _separated(side, labels, p):
+        return stop("step: not separated")
+    # step height: the planes' depth difference at the line's middle (camera ray there)
+    ray_m = np.linalg.solve(K, np.array([m[0], m[1], 1.0]))
+    za = pa[1] / float(pa[0] @ ray_m)
+    zb = pb[1] / float(pb[0] @ ray_m)
+    if abs(za - zb) * float(np.linalg.norm(ray_m)) < p.min_step_m:
+        return stop("step: too low")
+    up = pa if za < zb else pb
+    s = min(za, zb)
+    x0 = s * ray_m
+    q2 = np.array([m[0] + d[0], m[1] + d[1], 1.0])
+    r2 = np.linalg.solve(K, q2)
+    x1 = r2 * (up[1] / float(up[0] @ r2))
+    u3 = (x1 - x0) / np.linalg.norm(x1 - x0)
+    p1, p2 = _segment(m, d, uv, side, p)
+    resid = float(np.sqrt(np.mean(((bpts[inl] - m) @ nrm_px) ** 2)))
+    return SurfaceFit("step", (pa, pb), labels, x0, u3, p1, p2, resid, ang,
+                      step_m=float(zb - za))
 
 
 class CreaseFinder:
-    """The crease stage: crossings → triangulation → two-plane fit (module docstring)."""
+    """The surface stage: crossings → triangulation → one plane (flat) or two (a crease or
+    a step) and the line between them (module docstring)."""
 
     def __init__(self, laser: RingLaserCalibration, params: CreaseParams | None = None) -> None:
         self.laser = laser
         self.params = params or CreaseParams()
+
+    def _triangulate(self, K, cr: Crossings, ring: np.ndarray, s0: float
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Points (N, 3), depth sensitivity g (N,) and validity of crossings `cr` read as
+        rings `ring`: g from the crossing moved ±0.5 px along its ray."""
+        r = cr.uv - cr.centre
+        r /= np.maximum(np.sqrt(r[:, :1] * r[:, :1] + r[:, 1:] * r[:, 1:]), 1e-9)  # unit
+        n = len(cr.uv)
+        XX, okk = triangulate(K, np.concatenate([cr.uv, cr.uv + 0.5 * r, cr.uv - 0.5 * r]),
+                              np.tile(ring, 3), self.laser, s0)
+        X, Xp, Xm = XX[:n], XX[n:2 * n], XX[2 * n:]
+        e = Xp - Xm
+        g = np.sqrt(e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1] + e[:, 2] * e[:, 2])
+        ok = okk[:n] & okk[n:2 * n] & okk[2 * n:] & (g <= self.params.max_sensitivity_m_px)
+        return X, g, ok
 
     def points(self, smooth: np.ndarray, binary: np.ndarray, K: np.ndarray,
                contours: tuple | None = None
@@ -478,36 +623,50 @@ class CreaseFinder:
         g > `max_sensitivity_m_px` are dropped: where a radial ray runs perpendicular to
         the baseline the ring slides along itself with depth and the crossing says little.
         `contours`: the binary image's RETR_CCOMP contours if the caller has them."""
+        got = self._points(smooth, binary, K, contours)
+        return None if got is None else got[:3]
+
+    def _points(self, smooth, binary, K, contours):
         cr = ring_crossings(smooth, binary, len(self.laser.half_angles_rad), self.params,
                             contours)
         if cr is None:
             return None
         s0 = axis_depth_hint(K, cr.centre, self.laser)
-        r = cr.uv - cr.centre
-        r /= np.maximum(np.sqrt(r[:, :1] * r[:, :1] + r[:, 1:] * r[:, 1:]), 1e-9)  # unit
-        # the crossings and ±0.5 px along their rays, in one call
+        X, g, ok = self._triangulate(K, cr, cr.ring, s0)
+        return X[ok], g[ok], cr.take(ok), s0
+
+    def all_labels(self, K: np.ndarray, cr: Crossings, s0: float
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """Each crossing triangulated with each of its plausible ring readings: its label,
+        its rank counted from the ray's inner end and counted from the outer end (a ray
+        that crosses a step once starts on one surface's innermost ring and ends on the
+        other's outermost; between them a ring may be doubled, hidden by the face's shadow
+        or missing). (N, 3, 3) points, (N, 3) g (inf where a reading is invalid) and
+        the readings (N, 3)."""
+        R = len(self.laser.half_angles_rad)
         n = len(cr.uv)
-        XX, okk = triangulate(K, np.concatenate([cr.uv, cr.uv + 0.5 * r, cr.uv - 0.5 * r]),
-                              np.tile(cr.ring, 3), self.laser, s0)
-        X, Xp, Xm = XX[:n], XX[n:2 * n], XX[2 * n:]
-        e = Xp - Xm
-        g = np.sqrt(e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1] + e[:, 2] * e[:, 2])
-        ok = okk[:n] & okk[n:2 * n] & okk[2 * n:] & (g <= self.params.max_sensitivity_m_px)
-        return X[ok], g[ok], Crossings(cr.uv[ok], cr.ring[ok], cr.ray[ok], cr.centre)
+        cand = np.stack([cr.ring, cr.rank, cr.rank + R - cr.count], axis=1)   # (N, 3)
+        okc = (cand >= 0) & (cand < R)
+        lab = np.clip(cand, 0, R - 1).ravel()
+        rep = Crossings(np.repeat(cr.uv, 3, axis=0), lab, np.repeat(cr.ray, 3), cr.centre)
+        X, g, ok = self._triangulate(K, rep, lab, s0)
+        g = np.where(ok & okc.ravel(), g, np.inf)
+        return X.reshape(n, 3, 3), g.reshape(n, 3), np.clip(cand, 0, R - 1)
 
     def find(self, smooth: np.ndarray, binary: np.ndarray, K: np.ndarray,
              trace: list[str] | None = None, contours: tuple | None = None
-             ) -> CreaseFit | None:
-        """The crease in the image, or None (`trace` receives why). `contours`: the
+             ) -> SurfaceFit | None:
+        """The crease or step in the image, or None (`trace` receives why). `contours`: the
         (contours, hierarchy) of `cv2.findContours(binary, cv2.RETR_CCOMP, …)` if the caller
         has them (saves finding them again)."""
         K = np.asarray(K, dtype=np.float64)
         if K.shape != (3, 3):
             raise ValueError(f"camera matrix K must be 3×3, got shape {K.shape}")
-        got = self.points(smooth, binary, K, contours)
+        got = self._points(smooth, binary, K, contours)
         if got is None:
             if trace is not None:
                 trace.append("no complete ray")
             return None
-        X, g, cr = got
-        return fit_crease(X, g, cr.ring, cr.ray, cr.uv, K, self.params, trace)
+        X, g, cr, s0 = got
+        return fit_surface(X, g, cr.ring, cr.ray, cr.uv, K, self.params,
+                           lambda: self.all_labels(K, cr, s0), trace)
