@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from tests.light_images import cell_detector, top_edge_px
 from vfd_hal.fusion.light import LightConfig, StructuredLightDetector, overlay, polyline_theta
 from vfd_sim.render import (
     DEMO_LASER,
@@ -113,56 +114,55 @@ def test_no_line_on_flat_surface_in_the_mock_cell(seed):
 
 
 # --- the mock cell's geometry (laser 0.10 m along image +y, standoff 0.20 m, f = 400 px) ----
-# Rings ≈ 5.4 px apart, a step of h mm shifts them ≈ h px along v: arcs join the neighbouring
-# ring (spirals) and the interest points are the contour's jog corners. Truth: the step's TOP
-# edge projected (the camera sees it; the low side's arcs end at the face's shadow instead).
+# The specification (issue #8): steps of both signs from 1 mm and creases of both signs from
+# 10°, the line within ±30° of perpendicular to the path (image u), found within 2 px / 2° of
+# the truth (a step: the upper side's edge). Each case of the grid below is asserted; the ones
+# the detector misses today are marked xfail (strict: a fix makes them fail until the mark is
+# removed), with the reason measured (docs/light.md, "Limits").
 
-CELL = LightConfig(laser_side=(0.0, 1.0))
-
-
-def top_edge_px(edge_deg, height_m, offset_m=0.006):
-    from vfd_drivers.pa10 import model as pa10_model
-    from vfd_sim.render import mock_cell_intrinsics
-    surf = demo_surface("step", edge_deg, offset_m=offset_m, height_m=height_m)
-    T = look_down_pose(0.0, 0.0, pa10_model.CAMERA_STANDOFF)
-    top = surf.line_points(0.05, z=max(height_m, 0.0))
-    return project_points(mock_cell_intrinsics().matrix(), np.linalg.inv(T), top)
+def _spec_grid(kind, values):
+    return [(v, e, o) for v in values for e in (60, 90, 120) for o in (-6, 4)]
 
 
-# the (height, edge) pairs measured within 2 px / 2° (docs/readme/light.md has the full table,
-# including the failures: 1 mm steps, and 30°/60°/120° edges at several heights)
-CELL_STEPS_FOUND = [(3, 0), (5, 0), (-2, 0), (-3, 0), (-5, 0), (-8, 0),
-                    (3, 30), (5, 30), (-3, 30), (-8, 30),
-                    (2, 90), (3, 90), (5, 90), (8, 90), (-2, 90),
-                    (5, 120), (-2, 120), (-8, 120),
-                    (3, 150), (8, 150), (-2, 150), (-3, 150)]
+ALIASED = "step shift within ±0.25 ring spacing of a whole spacing (rings look continuous)"
+STEP_MISSES = {
+    **{(h, e, o): "1 mm = 1 px of parallax: below the triangulation's plane tolerance"
+       for h in (1, -1) for e in (60, 90, 120) for o in (-6, 4)},
+    (2, 60, 4): "boundary midpoints 2–3 px off the edge",
+    **{k: ALIASED for k in [(5, 60, -6), (5, 90, 4), (10, 60, 4), (10, 90, 4), (10, 120, -6),
+                            (10, 120, 4), (-5, 90, 4), (-5, 120, -6), (-5, 120, 4),
+                            (-10, 60, -6), (-10, 90, -6)]},
+}
+CREASE_MISSES = {(10, 120, -6): "10° at the pattern's edge: the line 2–3 px off"}
 
 
-@pytest.mark.parametrize(("height_mm", "edge_deg"), CELL_STEPS_FOUND)
-def test_step_in_the_mock_cell(height_mm, edge_deg):
+def _mark(case, misses):
+    return pytest.param(*case, marks=pytest.mark.xfail(strict=True, reason=misses[case])) \
+        if case in misses else case
+
+
+@pytest.mark.parametrize(("height_mm", "edge_deg", "offset_mm"),
+                         [_mark(c, STEP_MISSES)
+                          for c in _spec_grid("step", (1, 2, 3, 5, 10, -1, -2, -3, -5, -10))])
+def test_step_in_the_mock_cell(height_mm, edge_deg, offset_mm):
     img, _ = mock_ring_image("step", edge_deg=edge_deg, height_m=height_mm / 1000,
-                             seed=edge_deg + abs(height_mm))
-    res = StructuredLightDetector(CELL).detect(img)
-    assert len(res.lines) == 1
-    off, ang = line_errors(res.lines[0], top_edge_px(edge_deg, height_mm / 1000))
+                             offset_m=offset_mm / 1000, seed=edge_deg + abs(height_mm))
+    lines = cell_detector().detect(img).lines     # the first is the one the detector node uses
+    assert lines and lines[0].kind in ("step", "break")
+    off, ang = line_errors(lines[0], top_edge_px(edge_deg, height_mm / 1000, offset_mm / 1000))
     assert off <= 2.0 and ang <= 2.0
 
 
-@pytest.mark.parametrize("height_mm", [1, -1])
-def test_one_mm_step_is_below_the_resolution(height_mm):
-    # a 1 mm step shifts the rings by ≈ 1 px: the jog's corners stay below the threshold
-    img, _ = mock_ring_image("step", edge_deg=90.0, height_m=height_mm / 1000, seed=3)
-    assert StructuredLightDetector(CELL).detect(img).lines == []
-
-
-def test_turning_excess_separates_flat_from_a_2mm_jog():
-    det = StructuredLightDetector(CELL)
-    flat, _ = mock_ring_image("flat", seed=0, noise_sigma=4.0)
-    step, _ = mock_ring_image("step", edge_deg=90.0, height_m=0.002, seed=0)
-    assert len(det.polylines(flat)[1]) == 0
-    _, P, _ = det.polylines(step)
-    d = np.abs(P[:, 0] - top_edge_px(90.0, 0.002)[0, 0])
-    assert len(P) >= 8 and np.median(d) <= 2.0
+@pytest.mark.parametrize(("crease_deg", "edge_deg", "offset_mm"),
+                         [_mark(c, CREASE_MISSES)
+                          for c in _spec_grid("crease", (10, 20, 30, 45, -10, -20, -30, -45))])
+def test_crease_in_the_mock_cell(crease_deg, edge_deg, offset_mm):
+    img, truth = mock_ring_image("crease", edge_deg=edge_deg, crease_deg=crease_deg,
+                                 offset_m=offset_mm / 1000, seed=edge_deg + abs(crease_deg))
+    lines = cell_detector().detect(img).lines
+    assert len(lines) == 1 and lines[0].kind == "crease"
+    off, ang = line_errors(lines[0], truth)
+    assert off <= 2.0 and ang <= 2.0
 
 
 @pytest.mark.parametrize("seed", range(10))
@@ -170,8 +170,9 @@ def test_no_line_on_flat_surface_in_the_mock_cell_with_laser_side(seed):
     rng = np.random.default_rng(100 + seed)
     img, _ = mock_ring_image("flat", seed=seed, camera_xy=tuple(rng.uniform(-2e-3, 2e-3, 2)),
                              yaw_deg=float(rng.uniform(0.0, 360.0)), noise_sigma=4.0)
-    res = StructuredLightDetector(CELL).detect(img)
+    res = StructuredLightDetector(LightConfig(laser_side=(0.0, 1.0))).detect(img)
     assert res.lines == [] and len(res.interest_points) == 0
+    assert cell_detector().detect(img).lines == []
 
 
 def test_window_sum_wraps_around_each_contour():

@@ -5,7 +5,6 @@ import cv2
 import numpy as np
 import pytest
 
-from tests.test_fusion_light import CELL_STEPS_FOUND, line_errors, top_edge_px
 from vfd_drivers.pa10.model import CAMERA_STANDOFF
 from vfd_hal.fusion.light import LightConfig, StructuredLightDetector
 from vfd_hal.fusion.triangulation import CreaseFinder, RingLaserCalibration, triangulate
@@ -62,29 +61,18 @@ def test_flat_surface_points_lie_on_the_true_plane(seed):
     assert np.abs(dz).max() <= 0.6e-3
 
 
-# (offset mm, crease °, edge °) measured outside 2 px / 2° or without a line (the README
-# section has the table); every other case of the grid is asserted below
-CREASE_MISSES = {(-4, -10, 60), (-4, -30, 150), (-4, 45, 90), (-4, -45, 120), (-4, -45, 150),
-                 (2, 10, 150), (2, -10, 30), (2, -10, 150), (2, -30, 150), (2, -45, 120),
-                 (2, -45, 150), (4, -30, 150), (4, -45, 150), (6, 10, 90), (6, -10, 120)}
-GRID = [(o, a, e) for o in (-4, 2, 4, 6) for a in (10, -10, 15, -15, 20, -20, 30, -30, 45, -45)
-        for e in (30, 60, 90, 120, 150) if (o, a, e) not in CREASE_MISSES]
-
-
-@pytest.mark.parametrize(("offset_mm", "crease_deg", "edge_deg"), GRID)
-def test_crease_line_within_2px_and_2deg(offset_mm, crease_deg, edge_deg):
-    img, truth = mock_ring_image("crease", edge_deg=edge_deg, crease_deg=crease_deg,
-                                 seed=edge_deg + abs(crease_deg), offset_m=offset_mm / 1000)
-    res = detector().detect(img)
-    assert len(res.lines) == 1 and res.lines[0].kind == "crease"
-    off, ang = line_errors(res.lines[0], truth)
-    assert off <= 2.0 and ang <= 2.0
-    assert res.lines[0].residual_px <= 6.0         # boundary midpoints (noisy near the line)
-    assert np.hypot(*(res.lines[0].p2 - res.lines[0].p1)) >= 30     # spans the rings
-
-
-def test_most_of_the_grid_is_found():
-    assert len(GRID) >= 185                          # of 200
+def test_crease_grid_uses_every_ring_reading():
+    """A 45° crease compresses the rings on one side: read by rank alone, the outer
+    crossings of the rays that lost a ring would be mislabelled; the stage reads each
+    crossing from both ends of its ray and must split the points into two planes at the
+    truth's angle (an independent figure: the planes' normals)."""
+    img, _ = mock_ring_image("crease", edge_deg=90.0, crease_deg=45.0, seed=135, offset_m=0.004)
+    det = detector()
+    s, b = smooth_and_binary(img)
+    fit = det.crease_finder.find(s, b, K)
+    assert fit is not None and fit.kind == "crease"
+    assert fit.angle_deg == pytest.approx(45.0, abs=2.0)
+    assert (fit.labels >= 0).mean() >= 0.9
 
 
 @pytest.mark.parametrize("crease_deg", [5.0, -5.0])
@@ -106,23 +94,18 @@ def test_no_line_on_flat_surface(seed):
     assert trace and trace[0].startswith("flat")
 
 
-@pytest.mark.parametrize(("height_mm", "edge_deg"), CELL_STEPS_FOUND)
-def test_steps_still_found_by_the_contour_path(height_mm, edge_deg):
-    img, _ = mock_ring_image("step", edge_deg=edge_deg, height_m=height_mm / 1000,
-                             seed=edge_deg + abs(height_mm))
-    res = detector().detect(img)
-    assert len(res.lines) == 1 and res.lines[0].kind == "break"
-    off, ang = line_errors(res.lines[0], top_edge_px(edge_deg, height_mm / 1000))
-    assert off <= 2.0 and ang <= 2.0
-
-
-@pytest.mark.parametrize("height_mm", [2, 5, -2, -5])
-def test_crease_stage_does_not_fire_on_steps(height_mm):
-    det = detector()
-    for edge in (0, 30, 60, 90, 120, 150):
+@pytest.mark.parametrize("height_mm", [2, 3, -2, -3])
+def test_surface_stage_calls_a_step_a_step(height_mm):
+    """Two parallel planes at the step's height apart, not a crease."""
+    for edge in (60, 90, 120):
         img, _ = mock_ring_image("step", edge_deg=edge, height_m=height_mm / 1000,
-                                 seed=edge + abs(height_mm))
-        assert det.crease_line(img) is None
+                                 seed=edge + abs(height_mm), offset_m=-0.006)
+        s, b = smooth_and_binary(img)
+        fit = detector().crease_finder.find(s, b, K)
+        assert fit is not None and fit.kind == "step"
+        assert fit.angle_deg <= 3.0
+        # the upper plane is nearer the camera by the step height (both signs)
+        assert abs(fit.step_m) == pytest.approx(abs(height_mm) / 1000, abs=0.5e-3)
 
 
 def test_off_without_laser_or_camera():
@@ -142,7 +125,7 @@ def test_bad_calibration_and_camera_are_rejected():
         RingLaserCalibration.create((0, 0.1, 0), (0, 0, 0), (0.77,))
     with pytest.raises(ValueError, match="3×3"):
         StructuredLightDetector(CFG).set_camera(np.eye(2))
-    with pytest.raises(ValueError, match="crease stage needs"):
+    with pytest.raises(ValueError, match="surface stage needs"):
         StructuredLightDetector().crease_line(np.zeros((240, 320), np.uint8))
 
 

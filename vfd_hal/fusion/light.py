@@ -325,7 +325,7 @@ class StructuredLightDetector:
             angles = c.ring_half_angles_deg or paper_half_angles()
             self._laser = RingLaserCalibration.create(c.laser_offset_m, c.laser_axis, angles)
             self.crease_finder = CreaseFinder(self._laser, self._stage_params(None))
-        self._fixed_threshold = 70 if c.threshold == "auto" else int(c.threshold)
+        self.last_threshold: int | None = None     # the last frame's binarisation level
 
     def _stage_params(self, geo: RingGeometry | None) -> CreaseParams:
         """The surface stage's parameters: the config's, and where it gives none, derived
@@ -392,7 +392,7 @@ class StructuredLightDetector:
         g = cv2.GaussianBlur(gray, (c.blur_ksize, c.blur_ksize), c.blur_sigma) \
             if c.blur_ksize > 1 else gray
         thr = self.threshold_for(g)
-        self._frame_threshold = thr
+        self.last_threshold = thr
         if thr is None:                      # no stripes in the frame
             return g, np.zeros_like(g)
         _, b = cv2.threshold(g, thr, 255, cv2.THRESH_BINARY)
@@ -729,7 +729,7 @@ class StructuredLightDetector:
 
     def _surface(self, smooth: np.ndarray, binary: np.ndarray, raw: tuple | None = None,
                  trace: list[str] | None = None) -> DiscontinuityLine | None:
-        thr = self._frame_threshold
+        thr = self.last_threshold
         if thr is None:
             if trace is not None:
                 trace.append("no complete ray (no stripes)")

@@ -1,0 +1,79 @@
+"""The randomised ring-image family (vfd_hal/bench/light_family.py) and the light path on
+it: other cameras, standoffs and laser baselines, two independent renderers."""
+
+import json
+
+import numpy as np
+import pytest
+
+from vfd_hal.bench.light_family import cases, draw_case, line_error
+from vfd_hal.cli.main import main
+from vfd_hal.fusion.light import LightConfig, StructuredLightDetector
+
+
+def detector_for(case) -> StructuredLightDetector:
+    cfg = LightConfig.for_geometry(case.K, case.laser_offset_m, case.laser_axis,
+                                   case.half_angles_deg)
+    det = StructuredLightDetector(cfg)
+    det.set_camera(case.K)
+    return det
+
+
+def test_family_is_seeded():
+    a = draw_case(np.random.default_rng([5, 0, 1, 2]), "crease", "synth")
+    b = next(c for i, c in enumerate(cases(3, 5, ("crease",), ("synth",))) if i == 2)
+    assert np.array_equal(a.image, b.image) and np.array_equal(a.truth, b.truth)
+    assert a.params == b.params
+
+
+@pytest.mark.parametrize("renderer", ["synth", "scene"])
+@pytest.mark.parametrize("i", range(3))
+def test_flat_points_lie_on_the_scene_plane(renderer, i):
+    """Independent oracle: the renderer's base plane is z = 0 in the world; the surface
+    stage's triangulated crossings, moved to the world with the case's camera pose, must lie
+    on it (both renderers, any camera and laser of the family)."""
+    from vfd_hal.bench import light_family as lf
+    rng = np.random.default_rng([77, i])
+    sc = lf._draw_scene(rng, "flat")
+    img = lf.synthesize(sc, rng) if renderer == "synth" else lf.render_scene(sc, rng)
+    case = lf.LightCase("flat", renderer, img, None, sc.K, tuple(sc.apex), tuple(sc.axis),
+                        tuple(sc.half_deg))
+    det = detector_for(case)
+    smooth, binary = det._smooth_binary(img)
+    X, g, cr = det.crease_finder.points(smooth, binary, sc.K)
+    Xw = X @ sc.T_world_cam[:3, :3].T + sc.T_world_cam[:3, 3]
+    assert len(X) >= 100
+    z = Xw[:, 2]
+    assert np.sqrt(np.mean(z ** 2)) <= 0.5e-3
+    assert np.percentile(np.abs(z), 95) <= 1.0e-3
+    assert det.detect(img).lines == []
+
+
+def test_bench_light_json(capsys):
+    assert main(["bench", "light", "--random", "1", "--seed", "3", "--renderer", "scene"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert set(doc["by_kind"]) == {"step", "crease", "flat"}
+    for s in doc["by_kind"].values():
+        assert s["cases"] == 1 and 0.0 <= s["hit_rate"] <= 1.0
+    assert doc["target_hit_rate"] == 0.95 and isinstance(doc["meets_target"], bool)
+    assert doc["ranges"]["step_height_mm"] == [1.0, 10.0]
+
+
+# The specification on a fixed-seed subset (seed 11, 4 images per kind and renderer):
+# ≥ 95 % of the step and crease images within 2 px / 2°, no line on ≥ 95 % of the flats.
+# Measured with this code: docs/light.md ("Figures"); not met yet for steps and creases.
+@pytest.mark.parametrize("kind", [
+    pytest.param("step", marks=pytest.mark.xfail(strict=True, reason="steps: hit rate < 0.95")),
+    pytest.param("crease", marks=pytest.mark.xfail(strict=True,
+                                                   reason="creases: hit rate < 0.95")),
+    "flat"])
+def test_spec_on_a_fixed_subset(kind):
+    hits = []
+    for case in cases(4, 11, (kind,), ("synth", "scene")):
+        lines = detector_for(case).detect(case.image).lines
+        if case.truth is None:
+            hits.append(not lines)
+        else:
+            hits.append(bool(lines) and max(line_error(lines[0].p1, lines[0].p2,
+                                                       case.truth)) <= 2.0)
+    assert np.mean(hits) >= 0.95
