@@ -11,7 +11,7 @@ The paper's pipeline, every parameter in `LightConfig`:
    θ = ½·atan2(2μ11, μ20 − μ02) (paper eq. 7), and by L2 distance (eq. 8, 9).
 6. A line per cluster = the discontinuity line (paper: least squares, eq. 8 with r = 2).
 
-What we added to the paper, and why (details and numbers: docs/readme/light.md):
+What we added to the paper, and why (details and numbers: docs/light.md):
 
 - **Interest points = abnormal turns of a stripe contour**, not only poly-line end points.
   In the cell (laser 0.10 m beside the camera, 0.20 m standoff, f = 400 px) the rings are
@@ -48,15 +48,13 @@ What we added to the paper, and why (details and numbers: docs/readme/light.md):
 - The polylines output: the outer contour of each stripe, Douglas–Peucker, split at its
   interest points (the paper's broken poly-lines); unbroken rings stay closed.
 
-Creases: at the cell's baseline a crease of angle α shears one side by ≈ 0.5·tan α px/px,
-a kink of only 5–20° in the ring's tangent, the same size as the quantisation noise of a
-pixel contour (flat rings: 99th percentile 11–12°, max 19°): creases are NOT detected in the
-cell geometry (docs/readme/light.md has the measurements). They are found instead by
-triangulation (vfd_hal/fusion/triangulation.py): with `laser_offset_m`/`laser_axis` set and a
-camera matrix given (`detect(gray, K)` or `set_camera(K)`), a frame without a break line and
-with ≥ `crease_min_rings` closed rings is triangulated and split into two planes; their
-intersection, projected, is a `DiscontinuityLine` with `kind="crease"` (break lines from the
-contour pipeline have `kind="break"`).
+The surface stage (vfd_hal/fusion/triangulation.py, docs/light.md): with `laser_offset_m`/
+`laser_axis` set and a camera matrix given (`detect(gray, K)` or `set_camera(K)`; the pixel
+scales are then derived once from the geometry, `ring_geometry.RingGeometry`) every ring
+crossing is triangulated and the frame is one plane (no line), a crease (two planes meeting
+on a line: `kind="crease"`) or a step (two parallel planes: `kind="step"`). With
+`surface_stage: first` it decides and the contour pipeline above (`kind="break"`) runs only
+where it cannot read the rings or finds no line between two surfaces.
 """
 
 from __future__ import annotations

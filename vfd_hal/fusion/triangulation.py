@@ -1,10 +1,11 @@
 """Crease finder by structured-light triangulation of the ring laser (Pomares et al., §IV).
 
-The paper detects creases as kinks of the rings in the image. In the cell (f = 400 px, laser
-0.10 m beside the camera, standoff 0.20 m) a crease's kink is only 5–20°, as large as the
-pixel noise of a contour, so curvature cannot see it (docs/readme/light.md). The laser's
-calibration is known, though, so every stripe pixel can be triangulated into a 3-D point;
-a crease is then two planes instead of one. Steps:
+The paper detects discontinuities as breaks and kinks of the rings in the image. In the
+cell (f = 400 px, laser 0.10 m beside the camera, standoff 0.20 m) a crease's kink is only
+5–20°, as large as the pixel noise of a contour, and a step's jog is h px for h mm. The
+laser's calibration is known, though, so every ring crossing can be triangulated into a
+3-D point: a crease is then two planes meeting on a line, a step two parallel planes.
+Steps:
 
 1. Ring centre: centroid of the innermost stripe's hole (the binarised image's hole that
    is nearest to the centroid of all stripe pixels). `n_rays` radial rays from it sample the
@@ -23,17 +24,17 @@ a crease is then two planes instead of one. Steps:
    large g, little information; g > `max_sensitivity_m_px` is dropped, fits weight 1/g²).
 3. Flat test: the weighted least-squares plane; if ≥ `flat_fraction` of the points lie
    within `plane_tol_px` it is flat (no line) — the common case costs one 3×3 eigen-decomposition.
-   Else seeded RANSAC plane A on all points, RANSAC plane B on A's outliers; both planes
-   refined by least squares after assigning each point to its nearer plane (2 rounds).
-   Accepted if each plane holds ≥ `min_side_fraction` of the points from ≥ `min_rings`
-   rings, together ≥ `two_plane_fraction`, and their normals differ by ≥ `min_angle_deg`.
-4. The crease = the planes' 3-D intersection line, projected into the image (two points),
-   clipped to the span of the crossings within `clip_px` of it. Rejected unless the line
-   separates the two point sets in the image (≥ 90 % of each on its own side).
+   Else seeded RANSAC plane A, RANSAC plane B on A's outliers; then every point goes to the
+   nearer plane with the best of its ring readings (its label, its rank from the ray's inner
+   end, from its outer end: `CreaseFinder.all_labels`) and both planes are refitted (3 rounds).
+   Accepted if each plane holds ≥ `min_side_fraction` and ≥ `min_side_points` of the points
+   from ≥ `min_rings` rings, together ≥ `two_plane_fraction`.
+4. A crease: the planes differ by ≥ `min_angle_deg` and their 3-D intersection, projected,
+   separates the two point sets in the image (≥ 90 % of each on its own side). Else a step:
+   near-parallel planes ≥ `min_step_m` apart, the line fitted to the midpoints where a ray
+   passes from one plane to the other, clipped to the crossings within `clip_px`.
 
-Output: a `DiscontinuityLine` with `kind="crease"`; `n_points` = triangulated points on
-the two planes, `residual_px` = RMS image distance to the line of the boundary points
-(midpoints of consecutive crossings on one ray that change plane).
+Output: a `SurfaceFit` (kind "crease" or "step"); docs/light.md has the method and figures.
 
 Reference for ray–cone intersection: the quadratic above is the standard implicit-cone
 test (e.g. D. Eberly, "Intersection of a Line and a Cone", Geometric Tools, 2000).
