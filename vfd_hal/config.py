@@ -9,11 +9,13 @@ Relative paths (the scenario, any `*_path`/`cti` params) resolve against the con
 
 from __future__ import annotations
 
+import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from vfd_hal.calibration import NOMINAL, Calibration, load_calibration
 from vfd_hal.control.visual_force import ControlConfig
@@ -22,17 +24,83 @@ from vfd_hal.fusion.force import ForceDetectorConfig
 from vfd_hal.fusion.gate import GateConfig
 from vfd_hal.fusion.light import LightConfig
 from vfd_hal.transport import TransportConfig
+from vfd_hal.validation import (
+    FINITE,
+    SEED_MAX,
+    Bounds,
+    FieldError,
+    check_bounds,
+    regular_file_problem,
+)
 from vfd_hal.yamlio import Locator, load_yaml, validate
+
+# Bounds a real cell needs (docs/config-limits.md); every number is also finite.
+RATE_HZ = {"ge": 0.1, "le": 10_000.0}  # 10 s to 0.1 ms periods; the ATI Net F/T streams 7 kHz
+MAX_DURATION_S = 3600.0                # a run records every sample in memory
+FORCE_LIMIT_N = 500.0                  # far above what the PA-10 (10 kg payload) pushes
+SEGMENT = re.compile(r"[A-Za-z0-9_-]{1,64}")  # one literal zenoh key segment
+
+
+# The detector's and the controller's own models (vfd_hal/fusion, vfd_hal/control) accept
+# what their algorithms can compute with; a cell config keeps them within these bounds too.
+_PX, _COUNT, _PLACE = (0.0, 65535.0), (0, 1_000_000), (-2.0, 2.0)
+CONTROL_BOUNDS: Bounds = {
+    "lambda_v": (0.0, 100.0),          # 1/s; λ·dt < 2 keeps a 100 Hz loop stable up to 200
+    "lambda_f": (0.0, 0.1),            # m/s per N
+    "force_desired_n": (0.1, FORCE_LIMIT_N),
+    "max_linear_mps": (0.0, 1.0),
+    "max_angular_rps": (0.0, math.pi),
+    "feature_depth_m": (0.01, 10.0),
+    "align_gain": (0.0, 100.0),
+}
+FORCE_BOUNDS: Bounds = {
+    "rate_hz": (RATE_HZ["ge"], RATE_HZ["le"]),
+    "dt": (1 / RATE_HZ["le"], 1 / RATE_HZ["ge"]),
+    "window": (2, 10_000),
+    "threshold": (0.0, 1e9),
+    "process_noise": (0.0, 1e6),
+    "measurement_noise": (0.0, FORCE_LIMIT_N),
+    "noise_warmup": (10, _COUNT[1]),
+    "noise_floor": (0.0, FORCE_LIMIT_N),
+    "rearm_fraction": (0.0, 1.0),
+    "refractory_s": (0.0, MAX_DURATION_S),
+}
+GATE_BOUNDS: Bounds = {
+    "distance_px": _PX, "segment_margin_px": _PX, "max_crossing_px": _PX,
+    "time_tolerance_s": (0.0, 60.0), "max_lookback_s": (0.0, 60.0),
+}
+LIGHT_BOUNDS: Bounds = {
+    "blur_ksize": (1, 255), "blur_sigma": (0.0, 255.0), "threshold": (0, 254),
+    "min_contour_px": _COUNT, "dp_epsilon_px": _PX, "min_polyline_points": _COUNT,
+    "min_ring_extent_px": _PX, "tangent_step": (1, 10_000), "baseline_halfwidth": (2, 10_000),
+    "corner_excess_deg": (0.0, 360.0), "nms_radius": (1, 10_000),
+    "theta_halfwidth": (2, 10_000), "border_px": _PX, "link_distance_px": _PX,
+    "link_angle_deg": (0.0, 90.0), "inlier_px": _PX, "gap_min_px": _PX, "gap_max_px": _PX,
+    "laser_side": (-1e3, 1e3), "ransac_max_points": _COUNT, "ransac_pairs": _COUNT,
+    "ransac_seed": (0, SEED_MAX), "min_cluster_points": _COUNT, "min_span_px": _PX,
+    "max_residual_px": _PX, "merge_angle_deg": (0.0, 180.0), "merge_distance_px": _PX,
+    "laser_offset_m": _PLACE, "laser_axis": (-1e3, 1e3), "ring_half_angles_deg": (0.0, 90.0),
+    "crease_min_rings": (1, 1000), "crease_rays": (8, 100_000),
+    "crease_plane_tol_px": _PX, "crease_min_angle_deg": (0.0, 90.0),
+}
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", **FINITE)
+
+
+def _key_segment(value: str) -> str:
+    if not SEGMENT.fullmatch(value):
+        raise ValueError(f"{value[:70]!r} is not one literal key segment: 1–64 letters, digits, "
+                         "'_' or '-' (no '/', no wildcards)")
+    return value
 
 
 class DeviceConfig(_Model):
-    backend: str = Field(description="backend name, see `vfd backends`")
-    rate_hz: float = Field(gt=0, description="rate at which the device node runs")
-    timeout_ms: float = Field(100.0, gt=0, description="no sample for this long faults the node")
+    backend: str = Field(max_length=64, description="backend name, see `vfd backends`")
+    rate_hz: float = Field(description="rate at which the device node runs", **RATE_HZ)
+    timeout_ms: float = Field(100.0, ge=0.1, le=60_000.0,
+                              description="no sample for this long faults the node")
     params: dict[str, Any] = {}
 
 
@@ -43,33 +111,56 @@ class DevicesConfig(_Model):
     laser: DeviceConfig
 
 
+_Pixel = Annotated[float, Field(ge=-65535.0, le=65535.0)]
+
+
 class DetectorConfig(_Model):
-    rate_hz: float = Field(1000.0, gt=0)
+    rate_hz: float = Field(1000.0, **RATE_HZ)
     force: ForceDetectorConfig = ForceDetectorConfig()
     light: LightConfig = LightConfig()
     gate: GateConfig = GateConfig()
-    contact_point_px: tuple[float, float] | None = Field(
+    contact_point_px: tuple[_Pixel, _Pixel] | None = Field(
         None, description="p_c; default: the tool tip projected by the camera mount")
     tracking: Literal["measured", "desired"] = Field(
         "measured", description="move the line by the homography between the features of "
         "consecutive images (measured) or, as the paper, from the current to the next "
         "desired features (desired)")
 
+    @model_validator(mode="after")
+    def _bounds(self) -> DetectorConfig:
+        check_bounds(self.force, FORCE_BOUNDS, ("force",))
+        check_bounds(self.light, LIGHT_BOUNDS, ("light",))
+        check_bounds(self.gate, GATE_BOUNDS, ("gate",))
+        return self
+
 
 class ControllerConfig(_Model):
-    rate_hz: float = Field(100.0, gt=0)
+    rate_hz: float = Field(100.0, **RATE_HZ)
     control: ControlConfig = ControlConfig()
     feature_threshold: int = Field(
         32, ge=1, le=254, description="the grey marks are the blobs darker than this")
 
+    @model_validator(mode="after")
+    def _bounds(self) -> ControllerConfig:
+        check_bounds(self.control, CONTROL_BOUNDS, ("control",))
+        return self
+
 
 class SafetyConfig(_Model):
-    watchdog_ms: float = Field(50.0, gt=0, description="no fresh command → zero velocity, hold")
-    max_linear_mps: float = Field(0.05, gt=0)
-    max_angular_rps: float = Field(0.3, gt=0)
-    force_warn_n: float = Field(30.0, gt=0)
-    force_stop_n: float = Field(60.0, gt=0, description="protective stop above this |F|")
-    estop_key: str = Field("estop", description="stream under vfd/<cell>/ that stops the arm")
+    watchdog_ms: float = Field(50.0, ge=1.0, le=1000.0,
+                               description="no fresh command → zero velocity, hold")
+    max_linear_mps: float = Field(0.05, gt=0, le=1.0)
+    max_angular_rps: float = Field(0.3, gt=0, le=math.pi)
+    force_warn_n: float = Field(30.0, gt=0, le=FORCE_LIMIT_N)
+    force_stop_n: float = Field(60.0, gt=0, le=FORCE_LIMIT_N,
+                                description="protective stop above this |F|")
+    estop_key: str = Field("estop", description="stream vfd/<cell>/<estop_key> that stops "
+                           "the arm: one literal key segment")
+
+    @field_validator("estop_key")
+    @classmethod
+    def _one_segment(cls, v: str) -> str:
+        return _key_segment(v)
 
     @field_validator("force_stop_n")
     @classmethod
@@ -81,14 +172,21 @@ class SafetyConfig(_Model):
 
 
 class CellConfig(_Model):
-    cell: str = Field("cell1", pattern=r"^[A-Za-z0-9_-]+$")
+    cell: str = Field("cell1", description="zenoh keys are vfd/<cell>/…: one key segment")
     clock: Literal["sim", "wall"] = "sim"
-    seed: int = 0
-    duration_s: float | None = Field(None, gt=0, description="default: the scenario's path")
-    scenario: str | None = Field(None, description="scenario file (relative to this file)")
-    calibration: list[str] = Field(
-        default_factory=list, description="calibration files (relative to this file), "
-        "merged in order over the nominal cell geometry")
+    seed: int = Field(0, ge=0, le=SEED_MAX)
+    duration_s: float | None = Field(None, gt=0, le=MAX_DURATION_S,
+                                     description="default: the scenario's path")
+    scenario: str | None = Field(None, min_length=1, max_length=4096,
+                                 description="scenario file (relative to this file)")
+    calibration: list[Annotated[str, Field(min_length=1, max_length=4096)]] = Field(
+        default_factory=list, max_length=16, description="calibration files (relative to "
+        "this file), merged in order over the nominal cell geometry")
+
+    @field_validator("cell")
+    @classmethod
+    def _one_segment(cls, v: str) -> str:
+        return _key_segment(v)
 
     @field_validator("calibration", mode="before")
     @classmethod
@@ -99,6 +197,16 @@ class CellConfig(_Model):
     detector: DetectorConfig = DetectorConfig()
     controller: ControllerConfig = ControllerConfig()
     safety: SafetyConfig = SafetyConfig()
+
+    @model_validator(mode="after")
+    def _watchdog_above_command_period(self) -> CellConfig:
+        period_ms = 1e3 / self.controller.rate_hz
+        if self.safety.watchdog_ms <= period_ms:
+            raise FieldError(("safety", "watchdog_ms"), (
+                f"must be longer than the controller's command period ({period_ms:g} ms at "
+                f"controller.rate_hz {self.controller.rate_hz:g}): the arm would stop between "
+                "any two commands"))
+        return self
 
 
 @dataclass
@@ -122,6 +230,20 @@ def resolve(base: Path, value: str) -> Path:
     return p if p.is_absolute() else (base / p).resolve()
 
 
+def _named_file(path: Path, loc: Locator, key: tuple, value: str, what: str) -> Path:
+    """The file that `key` of the config at `path` names; ConfigError at that key if it is
+    not a readable regular file."""
+    where = {"file": str(path), "line": loc.line(key), "key": ".".join(map(str, key))}
+    try:
+        target = resolve(path.parent, value)
+    except (OSError, RuntimeError, ValueError) as exc:  # ~nosuchuser, a symlink loop, NUL
+        raise ConfigError(f"bad {what} path {value!r}: {exc}", **where) from None
+    problem = regular_file_problem(target)
+    if problem is not None:
+        raise ConfigError(f"{what} file {target}: {problem}", **where)
+    return target
+
+
 def load_config(path: str | Path, *, load_backends: bool = True) -> LoadedConfig:
     """Read and validate a cell config (and its scenario and backend params)."""
     path = Path(path)
@@ -129,22 +251,22 @@ def load_config(path: str | Path, *, load_backends: bool = True) -> LoadedConfig
     if not isinstance(data, dict):
         raise ConfigError("a cell config must be a mapping", file=str(path), line=1)
     model = validate(CellConfig, data, loc, path)
-    base = path.parent
     scenario_path = None
     if model.scenario is not None:
-        scenario_path = resolve(base, model.scenario)
-        if not scenario_path.is_file():
-            raise ConfigError(f"scenario file not found: {scenario_path}", file=str(path),
-                              line=loc.line(("scenario",)), key="scenario")
+        scenario_path = _named_file(path, loc, ("scenario",), model.scenario, "scenario")
         from vfd_hal.scenario import load_scenario  # validates the scenario file itself
 
-        load_scenario(scenario_path)
+        scenario = load_scenario(scenario_path)
+        limit = model.safety.max_linear_mps
+        if scenario.path.speed_mps > limit:
+            raise ConfigError(
+                f"the scenario's path speed ({scenario.path.speed_mps:g} m/s, {scenario_path})"
+                f" is above this limit ({limit:g} m/s): the arm could not follow the path",
+                file=str(path), line=loc.line(("safety", "max_linear_mps")),
+                key="safety.max_linear_mps")
     geometry = NOMINAL
     for i, name in enumerate(model.calibration):
-        cal_path = resolve(base, name)
-        if not cal_path.is_file():
-            raise ConfigError(f"calibration file not found: {cal_path}", file=str(path),
-                              line=loc.line(("calibration", i)), key=f"calibration.{i}")
+        cal_path = _named_file(path, loc, ("calibration", i), name, "calibration")
         geometry = geometry.merged(load_calibration(cal_path))
     params: dict[str, Any] = {}
     if load_backends:
