@@ -32,7 +32,7 @@ import datetime as _dt
 import math
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, ClassVar, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
 import yaml
@@ -40,16 +40,22 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from vfd_hal.kinematics import matrix_to_quaternion, rot_axis, rpy_matrix, transform
 from vfd_hal.types import CameraIntrinsics
+from vfd_hal.validation import FINITE, FieldError
 
 FORMAT = "vfd-calibration/1"
 PAPER_INTERBEAM_DEG = 0.77  # LASIRIS SNF, 7 concentric circles (Pomares et al., §IV)
 PAPER_RING_COUNT = 7
 
+# Bounds (docs/config-limits.md): mounts on the flange and the laser's apex lie
+# within 2 m; every number is also finite.
+_Mount = Annotated[float, Field(ge=-2.0, le=2.0)]     # m
+_Degrees = Annotated[float, Field(ge=-360.0, le=360.0)]
+_Unit = Annotated[float, Field(ge=-1.0, le=1.0)]      # a unit quaternion's components
 Vec3 = tuple[float, float, float]
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, **FINITE)
 
 
 def _finite(values: Iterable[float], what: str) -> None:
@@ -61,9 +67,9 @@ class RigidTransform(_Model):
     """A rigid transform: translation (m) and rotation (a unit quaternion x, y, z, w, or
     roll-pitch-yaw in degrees; identity when neither is given)."""
 
-    translation_m: Vec3 = (0.0, 0.0, 0.0)
-    rotation_xyzw: tuple[float, float, float, float] | None = None
-    rpy_deg: Vec3 | None = None
+    translation_m: tuple[_Mount, _Mount, _Mount] = (0.0, 0.0, 0.0)
+    rotation_xyzw: tuple[_Unit, _Unit, _Unit, _Unit] | None = None
+    rpy_deg: tuple[_Degrees, _Degrees, _Degrees] | None = None
 
     @model_validator(mode="after")
     def _check(self) -> RigidTransform:
@@ -107,16 +113,20 @@ class CameraCalibration(_Model):
 
     width: int = Field(gt=0, le=65535)
     height: int = Field(gt=0, le=65535)
-    fx: float = Field(gt=0)
-    fy: float = Field(gt=0)
+    fx: float = Field(gt=0, le=1e6)
+    fy: float = Field(gt=0, le=1e6)
     cx: float
     cy: float
-    distortion: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
-    reprojection_error_px: float | None = Field(None, ge=0)
+    distortion: tuple[Annotated[float, Field(ge=-1e4, le=1e4)], ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    reprojection_error_px: float | None = Field(None, ge=0, le=1000.0)
 
     @model_validator(mode="after")
     def _check(self) -> CameraCalibration:
         _finite((self.fx, self.fy, self.cx, self.cy, *self.distortion), "intrinsics")
+        for name, c, size in (("cx", self.cx, self.width), ("cy", self.cy, self.height)):
+            if not -size <= c <= 2 * size:  # the principal point lies near the image
+                raise FieldError((name,), f"{c:g} is not within [-{size}, {2 * size}] px "
+                                 f"(the image is {self.width}×{self.height})")
         if len(self.distortion) not in (4, 5, 8, 12, 14):
             raise ValueError(f"distortion must have 4, 5, 8, 12 or 14 coefficients "
                              f"(OpenCV), got {len(self.distortion)}")
@@ -149,10 +159,12 @@ class LaserCalibration(_Model):
     """The ring laser in the camera frame: apex (m), beam axis, cone half-angles (deg),
     innermost ring first. `residual_px`: per ring, the fit residual of the calibration."""
 
-    apex_m: Vec3
-    axis: Vec3
-    half_angles_deg: tuple[float, ...] = Field(default_factory=paper_half_angles)
-    residual_px: tuple[float, ...] | None = None
+    apex_m: tuple[_Mount, _Mount, _Mount]
+    axis: tuple[_Mount, _Mount, _Mount] = Field(description="beam direction (any length)")
+    half_angles_deg: tuple[float, ...] = Field(default_factory=paper_half_angles,
+                                               max_length=64)
+    residual_px: tuple[Annotated[float, Field(ge=0, le=1000.0)], ...] | None = Field(
+        None, max_length=64)
 
     @field_validator("half_angles_deg")
     @classmethod

@@ -10,17 +10,24 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from vfd_hal.surface import Surface as SurfaceGeometry
+from vfd_hal.validation import FINITE, SEED_MAX, FieldError
 from vfd_hal.yamlio import load_yaml, validate
+
+# Bounds (docs/config-limits.md): the PA-10 reaches about 1 m, so everything on the
+# surface lies within ±2 m of the world origin; every number is also finite.
+_Place = Annotated[float, Field(ge=-2.0, le=2.0)]       # m, on the base plane
+_Force = Annotated[float, Field(ge=-500.0, le=500.0)]   # N, as the cell's force limit
+MAX_PATH_S = 3600.0                                     # as a run's longest duration
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, **FINITE)
 
 
 class Discontinuity(_Model):
@@ -30,9 +37,10 @@ class Discontinuity(_Model):
     `angle_deg` about the line (crease)."""
 
     kind: Literal["step", "crease", "flat"]
-    point_m: tuple[float, float] = (0.0, 0.0)
-    direction_deg: float = 90.0
-    height_mm: float | None = Field(None, description="step height; negative steps down")
+    point_m: tuple[_Place, _Place] = (0.0, 0.0)
+    direction_deg: float = Field(90.0, ge=-360.0, le=360.0)
+    height_mm: float | None = Field(None, ge=-50.0, le=50.0,
+                                    description="step height; negative steps down")
     angle_deg: float | None = Field(None, description="crease angle; negative bends down")
 
     @model_validator(mode="after")
@@ -47,66 +55,79 @@ class Discontinuity(_Model):
 class FrictionPatch(_Model):
     """A disc of higher friction (e.g. a rough or sticky spot) on the surface."""
 
-    center_m: tuple[float, float]
-    radius_m: float = Field(gt=0)
-    friction: float = Field(ge=0)
+    center_m: tuple[_Place, _Place]
+    radius_m: float = Field(gt=0, le=1.0)
+    friction: float = Field(ge=0, le=3.0, description="Coulomb μ (rubber on steel ≈ 1)")
 
 
 class Marks(_Model):
     """Four grey marks at the corners of a square on the surface (visual features)."""
 
-    center_m: tuple[float, float]
-    spacing_m: float = Field(0.1, gt=0, description="side of the square")
-    size_m: float = Field(0.012, gt=0, description="diameter of each mark")
+    center_m: tuple[_Place, _Place]
+    spacing_m: float = Field(0.1, gt=0, le=1.0, description="side of the square")
+    size_m: float = Field(0.012, gt=0, le=0.1, description="diameter of each mark")
     grey: int = Field(15, ge=0, le=255, description="grey level, darker than the surface")
+
+    @model_validator(mode="after")
+    def _apart(self) -> Marks:
+        if self.size_m >= self.spacing_m:
+            raise FieldError(("size_m",), f"must be smaller than spacing_m ({self.spacing_m:g}):"
+                             " the marks would overlap")
+        return self
 
 
 class Surface(_Model):
     discontinuity: Discontinuity
-    stiffness_n_per_m: float = Field(20000.0, gt=0)
-    damping_n_s_per_m: float = Field(0.0, ge=0)
-    friction: float = Field(0.2, ge=0)
-    patches: list[FrictionPatch] = []
+    stiffness_n_per_m: float = Field(20000.0, gt=0, le=1e8)
+    damping_n_s_per_m: float = Field(0.0, ge=0, le=1e6)
+    friction: float = Field(0.2, ge=0, le=3.0)
+    patches: list[FrictionPatch] = Field([], max_length=100)
     shade: int = Field(50, ge=0, le=255, description="grey level of the bare surface (< 70)")
 
 
 class ForceNoise(_Model):
-    std_n: float = Field(0.2, ge=0, description="white noise per force axis")
-    torque_std_nm: float = Field(0.005, ge=0)
-    bias_n: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    std_n: float = Field(0.2, ge=0, le=100.0, description="white noise per force axis")
+    torque_std_nm: float = Field(0.005, ge=0, le=10.0)
+    bias_n: tuple[_Force, _Force, _Force] = (0.0, 0.0, 0.0)
     stick_slip_n: float = Field(
-        1.5, ge=0, description="peak f_z disturbance of stick-slip per unit friction excess")
-    stick_slip_hz: float = Field(25.0, gt=0)
+        1.5, ge=0, le=100.0,
+        description="peak f_z disturbance of stick-slip per unit friction excess")
+    stick_slip_hz: float = Field(25.0, gt=0, le=5000.0, description="below the F/T Nyquist")
 
 
 class ToolPath(_Model):
     """The planned tool-tip path on the base plane, travelled at `speed_mps`."""
 
-    start_m: tuple[float, float]
-    end_m: tuple[float, float]
-    speed_mps: float = Field(0.01, gt=0)
-    settle_s: float = Field(0.5, ge=0, description="time in contact before moving")
+    start_m: tuple[_Place, _Place]
+    end_m: tuple[_Place, _Place]
+    speed_mps: float = Field(0.01, ge=1e-4, le=1.0)
+    settle_s: float = Field(0.5, ge=0, le=60.0, description="time in contact before moving")
 
     @model_validator(mode="after")
     def _distinct(self) -> ToolPath:
-        if math.dist(self.start_m, self.end_m) < 1e-6:
+        length = math.dist(self.start_m, self.end_m)
+        if length < 1e-6:
             raise ValueError("start_m and end_m must differ")
+        if self.settle_s + length / self.speed_mps > MAX_PATH_S:
+            raise FieldError(("speed_mps",), f"the path of {length:g} m would take more than "
+                             f"{MAX_PATH_S:g} s")
         return self
 
 
 class Scenario(_Model):
-    name: str = "scenario"
-    seed: int = 0
+    name: str = Field("scenario", max_length=128)
+    seed: int = Field(0, ge=0, le=SEED_MAX)
     surface: Surface
     marks: Marks
     path: ToolPath
     noise: ForceNoise = ForceNoise()
-    robot_base_m: tuple[float, float, float] = Field(
+    robot_base_m: tuple[_Place, _Place, _Place] = Field(
         (-0.6, 0.0, 0.0), description="world position of the robot base (level)")
-    contact_force_n: float = Field(10.0, gt=0, description="desired contact force F_d")
-    image_noise_std: float = Field(2.0, ge=0, description="camera pixel noise (grey levels)")
+    contact_force_n: float = Field(10.0, gt=0, le=500.0, description="desired contact force F_d")
+    image_noise_std: float = Field(2.0, ge=0, le=255.0,
+                                   description="camera pixel noise (grey levels)")
     match_distance_mm: float = Field(
-        10.0, gt=0, description="a detection within this distance of the truth is a TP")
+        10.0, gt=0, le=1000.0, description="a detection within this distance of the truth is a TP")
 
     # -- derived ---------------------------------------------------------------------------
     @property
