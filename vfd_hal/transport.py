@@ -35,6 +35,8 @@ import ipaddress
 import itertools
 import json
 import logging
+import re
+import socket
 import struct
 import threading
 import weakref
@@ -43,16 +45,16 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import zenoh
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, model_validator
 
 from vfd_hal import codec
 from vfd_hal.errors import VfdError
+from vfd_hal.validation import FieldError
 
 log = logging.getLogger(__name__)
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 _ATTACHMENT = struct.Struct("<qQ")
-_LOCAL_PROTOCOLS = ("unixsock-stream", "unixpipe", "vsock")  # never leave the host
 _bus_ids = itertools.count(1)
 
 
@@ -83,58 +85,114 @@ def alive_key(cell: str, node: str) -> str:
 # --------------------------------------------------------------------------- config
 
 
-def _endpoint_is_local(endpoint: str) -> bool:
+# zenoh 1.x link protocols (zenoh-link's ALL_SUPPORTED_LINKS): those with <host>:<port>,
+# those local to the host, and those that reach another machine whatever their address.
+_IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+_HOST_PROTOCOLS = ("unixsock-stream", "unixpipe")
+_LEAVES = {"vsock": "vsock reaches virtual machines (VMADDR_CID_ANY is not loopback)",
+           "serial": "a serial line reaches another machine"}
+_OTHER_PROTOCOLS = tuple(_LEAVES)
+MAX_ENDPOINTS = 16
+
+
+def check_endpoint(endpoint: str, allow_remote: bool = False) -> str:
+    """`endpoint` if it is a well-formed zenoh endpoint this cell may use; else ValueError.
+
+    `<protocol>/<address>[?<metadata>][#<config>]`: the protocol one zenoh knows; for
+    tcp/udp/tls/quic/ws the address is `host:port` with a port in 1–65535 and, without
+    `allow_remote`, a loopback host (127.0.0.0/8, ::1, or `localhost` when it resolves only
+    to those); unixsock-stream and unixpipe name a local path; vsock and serial leave the
+    host, so they need `allow_remote`. Multicast addresses are refused always.
+    """
+    if not isinstance(endpoint, str) or not endpoint or len(endpoint) > 256 or \
+            any(c.isspace() or not c.isprintable() for c in endpoint):
+        raise ValueError(f"endpoint {endpoint!r} must be 1–256 printable characters, no spaces")
     proto, sep, rest = endpoint.partition("/")
-    if not sep or not rest:
+    address = rest.split("#", 1)[0].split("?", 1)[0]
+    if not sep or not address:
         raise ValueError(f"endpoint {endpoint!r} is not <protocol>/<address> "
                          "(e.g. tcp/127.0.0.1:7447)")
-    if proto in _LOCAL_PROTOCOLS:
-        return True
-    address = rest.split("?", 1)[0].split("#", 1)[0]
+    known = _IP_PROTOCOLS + _HOST_PROTOCOLS + _OTHER_PROTOCOLS
+    if proto not in known:
+        raise ValueError(f"endpoint {endpoint!r}: unknown protocol {proto!r} "
+                         f"(zenoh knows {', '.join(known)})")
+    if proto in _HOST_PROTOCOLS:
+        return endpoint
+    if proto in _OTHER_PROTOCOLS:
+        if not allow_remote:
+            raise ValueError(f"endpoint {endpoint!r}: {_LEAVES[proto]}; it needs "
+                             "`allow_remote: true`")
+        return endpoint
     host, colon, port = address.rpartition(":")
-    if not colon or not port.isdigit():
-        raise ValueError(f"endpoint {endpoint!r} has no port (e.g. tcp/127.0.0.1:7447)")
-    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
-    if host == "localhost":
-        return True
+    if not colon or not re.fullmatch(r"[0-9]{1,5}", port) or not host:
+        raise ValueError(f"endpoint {endpoint!r} has no port: {proto} needs <host>:<port> "
+                         "(e.g. tcp/127.0.0.1:7447)")
+    if not 1 <= int(port) <= 65535:
+        raise ValueError(f"endpoint {endpoint!r}: port {port} is not in 1–65535")
+    bracketed = host.startswith("[") and host.endswith("]")
+    host = host[1:-1] if bracketed else host
     try:
-        return ipaddress.ip_address(host).is_loopback
+        ip = ipaddress.ip_address(host)
     except ValueError:
-        return False  # a host name: could be anywhere
+        ip = None
+        if bracketed or not _HOSTNAME.match(host):
+            raise ValueError(f"endpoint {endpoint!r}: {host!r} is not an IP address or a "
+                             "host name") from None
+    else:
+        if ip.version == 6 and not bracketed:
+            raise ValueError(f"endpoint {endpoint!r}: write an IPv6 address in brackets, "
+                             f"e.g. {proto}/[{host}]:{port}")
+        if ip.is_multicast:
+            raise ValueError(f"endpoint {endpoint!r}: multicast addresses are not allowed")
+    if allow_remote:
+        return endpoint
+    if ip is not None and ip.is_loopback:
+        return endpoint
+    if ip is None and host.lower() == "localhost" and _resolves_to_loopback(host):
+        return endpoint
+    why = " (a host name other than localhost may resolve to any host)" if ip is None else ""
+    raise ValueError(f"endpoint {endpoint!r} is not loopback{why}; reaching other hosts "
+                     "needs `allow_remote: true`")
+
+
+_HOSTNAME = re.compile(r"^(?=.{1,253}$)[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?"
+                       r"(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*\.?$")
+
+
+def _resolves_to_loopback(host: str) -> bool:
+    """`localhost` is loopback by RFC 6761, unless /etc/hosts says otherwise."""
+    try:
+        infos = socket.getaddrinfo(host, None, proto=socket.IPPROTO_TCP)
+    except OSError:
+        return False
+    return bool(infos) and all(
+        ipaddress.ip_address(info[4][0].split("%", 1)[0]).is_loopback for info in infos)
 
 
 class TransportConfig(BaseModel):
     """The `transport:` section of a cell config.
 
-    `listen`/`connect` are zenoh endpoints. There is deliberately no key for scouting or
-    gossip: they are always off.
+    `listen`/`connect` are zenoh endpoints (`check_endpoint`). There is deliberately no key
+    for scouting or gossip: they are always off.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     mode: Literal["peer", "client"] = "peer"
-    listen: list[str] = Field(default_factory=list)
-    connect: list[str] = Field(default_factory=list)
-    allow_remote: bool = False
-
-    @field_validator("listen", "connect")
-    @classmethod
-    def _parse(cls, v: list[str]) -> list[str]:
-        for e in v:
-            _endpoint_is_local(e)  # raises on a malformed endpoint
-        return v
+    listen: list[str] = Field(default_factory=list, max_length=MAX_ENDPOINTS)
+    connect: list[str] = Field(default_factory=list, max_length=MAX_ENDPOINTS)
+    allow_remote: StrictBool = False
 
     @model_validator(mode="after")
-    def _loopback_only(self) -> TransportConfig:
-        if not self.allow_remote:
-            for field in ("listen", "connect"):
-                for e in getattr(self, field):
-                    if not _endpoint_is_local(e):
-                        raise ValueError(
-                            f"{field}: endpoint {e!r} is not loopback; reaching other hosts "
-                            "needs `allow_remote: true`")
+    def _check_endpoints(self) -> TransportConfig:
+        for field in ("listen", "connect"):
+            for i, e in enumerate(getattr(self, field)):
+                try:
+                    check_endpoint(e, self.allow_remote)
+                except ValueError as exc:
+                    raise FieldError((field, i), str(exc)) from None
         if self.mode == "client" and not self.connect:
-            raise ValueError("mode client needs at least one `connect` endpoint")
+            raise FieldError(("connect",), "mode client needs at least one `connect` endpoint")
         return self
 
     def zenoh_config(self) -> zenoh.Config:

@@ -9,7 +9,7 @@ from pathlib import Path
 def add_parser(sub) -> None:
     p = sub.add_parser("run", help="run a cell config (mock, sim, hil or the real cell)")
     p.add_argument("config", help="cell config YAML (e.g. configs/mock.yaml)")
-    p.add_argument("--duration", type=float, default=None, metavar="S",
+    p.add_argument("--duration", type=_duration, default=None, metavar="S",
                    help="seconds to run (default: the config's duration_s or the scenario's path)")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="write DIR/summary.json and plots (default: runs/<config name>)")
@@ -30,12 +30,44 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _duration(text: str) -> float:
+    """--duration: seconds, finite, in (0, MAX_DURATION_S] like the config's duration_s."""
+    import argparse
+    import math
+
+    from vfd_hal.config import MAX_DURATION_S
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and 0 < value <= MAX_DURATION_S):
+        raise argparse.ArgumentTypeError(f"{text} is not in (0, {MAX_DURATION_S:g}] s")
+    return value
+
+
+def _check_endpoints(args, allow_remote: bool) -> None:
+    """--listen/--connect as the config's own endpoints are checked; errors name the option."""
+    from vfd_hal.errors import ConfigError
+    from vfd_hal.transport import MAX_ENDPOINTS, check_endpoint
+
+    for option, endpoints in (("--listen", args.listen), ("--connect", args.connect)):
+        if len(endpoints or ()) > MAX_ENDPOINTS:
+            raise ConfigError(f"{option}: at most {MAX_ENDPOINTS} endpoints")
+        for endpoint in endpoints or ():
+            try:
+                check_endpoint(endpoint, allow_remote)
+            except ValueError as exc:
+                raise ConfigError(f"{option}: {exc}") from None
+
+
 def run(args) -> int:
     from vfd_hal.config import load_config
     from vfd_hal.runtime.report import print_report
     from vfd_hal.runtime.runner import CellRun, write_outputs
 
     loaded = load_config(args.config)
+    _check_endpoints(args, loaded.model.transport.allow_remote)
     out = Path(args.out) if args.out else Path("runs") / Path(args.config).stem
     if args.record:
         out.mkdir(parents=True, exist_ok=True)
