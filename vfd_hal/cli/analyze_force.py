@@ -15,14 +15,17 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import math
+from array import array
 from pathlib import Path
 
 import numpy as np
 
 from vfd_hal.errors import InputError
 from vfd_hal.fusion.force import ForceAnalysis, ForceDetectorConfig, analyze_record
+from vfd_hal.validation import read_regular_file
 
 WRENCH_COLUMNS = ("fx", "fy", "fz", "tx", "ty", "tz")
 
@@ -35,9 +38,19 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _positive_finite(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text} is not a finite number > 0")
+    return value
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", help="CSV file (header: t,fz or t,fx,fy,fz,tx,ty,tz)")
-    p.add_argument("--threshold", type=float, default=None, metavar="U",
+    p.add_argument("--threshold", type=_positive_finite, default=None, metavar="U",
                    help="GLR threshold U (default 1000)")
     p.add_argument("--axes", choices=("z", "xyz"), default="z",
                    help="forces to filter (xyz needs fx, fy columns)")
@@ -48,23 +61,69 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plot", metavar="OUT.png", help="plot f_z and GLR vs time with U")
 
 
+MAX_CSV_BYTES = 64 << 20  # 64 MiB: about a million wrench rows, 17 min at 1 kHz
+
+
 def read_force_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
-    """(t, forces, names): forces is (N, 1) [fz] or (N, 6) [fx..tz]. InputError if malformed."""
+    """(t, forces, names): forces is (N, 1) [fz] or (N, 6) [fx..tz]. InputError if malformed.
+
+    Only a regular file of at most MAX_CSV_BYTES is read (not a FIFO, /dev/zero, …)."""
     path = str(path)
+    raw = read_regular_file(path, MAX_CSV_BYTES, lambda msg: InputError(f"{path}: cannot read: "
+                                                                         f"{msg}"))
     try:
-        with open(path, newline="", encoding="utf-8") as fh:
-            rows = list(enumerate(csv.reader(fh), start=1))
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: cannot read: {exc}") from exc
-    rows = [(n, r) for n, r in rows if any(c.strip() for c in r)]
-    if not rows:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = raw.count(b"\n", 0, exc.start) + 1
+        raise InputError(f"{path}:{line}: not UTF-8 text (byte 0x{raw[exc.start]:02x})") from None
+    del raw
+    reader = csv.reader(io.StringIO(text, newline=""))
+    header: list[str] | None = None
+    values, lines = array("d"), array("q")  # samples row by row; their line numbers
+    try:
+        for r in reader:
+            n = reader.line_num
+            if not any(c.strip() for c in r):
+                continue
+            if header is None:
+                header, hline = r, n
+                names, wanted, cols = _columns(path, hline, header)
+                continue
+            if len(r) != len(names):
+                raise InputError(f"{path}:{n}: {len(r)} cells, header has {len(names)}")
+            for j, c in enumerate(cols):
+                cell = r[c].strip()
+                try:
+                    v = float(cell)
+                except ValueError:
+                    raise InputError(f"{path}:{n}: column {wanted[j]}: not a number: "
+                                     f"{cell[:40]!r}") from None
+                if not math.isfinite(v):
+                    raise InputError(f"{path}:{n}: column {wanted[j]}: not finite: {cell!r}")
+                values.append(v)
+            lines.append(n)
+    except csv.Error as exc:  # e.g. a field larger than csv.field_size_limit()
+        raise InputError(f"{path}:{reader.line_num}: not CSV: {exc}") from None
+    if header is None:
         raise InputError(f"{path}: empty file (expected a header t,fz or t,fx,fy,fz,tx,ty,tz)")
-    hline, header = rows[0]
+    data = np.frombuffer(values, dtype=np.float64).reshape(-1, len(wanted))
+    if len(data) < 3:
+        raise InputError(f"{path}: {len(data)} data rows, need at least 3")
+    bad = np.flatnonzero(np.diff(data[:, 0]) <= 0)
+    if bad.size:
+        n = lines[int(bad[0]) + 1]
+        raise InputError(f"{path}:{n}: t = {data[bad[0] + 1, 0]!r} is not after the previous "
+                         f"t = {data[bad[0], 0]!r} (time must increase strictly)")
+    return data[:, 0], data[:, 1:], wanted[1:]
+
+
+def _columns(path: str, hline: int, header: list[str]):
+    """(names, wanted columns, their indices) from the header row."""
     names = [c.strip().lower() for c in header]
     if "t" not in names or "fz" not in names:
         missing = [c for c in ("t", "fz") if c not in names]
         raise InputError(f"{path}:{hline}: missing column(s) {', '.join(missing)} "
-                         f"in header {header}")
+                         f"in header {header[:20]}")
     if any(c in names for c in WRENCH_COLUMNS if c != "fz"):
         absent = [c for c in WRENCH_COLUMNS if c not in names]
         if absent:
@@ -73,29 +132,7 @@ def read_force_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray, tuple[str,
         wanted = ("t",) + WRENCH_COLUMNS
     else:
         wanted = ("t", "fz")
-    cols = [names.index(c) for c in wanted]
-    data = np.empty((len(rows) - 1, len(wanted)))
-    for i, (n, r) in enumerate(rows[1:]):
-        if len(r) != len(names):
-            raise InputError(f"{path}:{n}: {len(r)} cells, header has {len(names)}")
-        for j, c in enumerate(cols):
-            cell = r[c].strip()
-            try:
-                v = float(cell)
-            except ValueError:
-                raise InputError(f"{path}:{n}: column {wanted[j]}: not a number: "
-                                 f"{cell!r}") from None
-            if not math.isfinite(v):
-                raise InputError(f"{path}:{n}: column {wanted[j]}: not finite: {cell!r}")
-            data[i, j] = v
-    if len(data) < 3:
-        raise InputError(f"{path}: {len(data)} data rows, need at least 3")
-    bad = np.flatnonzero(np.diff(data[:, 0]) <= 0)
-    if bad.size:
-        n = rows[int(bad[0]) + 2][0]
-        raise InputError(f"{path}:{n}: t = {data[bad[0] + 1, 0]!r} is not after the previous "
-                         f"t = {data[bad[0], 0]!r} (time must increase strictly)")
-    return data[:, 0], data[:, 1:], wanted[1:]
+    return names, wanted, [names.index(c) for c in wanted]
 
 
 def _document(path: str, t: np.ndarray, res: ForceAnalysis) -> dict:

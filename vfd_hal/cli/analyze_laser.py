@@ -12,13 +12,13 @@ Pixels: x to the right, y down, origin at the top-left pixel's centre.
 from __future__ import annotations
 
 import json
-import os
 
 import cv2
 import numpy as np
 
 from vfd_hal.errors import InputError
 from vfd_hal.fusion.light import StructuredLightDetector, overlay
+from vfd_hal.validation import read_regular_file
 
 
 def add_parser(sub) -> None:
@@ -30,13 +30,14 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
+MAX_IMAGE_BYTES = 64 << 20  # 64 MiB; only a regular file is read (not a FIFO, /dev/zero, …)
+
+
 def load_gray(path: str) -> np.ndarray:
     """Read an image as mono8, or raise InputError naming the file and the problem."""
-    if not os.path.exists(path):
-        raise InputError(f"{path}: no such file")
-    if os.path.isdir(path):
-        raise InputError(f"{path}: is a directory, not an image")
-    img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    data = read_regular_file(path, MAX_IMAGE_BYTES, lambda msg: InputError(f"{path}: {msg}"))
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED) \
+        if data else None
     if img is None:
         raise InputError(f"{path}: not a readable image (unknown format or corrupt data)")
     if img.dtype != np.uint8:
