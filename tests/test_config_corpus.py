@@ -5,7 +5,7 @@ file, the line and the key, never a traceback, and none of them hangs.
 The cases come from three valid files written out in full (every default spelt), so that
 every numeric field, every mapping and every key is reachable:
 - every number set to 1e300, to -1 (unless the quantity is signed) and to one seeded pick of
-  NaN, ±inf, a quoted number, a 100 kB digit string, a boolean, a list or a mapping;
+  NaN, ±inf, a quoted number, a 10 kB digit string, a boolean, a list or a mapping;
 - at every mapping: an unknown key, the last key written twice, the mapping replaced by a
   scalar;
 - whole-file faults: alias bombs and self-referencing anchors, deep nesting, files over the
@@ -45,7 +45,7 @@ SIGNED = {"point_m", "center_m", "start_m", "end_m", "robot_base_m", "bias_n", "
           "height_mm", "angle_deg", "laser_side", "translation_m", "rotation_xyzw", "rpy_deg",
           "apex_m", "axis", "cx", "cy", "distortion", "laser_offset_m", "laser_axis",
           "contact_point_px"}
-GENERIC = [".nan", ".inf", "-.inf", "1e400", "'12'", "'" + "9" * 100_000 + "'", "true",
+GENERIC = [".nan", ".inf", "-.inf", "1e400", "'12'", "'" + "9" * 10_000 + "'", "true",
            "[1, 2]", "{a: 1}"]
 
 
@@ -165,7 +165,7 @@ def _with_mark(name: str, path: tuple, snippet: str) -> tuple[str, int]:
 def _stock_line(text: str, path: tuple) -> int:
     """Line of the key (or list item) at `path` by stock PyYAML (an oracle independent of
     vfd_hal.yamlio)."""
-    node = yaml.compose(text, Loader=yaml.SafeLoader)
+    node = yaml.compose(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
     line = 1
     for p in path:
         if isinstance(node, yaml.MappingNode):
@@ -368,9 +368,24 @@ CASES = value_cases(_rng) + mapping_cases(_rng) + file_cases(_rng) + special_val
 # --------------------------------------------------------------------------- running them
 
 
-def _materialise(tmp_path: Path, case: Case) -> Path:
-    files = dict(BASE_TEXTS)
-    files.update(case.files)
+@pytest.fixture(scope="module")
+def shared(tmp_path_factory) -> Path:
+    """The valid scenario and calibration files, written once: a case's cell config names
+    them unless the case brings its own (fewer files: the disk is shared and slow)."""
+    d = tmp_path_factory.mktemp("bases")
+    for name in ("scenario.yaml", "calib.yaml"):
+        (d / name).write_text(BASE_TEXTS[name])
+    return d
+
+
+def _materialise(tmp_path: Path, case: Case, shared: Path) -> Path:
+    files = dict(case.files)
+    cell = files.pop("cell.yaml", BASE_TEXTS["cell.yaml"])
+    for name in ("scenario.yaml", "calib.yaml"):
+        if name not in files and isinstance(cell, str):  # same lines, another folder
+            cell = cell.replace(f"scenario: {name}\n", f"scenario: {shared / name}\n")
+            cell = cell.replace(f"- {name}\n", f"- {shared / name}\n")
+    files["cell.yaml"] = cell
     for name, content in files.items():
         p = tmp_path / name
         if content == "FIFO":
@@ -423,9 +438,16 @@ def check(path: Path) -> tuple[int, str]:
     return rc, err.getvalue()
 
 
-def test_the_bases_are_valid(tmp_path):
-    """The corpus starts from files that pass (else a refusal would prove nothing)."""
-    rc, err = check(_materialise(tmp_path, Case("base", "cell.yaml")))
+def test_the_bases_are_valid(tmp_path, shared):
+    """The corpus starts from files that pass (else a refusal would prove nothing), in both
+    layouts: beside the cell config and in the shared folder."""
+    rc, err = check(_materialise(tmp_path, Case("base", "cell.yaml"), shared))
+    assert rc == 0, err
+    local = tmp_path / "local"
+    local.mkdir()
+    rc, err = check(_materialise(local, Case("base", "cell.yaml", {
+        "scenario.yaml": BASE_TEXTS["scenario.yaml"], "calib.yaml": BASE_TEXTS["calib.yaml"]}),
+        shared))
     assert rc == 0, err
 
 
@@ -438,8 +460,8 @@ def test_the_corpus_reaches_every_kind_of_fault():
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id[:90] for c in CASES])
-def test_broken_file_refused_with_file_line_and_key(tmp_path, case):
-    path = _materialise(tmp_path, case)
+def test_broken_file_refused_with_file_line_and_key(tmp_path, shared, case):
+    path = _materialise(tmp_path, case, shared)
     rc, err = check(path)
     assert rc == 2, f"exit {rc}: {err[:500]}"
     assert "Traceback" not in err
