@@ -245,6 +245,36 @@ def test_cross_checks_and_bounds(tmp_path, extra, key, words):
     assert info.value.line == expected
 
 
+def _numeric(annotation) -> bool:
+    import typing
+
+    if annotation is bool:
+        return False
+    if annotation in (int, float):
+        return True
+    return any(_numeric(a) for a in typing.get_args(annotation) if a is not Ellipsis)
+
+
+def test_every_number_of_the_sub_sections_has_a_bound():
+    """A field added to the detector's or the controller's models needs its cell bound."""
+    from vfd_hal import config
+    from vfd_hal.control.visual_force import ControlConfig
+    from vfd_hal.fusion.force import ForceDetectorConfig
+    from vfd_hal.fusion.gate import GateConfig
+    from vfd_hal.fusion.light import LightConfig
+
+    for model, bounds in ((ControlConfig, config.CONTROL_BOUNDS),
+                          (ForceDetectorConfig, config.FORCE_BOUNDS),
+                          (GateConfig, config.GATE_BOUNDS), (LightConfig, config.LIGHT_BOUNDS)):
+        numeric = {n for n, f in model.model_fields.items() if _numeric(f.annotation)}
+        assert numeric == set(bounds), model.__name__
+        for name, (low, high) in bounds.items():
+            assert low < high, name
+            default = model.model_fields[name].default
+            for v in default if isinstance(default, (list, tuple)) else [default]:
+                assert v is None or low <= v <= high, (model.__name__, name, v)
+
+
 def test_limits_at_their_bounds_are_accepted(tmp_path):
     cfg = load_config(_good(tmp_path, "seed: 4294967295\nduration_s: 3600\n"
                                       "controller: {rate_hz: 10000}\n"

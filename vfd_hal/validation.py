@@ -50,7 +50,7 @@ def check_bounds(model: BaseModel, bounds: Bounds, prefix: tuple = ()) -> None:
     """FieldError at the first field of `model` (or element of a list/tuple field) outside
     its inclusive [low, high] in `bounds`; None values are skipped. NaN is never inside."""
     for name, (low, high) in bounds.items():
-        value = getattr(model, name)
+        value = getattr(model, name, None)  # a table entry for a removed field: tests catch it
         items = list(enumerate(value)) if isinstance(value, (list, tuple)) else [(None, value)]
         for i, x in items:
             if x is not None and not low <= x <= high:
