@@ -80,7 +80,8 @@ class RigidTransform(_Model):
             _finite(self.rotation_xyzw, "rotation_xyzw")
             n = float(np.linalg.norm(self.rotation_xyzw))
             if abs(n - 1.0) > 1e-3:
-                raise ValueError(f"rotation_xyzw must be a unit quaternion (norm {n:.4f})")
+                raise FieldError(("rotation_xyzw",),
+                                 f"must be a unit quaternion (norm {n:.4f})")
         if self.rpy_deg is not None:
             _finite(self.rpy_deg, "rpy_deg")
         return self

@@ -72,6 +72,7 @@ GATE_BOUNDS: Bounds = {
 }
 LIGHT_BOUNDS: Bounds = {
     "blur_ksize": (1, 255), "blur_sigma": (0.0, 255.0), "threshold": (0, 254),
+    "min_contrast": (1, 254),
     "min_contour_px": _COUNT, "dp_epsilon_px": _PX, "min_polyline_points": _COUNT,
     "min_ring_extent_px": _PX, "tangent_step": (1, 10_000), "baseline_halfwidth": (2, 10_000),
     "corner_excess_deg": (0.0, 360.0), "nms_radius": (1, 10_000),
@@ -144,6 +145,11 @@ class ControllerConfig(_Model):
         32, ge=1, le=254, description="the grey marks are the blobs darker than this")
     realtime: RealtimeConfig = RealtimeConfig()
 
+    @model_validator(mode="after")
+    def _bounds(self) -> ControllerConfig:
+        check_bounds(self.control, CONTROL_BOUNDS, ("control",))
+        return self
+
 
 class SupervisorConfig(_Model):
     """How a wall-clock run is split into processes and supervised."""
@@ -163,11 +169,6 @@ class SupervisorConfig(_Model):
         "$VFD_KEYS_DIR/<cell> or ~/.local/share/vfd/keys/<cell>")
     listen: str = Field("tls/127.0.0.1:0", description="the supervisor's router endpoint "
                         "(port 0: a free port, passed to the node processes)")
-
-    @model_validator(mode="after")
-    def _bounds(self) -> ControllerConfig:
-        check_bounds(self.control, CONTROL_BOUNDS, ("control",))
-        return self
 
 
 class SafetyConfig(_Model):

@@ -289,6 +289,30 @@ def _message(err: dict) -> str:
     return msg
 
 
+def _data_path(data: Any, loc: tuple) -> tuple:
+    """The part of a pydantic error location that names keys of the data: pydantic adds
+    the member tried of a union (`int`, `literal['auto']`) which is no key of the file."""
+    out, node = [], data
+    for part in loc:
+        if isinstance(node, dict) and part in node:
+            node = node[part]
+        elif isinstance(node, list | tuple) and isinstance(part, int) and 0 <= part < len(node):
+            node = node[part]
+        elif isinstance(node, dict | list | tuple):
+            if isinstance(node, dict) and isinstance(part, str) and not _is_union_tag(part):
+                out.append(part)  # a missing required key: still the right path
+            continue
+        else:
+            continue
+        out.append(part)
+    return tuple(out)
+
+
+def _is_union_tag(part: str) -> bool:
+    return ("[" in part and part.endswith("]")) or part in (
+        "int", "float", "str", "bool", "list", "dict", "tuple", "none", "function-after")
+
+
 def validate(model: type[M], data: Any, locator: Locator, file: str | Path | None,
              prefix: tuple = ()) -> M:
     """Validate `data` into `model`; on failure raise ConfigError with file, line and key."""
@@ -307,7 +331,7 @@ def validate(model: type[M], data: Any, locator: Locator, file: str | Path | Non
         err = exc.errors()[0]
         more = exc.error_count() - 1
         suffix = f" (and {more} more error{'s' if more > 1 else ''})" if more else ""
-        loc, message = prefix + tuple(err["loc"]), _message(err)
+        loc, message = prefix + _data_path(data, tuple(err["loc"])), _message(err)
         origin = err.get("ctx", {}).get("error")
         if isinstance(origin, FieldError):
             loc, message = loc + origin.loc, str(origin)
