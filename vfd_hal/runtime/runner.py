@@ -246,7 +246,7 @@ class CellRun:
         if self.record_path is not None:
             from vfd_hal.recording import BagRecorder
 
-            self.bag = BagRecorder(self.bus.session, c, self.record_path)
+            self.bag = BagRecorder(self.bus.session, c, self.record_path, config=self.loaded)
         if self.only_node is None:
             self.recorder.attach(self.bus, c)
             for node in self.nodes.values():
