@@ -156,6 +156,10 @@ class CellRun:
         self.progress = Progress(enabled=progress)
         self.bus: Bus | None = None
         self.nodes: dict[str, Node] = {}
+        # called with this run once it is built, before the first step (e.g. a live view);
+        # each may return an object whose close() is called once the run has stopped
+        self.on_built: list = []
+        self._attached: list = []
 
     # -- building --------------------------------------------------------------------------
     def _transport(self, listen: list[str] | None, connect: list[str] | None):
@@ -273,7 +277,11 @@ class CellRun:
     def run(self) -> dict[str, Any]:
         try:
             self.build()
+            for hook in self.on_built:
+                if (attached := hook(self)) is not None:
+                    self._attached.append(attached)
         except BaseException:
+            self._close_attached()
             if self.bus is not None:
                 self.bus.close()
             raise
@@ -323,9 +331,15 @@ class CellRun:
         wall = time.perf_counter() - wall0
         if self.bag is not None:
             self.bag.close()
+        self._close_attached()
         summary = self.summary(wall, interrupted)
         self.bus.close()
         return summary
+
+    def _close_attached(self) -> None:
+        for a in self._attached:
+            a.close()
+        self._attached = []
 
     def shutdown(self) -> None:
         """Arm first (stop and hold), then the laser (off), then everything else."""
