@@ -22,7 +22,7 @@ from tests.runcell import mock_cell
 from vfd_hal.cli.main import main
 from vfd_hal.config import load_config
 from vfd_hal.errors import VfdError
-from vfd_hal.recording import BagInfo, _typestore, read_bag, restore_config, scan_bag
+from vfd_hal.recording import BagInfo, read_bag, restore_config, scan_bag, typestore
 
 
 def test_a_recorded_run_opens_as_a_ros2_bag(tmp_path):
@@ -31,7 +31,7 @@ def test_a_recorded_run_opens_as_a_ros2_bag(tmp_path):
     s = cell.run()
     assert s["status"] == "ok"
     assert s["recording"]["messages"] > 1500
-    store = _typestore()
+    store = typestore()
     with Reader(tmp_path / "bag") as bag:
         counts = {c.topic: (c.msgtype, c.msgcount) for c in bag.connections}
         assert counts["/vfd/cell1/ft/wrench"] == ("geometry_msgs/msg/WrenchStamped", 501)
@@ -98,7 +98,7 @@ def test_a_bag_killed_mid_run_is_readable_and_repairable(tmp_path):
     assert stamps == [k * 1_000_000 for k in range(len(stamps))]
     fixed = tmp_path / "fixed"
     assert main(["bag", "repair", str(bag), "--out", str(fixed)]) == 0
-    store = _typestore()
+    store = typestore()
     with Reader(fixed) as r:  # now a complete rosbag2 that rosbags opens
         assert r.message_count == info.messages
         conns = [c for c in r.connections if c.topic == "/vfd/cell1/ft/wrench"]

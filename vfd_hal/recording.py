@@ -42,14 +42,14 @@ if TYPE_CHECKING:
     from vfd_hal.config import LoadedConfig
 
 _TIME = struct.Struct("<iI")
-_SKIP = ("/clock/", "/alive/")  # lockstep bookkeeping, not data
+SKIP_KEYS = ("/clock/", "/alive/")  # lockstep bookkeeping, not data
 CHUNK_BYTES = 256 * 1024  # a crash loses at most the chunk being filled
 FLUSH_S = 0.5  # ... and at most this much of the run's wall time
 CONFIG_METADATA = "vfd.config"
 REORDER_WINDOW_NS = 2_000_000_000  # read-ahead that puts messages back in stamp order
 
 
-def _typestore():
+def typestore():
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     store = get_typestore(Stores.ROS2_HUMBLE)
@@ -146,7 +146,7 @@ class BagWriter:
         self.path = Path(path)
         if self.path.exists():
             raise VfdError(f"recording: {self.path} exists already (a bag is a new folder)")
-        self._store = _typestore()
+        self._store = typestore()
         self._writer = _bag_writer(self.path)
         self._writer.open()
         self._connections: dict[str, object] = {}
@@ -212,7 +212,7 @@ class BagRecorder:
 
     def _on_sample(self, sample) -> None:
         key = str(sample.key_expr)
-        if any(s in key for s in _SKIP):
+        if any(s in key for s in SKIP_KEYS):
             return
         type_name = str(sample.encoding).partition(";")[2]  # "application/cdr;<type>"
         if type_name not in codec.MESSAGE_TYPES:
