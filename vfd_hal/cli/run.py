@@ -17,6 +17,9 @@ def add_parser(sub) -> None:
     p.add_argument("--record", action="store_true",
                    help="record every message as a ROS 2 bag (MCAP) in DIR/bag")
     p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.add_argument("--view", nargs="?", type=int, const=8765, default=None, metavar="PORT",
+                   help="serve a live view (Foxglove WebSocket) on 127.0.0.1:PORT (default "
+                        "8765) while the run runs")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--node", default=None, metavar="NAME",
                    help="run only this node here; the others run in another process")
@@ -43,6 +46,10 @@ def run(args) -> int:
                    remote=tuple(args.remote), progress=not args.quiet,
                    listen=args.listen, connect=args.connect,
                    record=out / "bag" if args.record else None)
+    if args.view is not None:
+        from vfd_hal.viz.live import view_on_build
+
+        view_on_build(cell, args.view)
     print(f"vfd run {args.config}: cell {loaded.model.cell}, clock {loaded.model.clock}, "
           f"{cell.duration_s:g} s", file=sys.stderr)
     summary = cell.run()
