@@ -14,7 +14,8 @@ import sys
 from vfd_hal.errors import BackendError, ConfigError, InputError, VfdError
 
 # Sub-command modules, in the order `vfd --help` lists them.
-COMMANDS = ("run", "check", "backends", "echo", "analyze", "bench", "bag", "replay", "view")
+COMMANDS = ("run", "check", "backends", "echo", "analyze", "bench",
+            "replay", "bag", "view", "bridge")
 
 
 def build_parser() -> argparse.ArgumentParser:
