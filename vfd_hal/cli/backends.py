@@ -11,6 +11,18 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
+def describe(spec, cls) -> str:
+    """A backend's one-line description: the registry's, else the class's `summary`
+    attribute (how a plugin declares one), else the first line of the class docstring."""
+    if spec.summary:
+        return spec.summary
+    declared = getattr(cls, "summary", None) if cls is not None else None
+    if isinstance(declared, str) and declared.strip():
+        return declared.strip()
+    doc = (cls.__doc__ or "").strip() if cls is not None else ""
+    return doc.splitlines()[0].strip() if doc else ""
+
+
 def run(args) -> int:
     from vfd_hal import registry
     from vfd_hal.device import KINDS
@@ -19,23 +31,25 @@ def run(args) -> int:
     rows = []
     for kind in KINDS:
         for s in registry.backends(kind):
+            cls = None
             try:
-                registry.load(kind, s.name)
+                cls = registry.load(kind, s.name)
                 ok, why = True, ""
             except BackendError as exc:
                 ok, why = False, str(exc)
             rows.append({"kind": kind, "backend": s.name, "loads": ok, "origin": s.origin,
-                         "target": s.target, "needs": list(s.requires), "summary": s.summary,
-                         "error": why})
+                         "target": s.target, "needs": list(s.requires),
+                         "summary": describe(s, cls), "error": why})
     if args.json:
         print(json.dumps(rows, indent=2))
         return 0
+    width = max([22] + [len(r["origin"]) for r in rows])
     for kind in KINDS:
         print(f"{kind}:")
         for r in (r for r in rows if r["kind"] == kind):
             status = "ok " if r["loads"] else "n/a"
             needs = f" needs {', '.join(r['needs'])}" if r["needs"] else ""
-            print(f"  {r['backend']:14s} {status} {r['origin']:22s} {r['summary']}{needs}")
+            print(f"  {r['backend']:14s} {status} {r['origin']:{width}s} {r['summary']}{needs}")
             if not r["loads"]:
                 print(f"  {'':14s}     {r['error']}")
     return 0

@@ -65,6 +65,8 @@ class RobotousRftParams(Params):
 class RobotousRft(ForceTorqueSensor):
     """Robotous RFT series 6-axis F/T sensor (CAN version)."""
 
+    summary = "Robotous RFT series F/T sensor over python-can"  # shown by `vfd backends`
+
     Params = RobotousRftParams
 
     def __init__(self, params=None, context=None) -> None:
