@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import json
 import signal
 import subprocess
 import sys
@@ -72,7 +73,8 @@ def _record_then_kill(tmp_path: Path, min_bytes: int = 3_000_000) -> Path:
     try:
         deadline = time.monotonic() + 180
         while time.monotonic() < deadline and proc.poll() is None:
-            if mcap_path.exists() and mcap_path.stat().st_size >= min_bytes:
+            if (mcap_path.exists() and mcap_path.stat().st_size >= min_bytes
+                    and (out / "summary.json").exists()):
                 break
             time.sleep(0.2)
         assert proc.poll() is None, "the run ended before it could be killed"
@@ -86,6 +88,7 @@ def _record_then_kill(tmp_path: Path, min_bytes: int = 3_000_000) -> Path:
 
 def test_a_bag_killed_mid_run_is_readable_and_repairable(tmp_path):
     bag = _record_then_kill(tmp_path)
+    _check_partial_outputs(bag.parent)
     with pytest.raises(Exception):  # noqa: B017 - the standard reader refuses a cut bag
         with Reader(bag):
             pass
@@ -152,3 +155,41 @@ def test_the_bag_carries_its_config(tmp_path):
     assert restored.model == original.model.model_copy(
         update={"scenario": "scenario.yaml"})
     assert restored.scenario_path.read_text() == original.scenario_path.read_text()
+
+
+def _check_partial_outputs(out: Path) -> None:
+    """What a killed run leaves: the summary as of its last checkpoint, and the force
+    record up to its last flush, gap-free from the start."""
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "running" and summary["duration_s"] > 0
+    rows = np.loadtxt(out / "wrench.csv", delimiter=",", skiprows=1, ndmin=2)
+    assert np.allclose(rows[:, 0], 1e-3 * np.arange(len(rows)))  # 1 kHz, no gap
+    assert len(rows) >= summary["nodes"]["ft"]["cycles"] - 2  # flushed with the summary
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
+def test_a_caught_signal_ends_the_run_in_order_with_its_outputs(tmp_path, sig):
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "vfd_hal.cli.main", "run", str(CONFIGS / "mock.yaml"),
+         "--duration", "60", "--out", str(out), "--no-plots", "--quiet"],
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "summary.json").exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert (out / "summary.json").exists(), "no partial summary was written"
+        partial = json.loads((out / "summary.json").read_text())
+        assert partial["status"] == "running"
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "interrupted" and s["signal"] == sig.name
+    assert s["shutdown"] == {"arm_stopped": True, "laser_off": True, "errors": []}
+    assert partial["duration_s"] <= s["duration_s"] < 60
+    rows = np.loadtxt(out / "wrench.csv", delimiter=",", skiprows=1, ndmin=2)
+    assert len(rows) == s["nodes"]["ft"]["cycles"]  # complete: every sample of the run

@@ -405,3 +405,84 @@ def restore_config(config: dict[str, str], where: Path | None = None) -> Path:
     path.write_text(f"# restored from a bag; recorded from {config.get('config_path', '?')}\n"
                     + yaml.safe_dump(data, sort_keys=False))
     return path
+
+
+# --------------------------------------------------------------------------- run outputs
+
+
+def write_json_atomic(path: str | Path, data: Any) -> None:
+    """Write JSON so that a reader (or a crash) never sees half a file: temp file, rename."""
+    import json
+    import os
+
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+class CsvStream:
+    """A CSV file written row by row as the run goes (flushed by `flush()`), so that a run
+    that dies keeps its rows up to the last flush."""
+
+    def __init__(self, path: str | Path, columns: tuple[str, ...]) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = self.path.open("w", buffering=1 << 16)
+        self._f.write(",".join(columns) + "\n")
+        self._f.flush()
+        self._lock = threading.Lock()
+        self.rows = 0
+        self._closed = False
+
+    def write(self, values) -> None:
+        line = ",".join(f"{v:.9g}" for v in values) + "\n"
+        with self._lock:
+            if not self._closed:
+                self._f.write(line)
+                self.rows += 1
+
+    def flush(self) -> None:
+        with self._lock:
+            if not self._closed:
+                self._f.flush()
+
+    def close(self) -> None:
+        with self._lock:
+            if not self._closed:
+                self._closed = True
+                self._f.close()
+
+
+class Checkpoints:
+    """Calls `actions` every `period_s` seconds (wall) on a thread of its own until `stop()`;
+    an action that raises is logged once and kept (a checkpoint must not end a run)."""
+
+    def __init__(self, actions, period_s: float = 1.0) -> None:
+        import logging
+
+        self._log = logging.getLogger(__name__)
+        self.actions = list(actions)
+        self._stop = threading.Event()
+        self._failed: set[int] = set()
+        self._thread = threading.Thread(target=self._loop, args=(period_s,),
+                                        name="checkpoints", daemon=True)
+        self._thread.start()
+
+    def _loop(self, period_s: float) -> None:
+        while not self._stop.wait(period_s):
+            self.run_once()
+
+    def run_once(self) -> None:
+        for i, action in enumerate(self.actions):
+            try:
+                action()
+            except Exception:
+                if i not in self._failed:
+                    self._failed.add(i)
+                    self._log.exception("checkpoint %s failed; further failures not logged",
+                                        getattr(action, "__name__", action))
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
