@@ -160,7 +160,7 @@ class ReplayRun(CellRun):
     def __init__(self, bag: str | Path, loaded: LoadedConfig | None = None, *,
                  config: str | Path | None = None, realtime: bool = False,
                  controller: bool = False, progress: bool = True,
-                 listen: list[str] | None = None) -> None:
+                 listen: list[str] | None = None, out_dir: Path | None = None) -> None:
         self.bag_path = Path(bag)
         self.info = scan_bag(bag)
         if self.info.messages == 0:
@@ -173,7 +173,7 @@ class ReplayRun(CellRun):
                              loaded.model.controller.rate_hz if controller else 0.0))
         self.offset_ns = (first // tick) * tick if first > OFFSET_AFTER_S * 1e9 else 0
         duration = (self.info.end_ns - self.offset_ns) * 1e-9
-        super().__init__(loaded, duration_s=duration, progress=progress)
+        super().__init__(loaded, duration_s=duration, progress=progress, out_dir=out_dir)
         # a replay is a cell of its own: never on the bus of a live cell (it would feed it
         # recorded sensor data), only on a listener asked for (for `vfd view`, a bridge)
         self.transport = TransportConfig(listen=list(listen or []))
@@ -246,14 +246,14 @@ def run_replay(args) -> int:
     from vfd_hal.runtime.report import print_report
     from vfd_hal.runtime.runner import write_outputs
 
+    out = Path(args.out) if args.out else Path("runs") / ("replay-" + Path(
+        str(args.bag).rstrip("/")).name)
     run = ReplayRun(args.bag, config=args.config, realtime=args.realtime,
                     controller=args.controller, progress=not args.quiet,
-                    listen=args.listen)
+                    listen=args.listen, out_dir=out)
     msg = replay_message(run.info)
     if msg:
         print(msg, file=sys.stderr)
-    out = Path(args.out) if args.out else Path("runs") / ("replay-" + Path(
-        str(args.bag).rstrip("/")).name)
     print(f"vfd replay {args.bag}: cell {run.cfg.cell}, {run.duration_s:.3f} s of recording, "
           f"{'1x' if args.realtime else 'lockstep'}", file=sys.stderr)
     if args.view is not None:

@@ -45,7 +45,8 @@ def run(args) -> int:
     cell = CellRun(loaded, duration_s=args.duration, only_node=args.node,
                    remote=tuple(args.remote), progress=not args.quiet,
                    listen=args.listen, connect=args.connect,
-                   record=out / "bag" if args.record else None)
+                   record=out / "bag" if args.record else None,
+                   out_dir=out if args.node is None else None)
     if args.view is not None:
         from vfd_hal.viz.live import view_on_build
 

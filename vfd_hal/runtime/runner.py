@@ -53,6 +53,7 @@ class Recorder:
     path: list[tuple[float, float, float, float]] = field(default_factory=list)
     lines: list[LineObservation] = field(default_factory=list)
     lock: threading.Lock = field(default_factory=threading.Lock)
+    csv: Any = None  # a recording.CsvStream: wrench.csv written as the samples come
 
     @property
     def fz(self) -> list[tuple[float, float]]:
@@ -69,8 +70,11 @@ class Recorder:
                 self.glr.append((m.header.stamp, m.glr, m.alarm))
 
         def on_wrench(m: Wrench) -> None:
+            row = (m.header.stamp, *m.force.tolist(), *m.torque.tolist())
             with self.lock:
-                self.wrench.append((m.header.stamp, *m.force.tolist(), *m.torque.tolist()))
+                self.wrench.append(row)
+            if self.csv is not None:
+                self.csv.write(row)
 
         def on_pose(m: Pose) -> None:
             with self.lock:
@@ -120,7 +124,8 @@ class CellRun:
     def __init__(self, loaded: LoadedConfig, *, duration_s: float | None = None,
                  only_node: str | None = None, remote: tuple[str, ...] = (),
                  progress: bool = True, listen: list[str] | None = None,
-                 connect: list[str] | None = None, record: Path | None = None) -> None:
+                 connect: list[str] | None = None, record: Path | None = None,
+                 out_dir: Path | None = None) -> None:
         self.loaded = loaded
         cfg = self.cfg = loaded.model
         self.scenario = None
@@ -151,6 +156,10 @@ class CellRun:
                         f"detector or the controller instead)")
         self.transport = self._transport(listen, connect)
         self.record_path = record
+        # with out_dir, wrench.csv and a partial summary.json are written during the run
+        # (a run that dies keeps them); write_outputs then completes them
+        self.out_dir = Path(out_dir) if out_dir is not None else None
+        self.stop_signal: str | None = None
         self.bag = None
         self.recorder = Recorder()
         self.progress = Progress(enabled=progress)
@@ -160,6 +169,7 @@ class CellRun:
         # each may return an object whose close() is called once the run has stopped
         self.on_built: list = []
         self._attached: list = []
+        self.shutdown_errors: list[str] = []
 
     # -- building --------------------------------------------------------------------------
     def _transport(self, listen: list[str] | None, connect: list[str] | None):
@@ -252,6 +262,10 @@ class CellRun:
 
             self.bag = BagRecorder(self.bus.session, c, self.record_path, config=self.loaded)
         if self.only_node is None:
+            if self.out_dir is not None:
+                from vfd_hal.recording import CsvStream
+
+                self.recorder.csv = CsvStream(self.out_dir / "wrench.csv", WRENCH_COLUMNS)
             self.recorder.attach(self.bus, c)
             for node in self.nodes.values():
                 self.bus.declare_alive(node.name)
@@ -292,17 +306,26 @@ class CellRun:
                           progress=self.progress if self.only_node is None else None)
         self.scheduler = sched
         interrupted = False
-        previous = signal.getsignal(signal.SIGINT)
         wall0 = time.perf_counter()
 
-        def on_sigint(signum, frame) -> None:
+        def on_signal(signum, frame) -> None:
             nonlocal interrupted
             interrupted = True
+            self.stop_signal = signal.Signals(signum).name
             sched.request_stop()
 
         in_main = threading.current_thread() is threading.main_thread()
-        if in_main:
-            signal.signal(signal.SIGINT, on_sigint)
+        previous = {}
+        if in_main:  # every signal that can be caught ends the run the same orderly way
+            for sig in STOP_SIGNALS:
+                previous[sig] = signal.signal(sig, on_signal)
+        checkpoints = None
+        if self.out_dir is not None and self.only_node is None:
+            from vfd_hal.recording import Checkpoints
+
+            checkpoints = Checkpoints([lambda: self._write_partial(wall0)]
+                                      + ([self.recorder.csv.flush] if self.recorder.csv
+                                         else []))
         try:
             for node in self.nodes.values():
                 start = getattr(node, "start_device", None)
@@ -324,9 +347,11 @@ class CellRun:
             else:
                 sched.run_wall(self.duration_s)
         finally:
+            if checkpoints is not None:
+                checkpoints.stop()
             self.shutdown()
-            if in_main:
-                signal.signal(signal.SIGINT, previous)
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
             self.progress.done()
         wall = time.perf_counter() - wall0
         if self.bag is not None:
@@ -335,6 +360,15 @@ class CellRun:
         summary = self.summary(wall, interrupted)
         self.bus.close()
         return summary
+
+    def _write_partial(self, wall0: float) -> None:
+        """summary.json as the run stands, status `running` (what a killed run leaves)."""
+        from vfd_hal.recording import write_json_atomic
+
+        s = self.summary(time.perf_counter() - wall0, False)
+        s["status"] = "running"
+        s["fault"] = None
+        write_json_atomic(self.out_dir / "summary.json", s)
 
     def _close_attached(self) -> None:
         for a in self._attached:
@@ -407,6 +441,7 @@ class CellRun:
             },
             "status": ("fault" if failure else "interrupted" if interrupted else "ok"),
             "fault": str(failure) if failure else None,
+            "signal": self.stop_signal,
             "wall_time_s": round(wall_s, 3),
             "real_time_factor": round(sim_t / wall_s, 3) if wall_s > 0 else None,
         }
@@ -414,6 +449,10 @@ class CellRun:
 
 
 WALL_KEYS = ("wall_time_s", "real_time_factor")
+WRENCH_COLUMNS = ("t", "fx", "fy", "fz", "tx", "ty", "tz")
+# caught: the run stops in order (arm stopped, laser off) and writes its summary
+STOP_SIGNALS = tuple(s for s in (signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGHUP", None),
+                                 getattr(signal, "SIGQUIT", None)) if s is not None)
 WALL_NODE_KEYS = ("exec_p50_us", "exec_p99_us", "lateness_p50_us", "lateness_p99_us")
 
 
@@ -430,14 +469,20 @@ def without_wall_times(summary: dict) -> dict:
 
 
 def write_outputs(run: CellRun, summary: dict, out_dir: Path, plots: bool = True) -> list[Path]:
+    from vfd_hal.recording import write_json_atomic
+
     out_dir.mkdir(parents=True, exist_ok=True)
     written = [out_dir / "summary.json"]
-    written[0].write_text(json.dumps(summary, indent=2) + "\n")
-    if run.recorder.wrench:  # the force record, in the format `vfd analyze force` reads
+    write_json_atomic(written[0], summary)
+    csv = run.recorder.csv
+    if csv is not None and csv.path.parent.resolve() == out_dir.resolve():
+        csv.close()  # streamed during the run (the force record `vfd analyze force` reads)
+        written.append(csv.path)
+    elif run.recorder.wrench:  # the force record, in the format `vfd analyze force` reads
         path = out_dir / "wrench.csv"
         rows = sorted(run.recorder.wrench)
         with path.open("w") as f:
-            f.write("t,fx,fy,fz,tx,ty,tz\n")
+            f.write(",".join(WRENCH_COLUMNS) + "\n")
             f.writelines(",".join(f"{v:.9g}" for v in r) + "\n" for r in rows)
         written.append(path)
     if plots:
