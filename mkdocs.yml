@@ -29,8 +29,10 @@ nav:
   - Home: index.md
   - Getting started: getting-started.md
   - Cell configs and scenarios: config.md
+  - Config limits: config-limits.md
   - Architecture: architecture.md
   - The paper's method: method.md
+  - Structured light: light.md
   - Backends:
       - backends/index.md
       - mock: backends/mock.md
@@ -42,6 +44,11 @@ nav:
       - lasiris: backends/lasiris.md
   - Real drivers and protocols: drivers.md
   - Hardware in the loop: hil.md
+  - Processes and real time: realtime.md
+  - Security: security.md
+  - Live view (Foxglove): live-view.md
+  - Replay: replay.md
+  - ROS 2: ros2.md
   - Device lifecycle: lifecycle.md
   - Writing a backend: writing-a-backend.md
   - Transport and wire format: transport.md

@@ -371,17 +371,26 @@ def test_image_size_mismatch_and_unknown_encoding() -> None:
 
 
 def test_random_garbage_only_ever_raises_codec_error() -> None:
+    """Corrupted payloads of every type decoded as every type: each either decodes to a
+    message of the asked type or raises CodecError, never anything else; and the corpus
+    really exercises both outcomes."""
     rng = np.random.default_rng(7)
     samples = [encode(m) for m in _samples()]
+    outcomes = {"decoded": 0, "refused": 0}
     for cls in codec.MESSAGE_TYPES.values():
         for _ in range(200):
             base = bytearray(samples[rng.integers(len(samples))])
             for i in rng.integers(4, len(base), size=rng.integers(1, 6)):
                 base[i] = int(rng.integers(256))
             try:
-                decode(cls, bytes(base))
-            except CodecError:
-                pass
+                msg = decode(cls, bytes(base))
+            except CodecError as exc:
+                assert str(exc)  # says why
+                outcomes["refused"] += 1
+            else:
+                assert type(msg) is cls
+                outcomes["decoded"] += 1
+    assert outcomes["refused"] > 500 and outcomes["decoded"] > 50, outcomes
 
 
 def test_encode_rejects_what_cannot_go_on_the_wire() -> None:
@@ -393,3 +402,25 @@ def test_encode_rejects_what_cannot_go_on_the_wire() -> None:
         encode(object())
     with pytest.raises(CodecError, match="unknown message type"):
         decode("std_msgs/msg/String", b"\x00\x01\x00\x00")
+
+
+def test_the_fast_stamped_path_matches_the_generic_cdr_writer_and_reader() -> None:
+    """Wrench/Twist/Pose go through one struct each (the bus's 1 kHz path): the same bytes
+    as the generic field-by-field writer, and the same messages back, for frame names of
+    every length (the padding to 8 changes with it) and any stamp."""
+    rng = np.random.default_rng(11)
+    for i in range(300):
+        frame = "".join(rng.choice(list("abcé_/0")) for _ in range(int(rng.integers(0, 21))))
+        h = Header(float(rng.uniform(-5e4, 5e4)), 0, frame)
+        for cls, n in ((Wrench, 6), (Twist, 6), (Pose, 7)):
+            v = rng.normal(size=n)
+            msg = cls(v[:3], v[3:], h)
+            w = codec._Writer()
+            w.header(h)
+            w.align(8)
+            w.buf += struct.pack(f"<{n}d", *v)
+            assert encode(msg) == w.result(), (cls, frame)
+            fast = decode(cls, encode(msg))
+            name, generic = codec._DECODERS[cls]
+            slow = generic(codec._Reader(encode(msg), name))
+            _assert_same(fast, slow)

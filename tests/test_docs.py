@@ -60,3 +60,21 @@ def test_readme_is_a_short_map_into_the_docs():
     assert images, "the README shows one picture"
     for img in images:
         assert (ROOT / img).stat().st_size < 200_000, f"{img} is larger than 200 KB"
+
+
+def test_the_statuses_table_is_the_codes_table():
+    """docs/summary.md lists every run status with the exit code vfd_hal/runtime/status.py
+    gives it, and nothing else."""
+    from vfd_hal.runtime.status import STATUSES
+
+    text = (DOCS / "summary.md").read_text()
+    rows = dict(re.findall(r"^\| `([a-z_]+)` \| (\d+|–) \|", text, flags=re.M))
+    rows.pop("running", None)
+    assert rows == {k: str(v[0]) for k, v in STATUSES.items()}
+
+
+def test_every_page_is_in_the_nav():
+    nav = (ROOT / "mkdocs.yml").read_text()
+    for page in DOCS.rglob("*.md"):
+        rel = page.relative_to(DOCS).as_posix()
+        assert rel in nav, f"docs/{rel} is not in mkdocs.yml's nav"

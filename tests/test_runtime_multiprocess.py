@@ -50,3 +50,64 @@ def test_detector_in_another_process_gives_the_same_run():
 def test_simulated_devices_cannot_be_split():
     with pytest.raises(ConfigError, match="share one simulated world"):
         mock_cell(duration_s=1.0, remote=("camera",))
+
+
+def _worker(endpoint: str, duration: str = "20") -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "vfd_hal.cli.main", "run", str(CONFIGS / "mock.yaml"),
+         "--node", "detector", "--duration", duration, "--connect", endpoint, "--quiet"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def test_a_killed_worker_ends_the_lockstep_run_with_node_lost_and_a_summary():
+    import os
+    import signal
+    import threading
+    import time
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    worker = _worker(endpoint)
+    split = mock_cell(duration_s=20.0, small_camera=True, remote=("detector",),
+                      listen=[endpoint])
+
+    def kill_when_running() -> None:
+        while split.remote_nodes is None or split.remote_nodes.cycles["detector"] < 300:
+            time.sleep(0.05)
+        os.kill(worker.pid, signal.SIGKILL)
+
+    threading.Thread(target=kill_when_running, daemon=True).start()
+    t0 = time.monotonic()
+    try:
+        s = split.run()
+    finally:
+        if worker.poll() is None:
+            worker.kill()
+    assert s["status"] == "node_lost" and "'detector'" in s["reason"], s["reason"]
+    assert s["exit_code"] == 3 and s["duration_s"] < 5.0
+    assert time.monotonic() - t0 < 60  # at once, not after a 10 s acknowledgement timeout
+    assert s["shutdown"]["arm_stopped"] and s["shutdown"]["laser_off"]
+
+
+def test_a_worker_whose_coordinator_dies_stops_with_node_lost():
+    import time
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    coord = subprocess.Popen(
+        [sys.executable, "-m", "vfd_hal.cli.main", "run", str(CONFIGS / "mock.yaml"),
+         "--remote", "detector", "--duration", "20", "--listen", endpoint, "--no-plots",
+         "--out", "/tmp/vfd-test-coordinator"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    worker = _worker(endpoint)
+    try:
+        deadline = time.monotonic() + 120
+        line = ""
+        while "t =" not in line and time.monotonic() < deadline:
+            line = coord.stdout.readline()  # the coordinator's progress: the run is on
+        coord.kill()
+        out, _ = worker.communicate(timeout=60)  # not 60 s of waiting, then a traceback
+    finally:
+        for p in (coord, worker):
+            if p.poll() is None:
+                p.kill()
+    assert worker.returncode == 3, out
+    assert "node detector: node_lost" in out and "Traceback" not in out

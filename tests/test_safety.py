@@ -61,3 +61,14 @@ def test_estop_latches():
     s.command_received(0.02)
     assert np.allclose(s.filter(0.02, np.ones(6) * 0.01), 0)
     assert s.events[-1].kind == "estop"
+
+
+def test_force_warning_rearms_once_the_force_is_back_below_the_limit():
+    """One warning per episode above force_warn_n: a second episode warns again."""
+    s = make()
+    forces = [35.0, 36.0, 20.0, 10.0, 31.0, 32.0, 25.0, 40.0]  # three episodes above 30 N
+    for i, f in enumerate(forces):
+        s.check_force(i * 1e-3, np.array([0.0, 0.0, -f]))
+    warnings = [e for e in s.events if e.kind == "force_warning"]
+    assert [round(e.t_s, 3) for e in warnings] == [0.0, 0.004, 0.007]
+    assert "|F| = 31.0 N" in warnings[1].detail

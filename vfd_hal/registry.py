@@ -211,8 +211,11 @@ def summary_of(s: BackendSpec, cls: type[Device] | None = None) -> str:
         return s.summary
     if cls is None:
         return ""
+    declared = getattr(cls, "summary", "")
+    if isinstance(declared, str) and declared.strip():
+        return declared.strip()
     doc = (cls.__doc__ or "").strip().splitlines()
-    return cls.summary or (doc[0].rstrip(".") if doc else "")
+    return doc[0].strip() if doc else ""
 
 
 def params_reference(cls: type[Device]) -> list[dict[str, Any]]:

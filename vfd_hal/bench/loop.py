@@ -394,7 +394,7 @@ def bench_one_process(cell: str, signal: Signal) -> dict[str, Any]:
             baseline = measure_baseline(session, cell, len(signal.forces))
             for e in echo:
                 e.undeclare()
-            with Bus(cell=cell, session=session) as bus:
+            with Bus(cell=cell, session=session, accounting=False) as bus:  # as on the wall clock
                 start_detector(bus)
                 pipeline = measure_pipeline(bus, signal)
         finally:
@@ -414,7 +414,7 @@ def _free_port() -> int:
 
 def child_main(endpoint: str, cell: str) -> None:
     """The child process: detector and bare echo, connected to `endpoint`, until stdin EOF."""
-    with Bus(TransportConfig(connect=[endpoint]), cell=cell) as bus:
+    with Bus(TransportConfig(connect=[endpoint]), cell=cell, accounting=False) as bus:
         handles = start_echo(bus.session, cell)
         start_detector(bus)
         sys.stdout.write("ready\n")
@@ -430,7 +430,8 @@ def bench_two_processes(cell: str, signal: Signal) -> dict[str, Any]:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(_REPO), env.get("PYTHONPATH")]))
     code = f"from vfd_hal.bench.loop import child_main; child_main({endpoint!r}, {cell!r})"
-    with _switch_interval(5e-4), Bus(TransportConfig(listen=[endpoint]), cell=cell) as bus:
+    with _switch_interval(5e-4), Bus(TransportConfig(listen=[endpoint]), cell=cell,
+                                     accounting=False) as bus:
         child = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE,
                                  stdout=subprocess.PIPE, env=env, text=True)
         try:

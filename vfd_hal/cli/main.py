@@ -15,7 +15,8 @@ from vfd_hal.errors import BackendError, ConfigError, InputError, VfdError
 from vfd_hal.keys import KeysError
 
 # Sub-command modules, in the order `vfd --help` lists them.
-COMMANDS = ("run", "check", "backends", "echo", "analyze", "bench", "keys")
+COMMANDS = ("run", "check", "backends", "echo", "analyze", "bench", "replay", "bag", "view",
+            "bridge", "keys")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -40,7 +40,12 @@ from vfd_hal.runtime.node import Node
 from vfd_hal.runtime.recorder import Recorder
 from vfd_hal.runtime.safety import ArmSafety
 from vfd_hal.runtime.scheduler import Scheduler
-from vfd_hal.runtime.summary import assemble, without_wall_times, write_outputs  # noqa: F401
+from vfd_hal.runtime.summary import (  # noqa: F401 - write_outputs, without_wall_times: API
+    assemble,
+    without_wall_times,
+    write_json_atomic,
+    write_outputs,
+)
 from vfd_hal.transport import Bus
 
 # Order of the nodes within one lockstep tick: sensors, then their consumers, then the arm.
@@ -109,7 +114,7 @@ class CellRun:
                  connect: list[str] | None = None, record: Path | None = None,
                  clock: SimClock | WallClock | None = None,
                  secure: dict[str, Any] | None = None, bus: Bus | None = None,
-                 worker: bool = False) -> None:
+                 worker: bool = False, out_dir: Path | None = None) -> None:
         self.loaded = loaded
         cfg = self.cfg = loaded.model
         self.scenario = load_run_scenario(loaded)
@@ -129,6 +134,10 @@ class CellRun:
         self.transport = self._transport(listen, connect)
         self.secure = secure or {}
         self.record_path = record
+        # with out_dir, wrench.csv and a partial summary.json are written during the run
+        # (a run that dies keeps them); write_outputs then completes them
+        self.out_dir = Path(out_dir) if out_dir is not None else None
+        self.stop_signal: str | None = None
         self.bag = None
         self.recorder = Recorder()
         self.progress = Progress(enabled=progress)
@@ -139,6 +148,10 @@ class CellRun:
         self.lost: list[str] = []
         self.shutdown_errors: list[str] = []
         self.remote_nodes = None
+        # called with this run once it is built, before the first step (e.g. a live view);
+        # each may return an object whose close() is called once the run has stopped
+        self.on_built: list = []
+        self._attached: list = []
 
     @property
     def split(self) -> bool:
@@ -215,7 +228,8 @@ class CellRun:
         self.context = DeviceContext(clock=self.clock.now, scenario=self.scenario,
                                      base_dir=self.loaded.base_dir, seed=cfg.seed)
         if self.bus is None:
-            self.bus = Bus(self.transport, cell=cfg.cell, **self.secure)
+            self.bus = Bus(self.transport, cell=cfg.cell, **self.secure,
+                           accounting=isinstance(self.clock, SimClock))  # lockstep barrier
         if self.split:
             self._remote_state()
         if self.scenario is not None and any(getattr(self.loaded.device_params.get(n), "emulate",
@@ -260,8 +274,12 @@ class CellRun:
         if self.record_path is not None:
             from vfd_hal.recording import BagRecorder
 
-            self.bag = BagRecorder(self.bus.session, c, self.record_path)
+            self.bag = BagRecorder(self.bus.session, c, self.record_path, config=self.loaded)
         if self.only_node is None and not self.worker:
+            if self.out_dir is not None:
+                from vfd_hal.recording import CsvStream
+
+                self.recorder.csv = CsvStream(self.out_dir / "wrench.csv", WRENCH_COLUMNS)
             self.recorder.on_fatal = lambda m: self.request_stop()
             self.recorder.attach(self.bus, c)
         if self.remote and isinstance(self.clock, SimClock):
@@ -332,7 +350,11 @@ class CellRun:
         """Run to the end (or a stop) and return the summary."""
         try:
             self.build()
+            for hook in self.on_built:
+                if (attached := hook(self)) is not None:
+                    self._attached.append(attached)
         except BaseException:
+            self._close_attached()
             if self.bus is not None:
                 self.bus.close()
             raise
@@ -343,10 +365,18 @@ class CellRun:
         def on_signal(signum, frame) -> None:
             nonlocal interrupted
             interrupted = True
+            self.stop_signal = signal.Signals(signum).name
             sched.request_stop()
 
         previous = _install_signals(on_signal)
         remote = self.remote_nodes
+        checkpoints = None
+        if self.out_dir is not None and self.only_node is None:
+            from vfd_hal.recording import Checkpoints
+
+            checkpoints = Checkpoints([lambda: self._write_partial(wall0)]
+                                      + ([self.recorder.csv.flush] if self.recorder.csv
+                                         else []))
         try:
             self.start_devices()
             if self.only_node is not None and isinstance(self.clock, SimClock):
@@ -367,15 +397,29 @@ class CellRun:
         except PeerLost as exc:  # a lost peer: stop safely, then report
             self.lost.append(str(exc))
         finally:
+            if checkpoints is not None:
+                checkpoints.stop()
             self.shutdown()
             _restore_signals(previous)
             self.progress.done()
         wall = time.perf_counter() - wall0
         if self.bag is not None:
             self.bag.close()
+        self._close_attached()
         summary = self.summary(wall, interrupted)
         self.bus.close()
         return summary
+
+    def _write_partial(self, wall0: float) -> None:
+        """summary.json as the run stands, status `running` (what a killed run leaves)."""
+        s = self.summary(time.perf_counter() - wall0, False)
+        s.update(status="running", reason=None, fault=None, exit_code=None)
+        write_json_atomic(self.out_dir / "summary.json", s)
+
+    def _close_attached(self) -> None:
+        for a in self._attached:
+            a.close()
+        self._attached = []
 
     def shutdown(self) -> None:
         """Arm first (stop and hold), then the laser (off), then everything else."""
@@ -423,15 +467,21 @@ class CellRun:
             shutdown=self.shutdown_report(),
             failure=str(failure) if failure else None, lost=self.lost,
             interrupted=interrupted,
-            controller_ran="controller" in self.nodes or "controller" in self.remote)
+            controller_ran="controller" in self.nodes or "controller" in self.remote,
+            extra={"signal": self.stop_signal})
+
+
+WRENCH_COLUMNS = ("t", "fx", "fy", "fz", "tx", "ty", "tz")
+STOP_SIGNALS = tuple(s for s in (signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGHUP", None),
+                                 getattr(signal, "SIGQUIT", None)) if s is not None)
 
 
 def _install_signals(handler) -> dict:
-    """SIGINT and SIGTERM → an orderly stop (only possible from the main thread)."""
+    """Every signal that can be caught → the same orderly stop (main thread only)."""
     if threading.current_thread() is not threading.main_thread():
         return {}
     previous = {}
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    for sig in STOP_SIGNALS:
         previous[sig] = signal.getsignal(sig)
         signal.signal(sig, handler)
     return previous

@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
 from typing import Any
 
+from vfd_hal.recording import write_json_atomic
 from vfd_hal.runtime.evaluation import evaluate
 from vfd_hal.runtime.recorder import Recorder
 from vfd_hal.runtime.status import decide, exit_code
@@ -91,20 +91,17 @@ def without_wall_times(summary: dict) -> dict:
     return s
 
 
-def write_json_atomic(path: Path, data: dict) -> None:
-    """Write JSON so that a reader (or a crash) never sees half a file."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
-    os.replace(tmp, path)
-
-
 def write_outputs(run, summary: dict, out_dir: Path, plots: bool = True) -> list[Path]:
     """summary.json, wrench.csv (the force record `vfd analyze force` reads) and plots."""
     out_dir.mkdir(parents=True, exist_ok=True)
     written = [out_dir / "summary.json"]
     write_json_atomic(written[0], summary)
     rec = run.recorder
-    if rec.wrench:
+    csv = rec.csv
+    if csv is not None and csv.path.parent.resolve() == out_dir.resolve():
+        csv.close()  # streamed during the run (the force record `vfd analyze force` reads)
+        written.append(csv.path)
+    elif rec.wrench:  # the force record, in the format `vfd analyze force` reads
         path = out_dir / "wrench.csv"
         rows = sorted(rec.wrench)
         with path.open("w") as f:

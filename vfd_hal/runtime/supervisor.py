@@ -135,6 +135,8 @@ class Supervisor:
         self.record_path = record
         self.recorder = Recorder()
         self.nodes: dict = {}
+        self.on_built: list = []  # as CellRun.on_built: called once the bus is up
+        self._attached: list = []
         self.procs: list[Proc] = []
         self.lost: list[str] = []
         self.failure: str | None = None
@@ -168,6 +170,7 @@ class Supervisor:
             listen = f"{proto}/{host}:{free_port()}"
         self.endpoint = listen
         self.bus = Bus(TransportConfig(listen=[listen]), cell=cell, mode="router",
+                       accounting=False,
                        credential=keys.credential(self.keys_dir, "supervisor"),
                        access_control=access_control(cell, self.cfg.safety.estop_key))
         self._time = serve_time(self.bus.session, cell)
@@ -185,7 +188,7 @@ class Supervisor:
         if self.record_path is not None:
             from vfd_hal.recording import BagRecorder
 
-            self.bag = BagRecorder(self.bus.session, cell, self.record_path)
+            self.bag = BagRecorder(self.bus.session, cell, self.record_path, config=self.loaded)
 
     def _on_token(self, sample) -> None:
         import zenoh
@@ -308,6 +311,9 @@ class Supervisor:
             self._stop.set()
 
         self._open_bus()
+        for hook in self.on_built:
+            if (attached := hook(self)) is not None:
+                self._attached.append(attached)
         try:
             previous = _install_signals(on_signal)
             try:
@@ -330,6 +336,8 @@ class Supervisor:
         wall = time.perf_counter() - wall0
         if self.bag is not None:
             self.bag.close()
+        for a in self._attached:
+            a.close()
         summary = self.summary(wall, interrupted)
         self.bus.close()
         return summary

@@ -65,7 +65,7 @@ def run(spec: dict[str, Any]) -> int:
     cell = cfg.cell
     cred = keys.credential(Path(spec["keys_dir"]), spec["identity"])
     bus = Bus(TransportConfig(mode="client", connect=[spec["connect"]]), cell=cell,
-              credential=cred)
+              credential=cred, accounting=False)  # wall clock: no lockstep barrier
     stop = threading.Event()
     sup_alive = {"seen": False, "lost": False}
 
