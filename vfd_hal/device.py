@@ -193,6 +193,17 @@ class Device(ABC):
     def describe(self) -> str:
         return f"{self.kind}:{getattr(self, 'backend_name', type(self).__name__)}"
 
+    def identity(self) -> dict[str, Any]:
+        """What the device says about itself, for `vfd probe` and logs (JSON-able values).
+
+        Backends override it and add what they know, under these keys where they apply:
+        `model`, `serial`, `firmware`, `calibration` (index or name), `units` ({quantity:
+        unit}), `status` (the latest status and fault bits the device reported). Called
+        after configure, it reports the device's own answers; it reads nothing new from
+        the device and never raises DeviceFault.
+        """
+        return {"backend": self.describe()}
+
     # -- helpers ---------------------------------------------------------------------------
     def _require(self, state: State, op: str) -> None:
         if self._state is not state:
