@@ -13,6 +13,7 @@ import numpy as np
 from pydantic import Field
 
 from vfd_drivers.pa10 import model as pa10_model
+from vfd_hal.calibration import RigidTransform
 from vfd_hal.device import Arm, Camera, ForceTorqueSensor, Laser, Params
 from vfd_hal.kinematics import matrix_to_quaternion
 from vfd_hal.types import (
@@ -29,6 +30,16 @@ from vfd_hal.types import (
 )
 from vfd_sim.render import mock_cell_laser
 from vfd_sim.world import MockCamera3D, shared_world
+
+ARM_UNITS = {"position": "rad", "velocity": "rad/s", "effort": "N·m", "tool_pose": "m, xyzw"}
+
+
+def pa10_identity(model: str) -> dict:
+    """identity() of the simulated PA-10s: the joints, units and the frame `tool_pose` is
+    reported in (the one PA-10 model's tool tip on the flange)."""
+    tool = RigidTransform.from_matrix(pa10_model.ATTACHMENTS["tool_tip"])
+    return {"model": model, "joints": list(pa10_model.JOINT_NAMES), "units": ARM_UNITS,
+            "tool_frame": {"parent": "flange", **tool.model_dump(exclude_none=True)}}
 
 
 class MockArmParams(Params):
@@ -81,6 +92,9 @@ class MockArm(Arm):
         if getattr(self, "world", None) is not None:
             self._set_qdot(np.zeros(7))
 
+    def identity(self) -> dict:
+        return {**super().identity(), **pa10_identity("PA-10-7C, kinematic mock")}
+
 
 class MockFtParams(Params):
     pass
@@ -99,6 +113,10 @@ class MockForceTorque(ForceTorqueSensor):
         force, torque = self.world.sensor_wrench(t)
         return Wrench(force, torque, Header(t, 0, "ft_sensor"))
 
+    def identity(self) -> dict:
+        return {**super().identity(), "model": "contact model of the scenario (mock)",
+                "units": {"force": "N", "torque": "N·m"}, "frame": "ft_sensor"}
+
 
 class MockCameraParams(Params):
     width: int = Field(320, ge=16, le=4096)
@@ -115,6 +133,12 @@ class MockCameraParams(Params):
                                 self.cy if self.cy is not None else (self.height - 1) / 2)
 
 
+def camera_identity(model: str, k: CameraIntrinsics) -> dict:
+    return {"model": model, "pixel_format": "mono8", "resolution": [k.width, k.height],
+            "intrinsics_px": {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy},
+            "units": {"image": "mono8 grey levels"}}
+
+
 class MockCamera(Camera):
     """Renders the grey marks and the laser's 7 rings through the eye-in-hand camera."""
 
@@ -129,6 +153,10 @@ class MockCamera(Camera):
         t = self.context.now()
         self.scene.world.advance(t)
         return Image(self.scene.render(), "mono8", self.intrinsics, Header(t, 0, "camera"))
+
+    def identity(self) -> dict:
+        return {**super().identity(), **camera_identity("pinhole renderer (mock)",
+                                                        self.params.intrinsics())}
 
 
 class MockLaserParams(Params):
@@ -148,6 +176,11 @@ class MockLaser(Laser):
 
     def _read(self) -> LaserState:
         return LaserState(self.world.laser_on, Header(self.context.now(), 0, "laser"))
+
+    def identity(self) -> dict:
+        on = getattr(self, "world", None) is not None and bool(self.world.laser_on)
+        return {**super().identity(), "model": "on/off flag the simulated camera sees",
+                "status": {"on": on}}
 
     def _safe_stop(self) -> None:
         if getattr(self, "world", None) is not None:

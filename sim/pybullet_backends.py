@@ -42,7 +42,13 @@ from vfd_hal.types import (
     Twist,
     Wrench,
 )
-from vfd_sim.mock_backends import MockArmParams, MockCameraParams, MockLaser
+from vfd_sim.mock_backends import (
+    MockArmParams,
+    MockCameraParams,
+    MockLaser,
+    camera_identity,
+    pa10_identity,
+)
 from vfd_sim.pybullet_world import PyBulletWorld, cross, p, shared_world
 from vfd_sim.render import SceneRenderer, mock_cell_laser
 from vfd_sim.world import MockCamera3D
@@ -126,6 +132,9 @@ class PyBulletArm(Arm):
     def _on_close(self) -> None:
         _release(self)
 
+    def identity(self) -> dict:
+        return {**super().identity(), **pa10_identity("PA-10-7C in PyBullet (velocity motors)")}
+
 
 class PyBulletFtParams(Params):
     pass
@@ -164,6 +173,10 @@ class PyBulletForceTorque(ForceTorqueSensor):
         force = force + np.asarray(sc.noise.bias_n) + noise_f
         torque = torque + noise_t
         return Wrench(force, torque, Header(t, 0, "ft_sensor"))
+
+    def identity(self) -> dict:
+        return {**super().identity(), "model": "ft_sensor_joint reaction in PyBullet",
+                "units": {"force": "N", "torque": "N·m"}, "frame": "ft_sensor"}
 
     def _on_close(self) -> None:
         _release(self)
@@ -266,6 +279,11 @@ class PyBulletCamera(Camera):
 
     def _on_close(self) -> None:
         _release(self)
+
+    def identity(self) -> dict:
+        return {**super().identity(), **camera_identity(
+            f"renderer at the PyBullet camera link (laser occlusion "
+            f"{self.params.laser_occlusion})", self.params.intrinsics())}
 
 
 class PyBulletLaserParams(Params):

@@ -86,6 +86,7 @@ class AtiNetCanSensor(ForceTorqueSensor):
         self.counts_per_torque = 0
         self.bias = np.zeros(6)
         self.last_gauges = np.zeros(6)
+        self.last_status: int | None = None  # status word of the latest SG reply
 
     # -- public extras -------------------------------------------------------------------
     @property
@@ -145,6 +146,26 @@ class AtiNetCanSensor(ForceTorqueSensor):
         self._seq += 1
         return Wrench(w[:3], w[3:], Header(self.context.now(), self._seq, self.params.frame_id))
 
+    def identity(self) -> dict:
+        """Serial number, firmware, active calibration and counts per unit, as the sensor
+        answered them at configure, and the status word of the latest reading."""
+        prm = self.params
+        out = {**super().identity(), "model": "ATI F/T sensor, Net CAN OEM",
+               "bus": f"{prm.interface}:{prm.channel}", "base_id": f"0x{prm.base_id:02X}",
+               "emulated": prm.emulate, "serial": self.serial or None,
+               "firmware": ".".join(map(str, self.firmware)) if any(self.firmware) else None,
+               "calibration": prm.calibration,
+               "counts_per_force": self.counts_per_force,
+               "counts_per_torque": self.counts_per_torque,
+               # the Net CAN unit codes are not read yet: the calibration is assumed in SI
+               "units": {"force": "N", "torque": "N·m", "source": "assumed, not read"},
+               "bias_set": bool(np.any(self.bias))}
+        if self.last_status is not None:
+            out["status"] = {"word": f"0x{self.last_status:04X}",
+                             "bits": p.decode_status(self.last_status) if self.last_status
+                             else []}
+        return out
+
     # -- protocol steps ------------------------------------------------------------------
     def _handshake(self) -> None:
         b = self.params.base_id
@@ -174,6 +195,7 @@ class AtiNetCanSensor(ForceTorqueSensor):
     def _read_gauges(self) -> np.ndarray:
         frames = self._transact(p.request_sg(self.params.base_id), 2)
         status, gauges = self._decode(p.decode_sg, *frames)
+        self.last_status = status
         if status:
             raise DeviceFault(f"{self._where()}: sensor status {status:#06x}: "
                               + ", ".join(p.decode_status(status)))

@@ -137,6 +137,20 @@ class LasirisLaser(Laser):
                             f"got {type(command).__name__}")
         self._drive(bool(command.on))
 
+    def identity(self) -> dict:
+        """The TTL line, its polarity and read-back, and the level it is at. The SNF has no
+        data interface: no serial number or firmware to ask for."""
+        out = {**super().identity(), "model": "LASIRIS SNF on a TTL modulation line",
+               "line": self.line.describe() if self.line is not None else self.params.line,
+               "active_low": self.params.active_low}
+        if self.line is not None:
+            out["readback"] = bool(self.line.supports_readback)
+            status = {"commanded_on": self._commanded}
+            if self.line.supports_readback:
+                status["line_level"] = int(self.line.get())
+            out["status"] = status
+        return out
+
     def _read(self) -> LaserState:
         assert self.line is not None
         if self.line.supports_readback:

@@ -295,6 +295,31 @@ class PA10Arm(Arm):
         pose = Pose(T[:3, 3].copy(), matrix_to_quaternion(T[:3, :3]), header)
         return ArmState(joints, pose, header)
 
+    def identity(self) -> dict:
+        """The link, the emulator, the cycle counters and the latest reply's status words
+        (controller and per axis, raw and decoded). The PA-10 protocol carries no serial
+        number or firmware version."""
+        from vfd_drivers.pa10.model import ATTACHMENTS
+        from vfd_hal.calibration import RigidTransform
+
+        with self._state_lock:
+            reply = self._reply
+        out = {**super().identity(), "model": "Mitsubishi PA-10-7C servo controller",
+               "link": self._link.description if self._link is not None else self.params.link,
+               "emulated": self.params.emulate, "cycle_s": self.params.cycle_s,
+               "cycles": self.cycles, "max_cycle_gap_ms": round(self.max_cycle_gap_s * 1e3, 3),
+               "units": {"position": "rad", "velocity": "rad/s",
+                         "effort": "N·m at the motor (rated torque × counts/4096)",
+                         "tool_pose": "m, xyzw"},
+               "tool_frame": {"parent": "flange", **RigidTransform.from_matrix(
+                   ATTACHMENTS["tool_tip"]).model_dump(exclude_none=True)},
+               "brakes": "on" if self._brake else "released"}
+        if reply is not None:
+            out["status"] = {"controller": f"0x{reply.comm_status:04X}",
+                             "axes": [f"0x{a.status:04X}" for a in reply.axes],
+                             "alarms": reply.alarms()}
+        return out
+
     def _write(self, command: Twist) -> None:
         self._raise_pending()
         if not isinstance(command, Twist):

@@ -23,6 +23,7 @@ Intrinsics: `fx, fy, cx, cy` or `calibration` (YAML/JSON with those keys, or
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import threading
@@ -362,6 +363,36 @@ class PhotonfocusCamera(Camera):
                 return float(self.acquisition.get_node("ExposureTime"))
             raise BackendError(f"{self.describe()}: no way to set the exposure (no serial "
                                f"link, no ExposureTime node)")
+
+    def identity(self) -> dict[str, Any]:
+        """The GenTL device's SFNC identity nodes, the camera's model id over the serial
+        link, the settings read back, the intrinsics and the acquisition counters."""
+        out: dict[str, Any] = {**super().identity(), "emulated": self.params.emulate,
+                               "pixel_format": self.params.pixel_format}
+        acq = self.acquisition
+        if acq is not None and acq.ia is not None:
+            for key, node in (("vendor", "DeviceVendorName"), ("model", "DeviceModelName"),
+                              ("serial", "DeviceSerialNumber"),
+                              ("firmware", "DeviceFirmwareVersion")):
+                try:
+                    value = acq.get_node(node)
+                except Exception:  # noqa: BLE001 - identity reports what the producer has
+                    value = None
+                if value is not None:
+                    out[key] = str(value)
+        try:
+            if self.registers is not None:
+                out["camera_model_id"] = f"0x{self.registers.model_id():04X}"
+            out.update({k: (dataclasses.asdict(v) if isinstance(v, Roi) else v)
+                        for k, v in self.describe_settings().items()})
+        except Exception as exc:  # noqa: BLE001 - identity never raises
+            out["settings_error"] = f"{type(exc).__name__}: {exc}"
+        out["intrinsics_px"] = dict(self._calib) if self._calib is not None else None
+        out["units"] = {"image": "mono8 grey levels", "exposure": "µs"}
+        s = self.stats
+        out["status"] = {"frames": s.frames, "dropped": s.dropped, "underruns": s.underruns,
+                         "error": str(self._error) if self._error is not None else None}
+        return out
 
     def describe_settings(self) -> dict[str, Any]:
         """What the camera and the producer report now (for logs and `vfd check`)."""
