@@ -14,7 +14,7 @@ import sys
 from vfd_hal.errors import BackendError, ConfigError, InputError, VfdError
 
 # Sub-command modules, in the order `vfd --help` lists them.
-COMMANDS = ("run", "check", "backends", "echo", "analyze", "bench")
+COMMANDS = ("run", "check", "backends", "echo", "analyze", "bench", "probe", "calibrate")
 
 
 def build_parser() -> argparse.ArgumentParser:
