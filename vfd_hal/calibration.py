@@ -125,6 +125,62 @@ class CameraCalibration(_Model):
     def matrix(self) -> np.ndarray:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
+    def dist_coeffs(self) -> np.ndarray:
+        """The distortion coefficients as OpenCV takes them."""
+        return np.asarray(self.distortion, dtype=np.float64)
+
+    @classmethod
+    def from_opencv(cls, K: np.ndarray, dist, width: int, height: int,
+                    reprojection_error_px: float | None = None) -> CameraCalibration:
+        """From cv2.calibrateCamera's camera matrix and distortion (skew is dropped)."""
+        K = np.asarray(K, dtype=np.float64)
+        d = np.asarray(dist, dtype=np.float64).ravel()
+        return cls(width=int(width), height=int(height), fx=float(K[0, 0]), fy=float(K[1, 1]),
+                   cx=float(K[0, 2]), cy=float(K[1, 2]), distortion=tuple(map(float, d)),
+                   reprojection_error_px=None if reprojection_error_px is None
+                   else float(reprojection_error_px))
+
+    def undistort_points(self, px) -> np.ndarray:
+        """Measured pixels (N, 2) → the pixels an ideal pinhole camera with the same K would
+        have seen (cv2.undistortPoints with P = K, iterated to 1e-9 px). Every geometric
+        computation that uses K (rays, the interaction matrix, homographies) wants these.
+        Without distortion the points come back unchanged."""
+        pts = np.asarray(px, dtype=np.float64).reshape(-1, 2)
+        if not self.distorted or len(pts) == 0:
+            return pts.copy()
+        import cv2
+
+        K = self.matrix()
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-9)
+        out = cv2.undistortPoints(pts.reshape(-1, 1, 2), K, self.dist_coeffs(), None, None, K,
+                                  crit)
+        return out.reshape(-1, 2)
+
+    def distort_points(self, ideal_px) -> np.ndarray:
+        """The inverse of `undistort_points`: ideal pinhole pixels → measured pixels."""
+        pts = np.asarray(ideal_px, dtype=np.float64).reshape(-1, 2)
+        if not self.distorted or len(pts) == 0:
+            return pts.copy()
+        import cv2
+
+        K = self.matrix()
+        xn = np.column_stack([(pts[:, 0] - self.cx) / self.fx, (pts[:, 1] - self.cy) / self.fy,
+                              np.ones(len(pts))])
+        out, _ = cv2.projectPoints(xn.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K,
+                                   self.dist_coeffs())
+        return out.reshape(-1, 2)
+
+    def project(self, T_cam_points: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """Measured pixels (N, 2) of points (N, 3) given in a frame whose pose in the camera
+        frame is `T_cam_points`, distortion included (cv2.projectPoints)."""
+        import cv2
+
+        T = np.asarray(T_cam_points, dtype=np.float64)
+        rvec, _ = cv2.Rodrigues(T[:3, :3])
+        out, _ = cv2.projectPoints(np.asarray(points, dtype=np.float64).reshape(-1, 1, 3),
+                                   rvec, T[:3, 3], self.matrix(), self.dist_coeffs())
+        return out.reshape(-1, 2)
+
     def intrinsics(self) -> CameraIntrinsics:
         return CameraIntrinsics(self.width, self.height, self.fx, self.fy, self.cx, self.cy)
 
@@ -138,6 +194,38 @@ class CameraCalibration(_Model):
         return self.model_copy(update={
             "width": width, "height": height, "fx": self.fx * sx, "fy": self.fy * sy,
             "cx": (self.cx + 0.5) * sx - 0.5, "cy": (self.cy + 0.5) * sy - 0.5})
+
+
+class Undistorter:
+    """Measured pixels and images of one camera → what the ideal pinhole camera with the
+    same K sees, for code that works with K alone (rays, homographies, the interaction
+    matrix). `points` is exact (iterated undistortion); `image` resamples (bilinear,
+    cv2.remap with maps from cv2.initUndistortRectifyMap computed once). Without
+    distortion both return their input unchanged."""
+
+    def __init__(self, camera: CameraCalibration) -> None:
+        self.camera = camera
+        self.active = camera.distorted
+        self._maps: tuple[np.ndarray, np.ndarray] | None = None
+
+    def points(self, px) -> np.ndarray:
+        return self.camera.undistort_points(px) if self.active else np.asarray(px, np.float64)
+
+    def image(self, img: np.ndarray) -> np.ndarray:
+        if not self.active:
+            return img
+        import cv2
+
+        cam = self.camera
+        if img.shape[:2] != (cam.height, cam.width):
+            raise ValueError(f"image is {img.shape[1]}×{img.shape[0]}, the camera calibration "
+                             f"is for {cam.width}×{cam.height}")
+        if self._maps is None:
+            K = cam.matrix()
+            self._maps = cv2.initUndistortRectifyMap(K, cam.dist_coeffs(), None, K,
+                                                     (cam.width, cam.height), cv2.CV_16SC2)
+        return cv2.remap(img, self._maps[0], self._maps[1], cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE)
 
 
 def paper_half_angles() -> tuple[float, ...]:
