@@ -13,7 +13,12 @@ import numpy as np
 from pydantic import Field
 
 from vfd_drivers.pa10 import model as pa10_model
-from vfd_hal.calibration import RigidTransform
+from vfd_hal.calibration import (
+    Calibration,
+    CameraCalibration,
+    LaserCalibration,
+    RigidTransform,
+)
 from vfd_hal.device import Arm, Camera, ForceTorqueSensor, Laser, Params
 from vfd_hal.kinematics import matrix_to_quaternion
 from vfd_hal.types import (
@@ -28,7 +33,7 @@ from vfd_hal.types import (
     Twist,
     Wrench,
 )
-from vfd_sim.render import mock_cell_laser
+from vfd_sim.render import RingLaser, mock_cell_laser
 from vfd_sim.world import MockCamera3D, shared_world
 
 ARM_UNITS = {"position": "rad", "velocity": "rad/s", "effort": "N·m", "tool_pose": "m, xyzw"}
@@ -139,6 +144,24 @@ def camera_identity(model: str, k: CameraIntrinsics) -> dict:
             "units": {"image": "mono8 grey levels"}}
 
 
+def cell_truth(k: CameraIntrinsics, laser: RingLaser, backend: str) -> Calibration:
+    """The geometry a simulated cell is built with, in the calibration format: the camera's
+    pinhole intrinsics (no distortion), the mounts of the one PA-10 model and the laser the
+    renderer draws (`vfd calibrate truth`)."""
+    a = np.asarray(laser.axis, dtype=np.float64)
+    att = pa10_model.ATTACHMENTS
+    return Calibration(
+        camera=CameraCalibration(width=k.width, height=k.height, fx=k.fx, fy=k.fy, cx=k.cx,
+                                 cy=k.cy, distortion=(0.0,) * 5),
+        hand_eye=RigidTransform.from_matrix(att["camera"]),
+        tool=RigidTransform.from_matrix(att["tool_tip"]),
+        ft_sensor=RigidTransform.from_matrix(att["ft_sensor"]),
+        laser=LaserCalibration(apex_m=tuple(map(float, laser.offset_m)),
+                               axis=tuple(map(float, a / np.linalg.norm(a))),
+                               half_angles_deg=tuple(map(float, laser.half_angles_deg))),
+        source={"what": f"true geometry of the simulated cell ({backend} backends)"})
+
+
 class MockCamera(Camera):
     """Renders the grey marks and the laser's 7 rings through the eye-in-hand camera."""
 
@@ -157,6 +180,13 @@ class MockCamera(Camera):
     def identity(self) -> dict:
         return {**super().identity(), **camera_identity("pinhole renderer (mock)",
                                                         self.params.intrinsics())}
+
+    def true_calibration(self) -> Calibration:
+        """The geometry this camera renders with (after configure: its renderer's)."""
+        scene = getattr(self, "scene", None)
+        laser = scene.renderer.laser if scene is not None else \
+            mock_cell_laser(self.params.ring_thickness_deg)
+        return cell_truth(self.params.intrinsics(), laser, "mock")
 
 
 class MockLaserParams(Params):

@@ -47,6 +47,7 @@ from vfd_sim.mock_backends import (
     MockCameraParams,
     MockLaser,
     camera_identity,
+    cell_truth,
     pa10_identity,
 )
 from vfd_sim.pybullet_world import PyBulletWorld, cross, p, shared_world
@@ -284,6 +285,13 @@ class PyBulletCamera(Camera):
         return {**super().identity(), **camera_identity(
             f"renderer at the PyBullet camera link (laser occlusion "
             f"{self.params.laser_occlusion})", self.params.intrinsics())}
+
+    def true_calibration(self):
+        """The geometry this camera renders with (the URDF's mounts, its renderer's laser)."""
+        scene = getattr(self, "scene", None)
+        laser = scene.renderer.laser if scene is not None else \
+            mock_cell_laser(self.params.ring_thickness_deg)
+        return cell_truth(self.params.intrinsics(), laser, "pybullet")
 
 
 class PyBulletLaserParams(Params):
