@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from vfd_hal.calibration import Calibration
+from vfd_hal.calibration import Calibration, Undistorter
 from vfd_hal.control.features import extract_marks
 from vfd_hal.control.trajectory import ImageTrajectory
 from vfd_hal.control.visual_force import VisualForceController
@@ -55,6 +55,7 @@ class PlannerMixin:
         self.geometry = geometry
         self.T_tool_cam = geometry.T_tool_camera()
         self.trajectory: ImageTrajectory | None = None
+        self.undistort: Undistorter | None = None  # with a distorted camera's calibration
         self.info_inbox = Inbox()
         self.image_inbox, self.wrench_inbox, self.pose_inbox = Inbox(), Inbox(), Inbox()
 
@@ -68,9 +69,17 @@ class PlannerMixin:
         info: CameraInfo | None = self.info_inbox.latest(t)
         if info is not None and self.trajectory is None:
             cam = self.geometry.camera  # a calibration beats what the camera reports
-            K = (cam.scaled_to(info.intrinsics.width, info.intrinsics.height).matrix()
-                 if cam is not None else info.intrinsics.matrix())
+            if cam is not None:
+                cam = cam.scaled_to(info.intrinsics.width, info.intrinsics.height)
+                if cam.distorted:  # everything that uses K works in ideal pinhole pixels
+                    self.undistort = Undistorter(cam)
+            K = cam.matrix() if cam is not None else info.intrinsics.matrix()
             self.trajectory = self._make_trajectory(K)
+
+    def _marks(self, data: np.ndarray, threshold: int, reference: np.ndarray):
+        """The four mark centroids, in ideal pinhole pixels."""
+        s = extract_marks(data, threshold, reference=reference)
+        return self.undistort.points(s) if s is not None and self.undistort else s
 
 
 class ControllerNode(Node, PlannerMixin):
@@ -109,8 +118,8 @@ class ControllerNode(Node, PlannerMixin):
             self.law = VisualForceController(self.cfg.control, traj.K)
         s_d = traj.s_d(t)
         if img is not None:
-            s = extract_marks(img.data, self.cfg.feature_threshold,
-                              reference=self.s if self.s is not None else s_d)
+            s = self._marks(img.data, self.cfg.feature_threshold,
+                            self.s if self.s is not None else s_d)
             if s is not None:  # marks not all seen: keep the last features
                 self.s = s
         if self.s is None:
@@ -188,17 +197,20 @@ class DetectorNode(Node, PlannerMixin):
         t = img.header.stamp
         traj = self.trajectory
         prev_s = self.s
-        s = extract_marks(img.data, self.feature_threshold,
-                          reference=prev_s if prev_s is not None else traj.s_d(t))
-        result = self.light.detect(img.data)
-        self.last_image = img.data
+        s = self._marks(img.data, self.feature_threshold,
+                        prev_s if prev_s is not None else traj.s_d(t))
+        # the light path on the undistorted image: its lines (and the crease stage's rays)
+        # come out in the ideal pixels the tracker, p_c and the gate use
+        data = self.undistort.image(img.data) if self.undistort else img.data
+        result = self.light.detect(data)
+        self.last_image = data
         if result.lines:
             best = max(result.lines, key=lambda ln: ln.n_points)
             self.line = (np.asarray(best.p1, float), np.asarray(best.p2, float))
             self._line_confirmed = False  # a line the laser sees is ahead of p_c: a new one
             self.line_pub.put(LineObservation(self.line[0], self.line[1], "detected", True,
                                               float(best.residual_px), self.header(t)))
-            self.last_detection_frame = (img.data.copy(), result)
+            self.last_detection_frame = (data.copy(), result)
         elif self.line is not None:
             if self.cfg.tracking == "measured":
                 if prev_s is not None and s is not None:
