@@ -10,8 +10,9 @@ homography), and the board point's square gives the grey. The board's layout is
 `vfd_hal.calibrate.chessboard.Chessboard` (first interior square black, a white margin of
 one square around the squares).
 
-`distort_image` turns a pinhole rendering (e.g. the rings of `vfd_sim.render.SceneRenderer`)
-into what a camera with the same K and a given distortion sees.
+`LensWarp` / `distort_image` turn a pinhole rendering (e.g. the rings of
+`vfd_sim.render.SceneRenderer`) into what a camera with the same K and a given distortion
+sees.
 
 `BoardCamera` is a `Camera` for the mock world (vfd_sim.world): the board lies on the base
 plane at a given world pose and is seen from the flange pose of the simulated arm through
@@ -142,17 +143,28 @@ def random_board_views(board: Chessboard, camera: CameraCalibration, n: int,
     return out
 
 
-def distort_image(pinhole: np.ndarray, camera: CameraCalibration) -> np.ndarray:
+class LensWarp:
     """What a camera with `camera`'s K and distortion sees, from a rendering through the
-    ideal pinhole with the same K (bilinear resampling)."""
-    if not camera.distorted:
-        return pinhole.copy()
-    h, w = pinhole.shape[:2]
-    uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    ideal = camera.undistort_points(np.column_stack([uu.ravel(), vv.ravel()]))
-    mx = ideal[:, 0].reshape(h, w).astype(np.float32)
-    my = ideal[:, 1].reshape(h, w).astype(np.float32)
-    return cv2.remap(pinhole, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    ideal pinhole with the same K (bilinear resampling; the maps are computed once)."""
+
+    def __init__(self, camera: CameraCalibration) -> None:
+        self.camera = camera
+        w, h = camera.width, camera.height
+        uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        ideal = camera.undistort_points(np.column_stack([uu.ravel(), vv.ravel()]))
+        self._mx = ideal[:, 0].reshape(h, w).astype(np.float32)
+        self._my = ideal[:, 1].reshape(h, w).astype(np.float32)
+
+    def __call__(self, pinhole: np.ndarray) -> np.ndarray:
+        if not self.camera.distorted:
+            return pinhole.copy()
+        return cv2.remap(pinhole, self._mx, self._my, cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE)
+
+
+def distort_image(pinhole: np.ndarray, camera: CameraCalibration) -> np.ndarray:
+    """One image through `LensWarp` (build a LensWarp to warp many)."""
+    return LensWarp(camera)(pinhole)
 
 
 def board_on_base_plane(x: float, y: float, board: Chessboard, yaw_rad: float = 0.0
