@@ -112,8 +112,11 @@ def _config(tmp_path, name: str, calibration: list[str]) -> str:
     return str(path)
 
 
-def _run(config: str) -> dict:
-    return CellRun(load_config(config), duration_s=DURATION_S, progress=False).run()
+def _run(config: str) -> tuple[dict, np.ndarray]:
+    """The summary and the tool path (t, x, y, z per arm sample; lockstep: repeatable)."""
+    cell = CellRun(load_config(config), duration_s=DURATION_S, progress=False)
+    summary = cell.run()
+    return summary, np.array(sorted(cell.recorder.path))
 
 
 def _same_detections(a: dict, b: dict) -> None:
@@ -136,13 +139,13 @@ def truth_run(tmp_path_factory):
     from vfd_hal.calibration import load_calibration
 
     truth = load_calibration(truth_file)
-    summary = _run(_config(tmp, "cell_truth", [truth_file]))
+    summary, path = _run(_config(tmp, "cell_truth", [truth_file]))
     assert summary["evaluation"]["fused"]["tp"] == 1   # the truth run itself finds the step
-    return truth, summary
+    return truth, summary, path
 
 
 def test_calibrated_from_images_detects_as_the_true_calibration(tmp_path, truth_run):
-    truth, summary_truth = truth_run
+    truth, summary_truth, _ = truth_run
     files = _measure(truth, tmp_path)
     cal = load_config(_config(tmp_path, "cell_measured", files)).geometry
     # what was measured is close to the truth (and is what the run uses)
@@ -150,7 +153,7 @@ def test_calibrated_from_images_detects_as_the_true_calibration(tmp_path, truth_
     dX = np.linalg.inv(truth.T_flange_camera()) @ cal.T_flange_camera()
     assert np.linalg.norm(dX[:3, 3]) < 1e-3 and rotation_angle_deg(dX[:3, :3]) < 0.5
     assert np.linalg.norm(np.subtract(cal.laser.apex_m, truth.laser.apex_m)) < 1e-3
-    _same_detections(_run(_config(tmp_path, "cell_measured", files)), summary_truth)
+    _same_detections(_run(_config(tmp_path, "cell_measured", files))[0], summary_truth)
 
 
 class _LensCamera(MockCamera):
@@ -177,12 +180,18 @@ def test_a_distorted_camera_with_its_calibration_detects_as_the_pinhole_one(
         tmp_path, truth_run, monkeypatch):
     from vfd_hal import registry
 
-    truth, summary_truth = truth_run
+    truth, summary_truth, path_truth = truth_run
     lens = truth.model_copy(update={"camera": truth.camera.model_copy(
         update={"distortion": _LensCamera.LENS})})
     save_calibration(lens, tmp_path / "lens.yaml")
     real_load = registry.load
     monkeypatch.setattr(registry, "load", lambda kind, name: _LensCamera
                         if (kind, name) == ("camera", "mock") else real_load(kind, name))
-    _same_detections(_run(_config(tmp_path, "cell_lens", [tmp_path / "lens.yaml"])),
-                     summary_truth)
+    summary, path = _run(_config(tmp_path, "cell_lens", [tmp_path / "lens.yaml"]))
+    _same_detections(summary, summary_truth)
+    # the servo took the tool where the pinhole camera took it: within 0.08 mm all along
+    # (measured 0.04 mm; with the lens uncorrected the path is 0.12 mm off in x, 0.32 mm
+    # in z, while the step is detected all the same: detection alone cannot tell)
+    n = min(len(path), len(path_truth))
+    assert np.abs(path[:n] - path_truth[:n])[:, 0].max() == 0.0   # same sample times
+    assert np.abs(path[:n, 1:] - path_truth[:n, 1:]).max() < 8e-5
