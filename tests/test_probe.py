@@ -106,14 +106,21 @@ def test_real_drivers_against_their_emulators(tmp_path, no_arm_writes):
 
 @pytest.mark.skipif(importlib.util.find_spec("harvesters") is None, reason="needs harvesters")
 def test_photonfocus_against_tlsimu(tmp_path):
+    """TLSimu as the GenTL producer, the register emulator on the serial link; the camera's
+    intrinsics from a `vfd calibrate camera` file."""
+    from vfd_hal.calibration import Calibration, CameraCalibration, save_calibration
+
+    save_calibration(Calibration(camera=CameraCalibration(
+        width=320, height=240, fx=401.5, fy=402.5, cx=158.0, cy=121.0)), tmp_path / "cam.yaml")
     cfg = _config(tmp_path, camera={"backend": "photonfocus", "rate_hz": 20, "timeout_ms": 2000,
                                     "params": {"emulate": True, "width": 320, "height": 240,
-                                               "fx": 400, "fy": 400, "cx": 159.5,
-                                               "cy": 119.5}})
+                                               "calibration": str(tmp_path / "cam.yaml")}})
     (r,) = probe_config(load_config(cfg), ("camera",), duration_s=1.0, frame_dir=tmp_path)
     assert r.verdict == "ok", r.reason
     assert r.identity["model"] == "TLSimu" and r.identity["camera_model_id"] == "0x0752"
     assert r.identity["roi"]["width"] == 320
+    assert r.last_sample["intrinsics_px"] == {"fx": 401.5, "fy": 402.5, "cx": 158.0,
+                                              "cy": 121.0}
     assert r.device_rate_hz is not None and r.device_rate_hz > 0  # from the frame ids
     assert cv2.imread(r.frame_path, cv2.IMREAD_UNCHANGED).shape == (240, 320)
 

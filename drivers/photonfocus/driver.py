@@ -114,7 +114,8 @@ class AcquisitionStats:
 
 
 def load_calibration(path: Path) -> dict[str, float]:
-    """fx, fy, cx, cy (and width/height if present) from a YAML or JSON file."""
+    """fx, fy, cx, cy (and width/height if present) from a YAML or JSON file: a vfd-hal
+    calibration file (`vfd calibrate camera`; its camera section), or a plain mapping."""
     try:
         text = path.read_text(encoding="utf-8")
         data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
@@ -122,6 +123,14 @@ def load_calibration(path: Path) -> dict[str, float]:
         raise BackendError(f"camera calibration {path}: cannot read: {exc}") from exc
     if not isinstance(data, dict):
         raise BackendError(f"camera calibration {path}: expected a mapping")
+    if str(data.get("format", "")).startswith("vfd-calibration/"):
+        from vfd_hal.calibration import load_calibration as load_vfd
+
+        cam = load_vfd(path).camera  # validated; errors name the file, line and key
+        if cam is None:
+            raise BackendError(f"camera calibration {path}: has no camera section")
+        return {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy,
+                "width": float(cam.width), "height": float(cam.height)}
     out: dict[str, float] = {}
     if "camera_matrix" in data:
         m = data["camera_matrix"]
