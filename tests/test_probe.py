@@ -192,3 +192,21 @@ def test_bad_config_is_exit_2(tmp_path, capsys):
     bad.write_text("cell: x\ndevices: {}\n")
     assert main(["probe", str(bad)]) == 2
     assert "bad.yaml" in capsys.readouterr().err
+
+
+def test_laser_on_shows_the_rings_to_the_camera_and_goes_off_after(tmp_path, no_arm_writes):
+    loaded = load_config(CONFIGS / "mock.yaml")
+    import time
+
+    from vfd_hal.probe import cell_context
+
+    t0 = time.monotonic()
+    ctx = cell_context(loaded, lambda: time.monotonic() - t0)
+    (dark,) = probe_config(loaded, ("camera",), duration_s=0.2, frame_dir=tmp_path / "a",
+                           context=ctx)
+    (lit,) = probe_config(loaded, ("camera",), duration_s=0.2, frame_dir=tmp_path / "b",
+                          context=ctx, laser_on=True)
+    # the mock surface and marks stay below grey 70; the rings are drawn at 230
+    assert dark.last_sample["grey_max"] < 70 and lit.last_sample["grey_max"] > 200
+    assert ctx.shared["mock_world"].laser_on is False      # off again
+    assert "taken with the laser on" in lit.warnings and no_arm_writes == []

@@ -290,11 +290,13 @@ def probe_config(loaded: LoadedConfig, devices: tuple[str, ...] = DEVICES, *,
                  timeout_ms: float | None = None, frame_dir: Path | None = None,
                  context: DeviceContext | None = None,
                  after_configure: dict[str, Callable[[Device], None]] | None = None,
-                 ) -> list[ProbeResult]:
+                 laser_on: bool = False) -> list[ProbeResult]:
     """Probe the named devices of a cell config, one after the other.
 
     Rates and read timeouts default to the config's (`rate_hz`, `timeout_ms` per device;
-    the timeout is at least three periods).
+    the timeout is at least three periods). `laser_on`: while the camera is probed the
+    laser is switched on (to see the rings; the only command a probe can send) and off
+    again afterwards, whatever happens.
     """
     t0 = time.monotonic()
     ctx = context or cell_context(loaded, lambda: time.monotonic() - t0)
@@ -309,7 +311,30 @@ def probe_config(loaded: LoadedConfig, devices: tuple[str, ...] = DEVICES, *,
         except Exception as exc:  # noqa: BLE001 - cannot even build it: an error verdict
             out.append(ProbeResult(name, dc.backend, "error", f"{exc}", requested_rate_hz=rate))
             continue
-        out.append(probe_device(dev, name, dc.backend, rate_hz=rate, duration_s=duration_s,
-                                timeout_s=timeout_s, frame_dir=frame_dir,
-                                after_configure=(after_configure or {}).get(name)))
+        laser = _laser_on(loaded, ctx) if laser_on and name == "camera" else None
+        try:
+            out.append(probe_device(dev, name, dc.backend, rate_hz=rate, duration_s=duration_s,
+                                    timeout_s=timeout_s, frame_dir=frame_dir,
+                                    after_configure=(after_configure or {}).get(name)))
+        finally:
+            if laser is not None:
+                laser.close()  # the laser's safe state: off
+        if laser is not None:
+            out[-1].warnings.append("taken with the laser on")
     return out
+
+
+def _laser_on(loaded: LoadedConfig, ctx: DeviceContext) -> Device:
+    """The config's laser, active and emitting (the caller closes it: off)."""
+    from vfd_hal.types import LaserCommand
+
+    dc = loaded.model.devices.laser
+    laser = registry.load("laser", dc.backend)(loaded.device_params["laser"], ctx)
+    try:
+        laser.configure()
+        laser.activate()
+        laser.write(LaserCommand(True))
+    except BaseException:
+        laser.close()
+        raise
+    return laser

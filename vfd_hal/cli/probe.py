@@ -3,8 +3,9 @@
 Opens the configured backend(s), configures and activates them without commanding
 anything, reads for `--duration` seconds and prints identity, rate, jitter, the last
 sample, status and fault bits (see `vfd_hal.probe`). The camera's last frame is saved as
-DIR/camera.png. Exit code: 0 when every probed device is ok, 1 when one is not (timeout,
-fault or error; its one-line verdict says why), 2 for a bad config or arguments.
+DIR/camera.png (with --laser-on the laser is on while the camera is read, and off after).
+Exit code: 0 when every probed device is ok, 1 when one is not (timeout, fault or error;
+its one-line verdict says why), 2 for a bad config or arguments.
 
 JSON (stdout holds only this document with --json):
     {"config": str, "ok": bool, "devices": [ProbeResult.as_dict(), ...]}
@@ -33,6 +34,9 @@ def add_parser(sub) -> None:
                    "timeout_ms, at least three periods)")
     p.add_argument("--out", default="probe", metavar="DIR",
                    help="where the camera frame goes (default ./probe)")
+    p.add_argument("--laser-on", action="store_true",
+                   help="switch the laser on while the camera is probed (ring images for "
+                   "`vfd calibrate laser`); off again afterwards")
     p.add_argument("--json", action="store_true", help="print only a JSON document")
     p.set_defaults(func=run)
 
@@ -75,7 +79,8 @@ def run(args) -> int:
     loaded = load_config(args.config)
     devices = (args.device,) if args.device else DEVICES
     results = probe_config(loaded, devices, duration_s=args.duration, rate_hz=args.rate,
-                           timeout_ms=args.timeout_ms, frame_dir=Path(args.out))
+                           timeout_ms=args.timeout_ms, frame_dir=Path(args.out),
+                           laser_on=args.laser_on)
     ok = all(r.ok for r in results)
     if args.json:
         print(json.dumps({"config": str(args.config), "ok": ok,
