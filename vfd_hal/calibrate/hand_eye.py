@@ -3,15 +3,16 @@ fixed chessboard taken at several arm poses (AX = XB, Tsai & Lenz 1989).
 
 1. Each view's board pose T_cam_board by PnP (`chessboard.board_pose`) with the calibrated
    intrinsics; views without the board are left out.
-2. Closed form: cv2.calibrateHandEye. Method: Park & Martin ("Robot sensor calibration:
-   solving AX = XB on the Euclidean group", IEEE T-RA 10(5), 1994) by default: it solves
-   the rotation as a least-squares problem on SO(3) over all motions at once (no
-   small-angle approximation, a proper rotation by construction), then the translation by
-   linear least squares. Measured on noisy synthetic views around the cell's ready pose
-   (12 poses, ±12° tilts, ±20° turns): Park, Horaud and Daniilidis agree to 0.01 mm and
-   0.005°; Tsai–Lenz (OpenCV's default) is 20–30 % worse in translation; Andreff fails in
-   OpenCV 5.1 on these pose sets ("Rotation normalization issue"). Park is also the
-   method the robot-calibration literature most often recommends.
+2. Closed form: cv2.calibrateHandEye, by default with Park & Martin's method ("Robot
+   sensor calibration: solving AX = XB on the Euclidean group", IEEE T-RA 10(5), 1994):
+   the rotation is the least-squares solution on SO(3) over all motions at once (a proper
+   rotation by construction, no small-angle approximation), then the translation by
+   linear least squares. On noisy synthetic views around the cell's ready pose (11 poses,
+   ±10° tilts, ±15° turns) Park, Tsai–Lenz, Horaud and Daniilidis agree within 0.03 mm and
+   0.01° (0.09–0.11 mm, 0.04–0.05° from the truth) and all refine to the same answer;
+   Andreff fails in OpenCV 5.1 on these pose sets ("Rotation normalization issue"). The
+   closed form is only the start of step 3, so the choice is about robustness, where a
+   method that solves the rotation over all motions without approximations is the safe one.
 3. Refinement (default): Levenberg–Marquardt over X = T_flange_camera and Z =
    T_base_board together, minimising the reprojection error of every board corner in
    every view (robust soft-L1 loss, 1 px scale). This weighs each view by what its image
