@@ -260,9 +260,11 @@ def test_cli_collect_on_the_mock_cell(tmp_path, monkeypatch, capsys):
     args = ["calibrate", "hand-eye", str(tmp_path / "cell.yaml"), "--collect", "--camera",
             str(tmp_path / "camera.yaml"), "--board", "9x6", "--square-mm", "12",
             "--views-dir", str(tmp_path / "views"), "--out", str(tmp_path / "he.yaml")]
-    # it moves the arm: without a terminal to ask, it wants --yes
+    # it moves the arm: without a terminal to ask, it wants --yes; the tool only goes up
     assert main(args) == 2
     assert "--yes" in capsys.readouterr().err
+    assert main(args + ["--yes", "--lift-mm", "-5"]) == 2
+    assert "--lift-mm -5 outside [10, 200]" in capsys.readouterr().err
     assert main(args + ["--yes"]) == 0, capsys.readouterr().err
     assert len(list((tmp_path / "views").glob("view_*.png"))) == 12
     views = yaml.safe_load((tmp_path / "views" / "views.yaml").read_text())

@@ -223,6 +223,12 @@ def _collect(args, loaded, board) -> Path:
     from vfd_hal.runtime.safety import ArmSafety
 
     m = loaded.model
+    for name, value, lo, hi in (("--lift-mm", args.lift_mm, 10.0, 200.0),
+                                ("--tilt-deg", args.tilt_deg, 1.0, 30.0),
+                                ("--yaw-deg", args.yaw_deg, 1.0, 60.0),
+                                ("--speed-mps", args.speed_mps, 1e-3, 0.1)):
+        if not lo <= value <= hi:  # the tool must go up, and the poses stay gentle
+            raise InputError(f"{name} {value:g} outside [{lo:g}, {hi:g}]")
     if not args.yes:
         if not sys.stdin.isatty():
             raise InputError("--collect moves the arm: confirm with --yes (no terminal to ask)")
