@@ -28,8 +28,10 @@ validation:
 nav:
   - Home: index.md
   - Getting started: getting-started.md
+  - Bringing up a real cell: bring-up.md
   - Cell configs and scenarios: config.md
   - Config limits: config-limits.md
+  - Calibration: calibration.md
   - Architecture: architecture.md
   - The paper's method: method.md
   - Structured light: light.md
