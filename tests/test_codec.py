@@ -409,7 +409,7 @@ def test_the_fast_stamped_path_matches_the_generic_cdr_writer_and_reader() -> No
     as the generic field-by-field writer, and the same messages back, for frame names of
     every length (the padding to 8 changes with it) and any stamp."""
     rng = np.random.default_rng(11)
-    for i in range(300):
+    for _ in range(300):
         frame = "".join(rng.choice(list("abcé_/0")) for _ in range(int(rng.integers(0, 21))))
         h = Header(float(rng.uniform(-5e4, 5e4)), 0, frame)
         for cls, n in ((Wrench, 6), (Twist, 6), (Pose, 7)):
