@@ -71,7 +71,7 @@ def test_latency_counts_and_ratios(doc: dict, mode: str) -> None:
 def test_one_process_budget_flag_and_two_process_endpoint(doc: dict) -> None:
     one = doc["latency"]["one_process"]
     assert one["budget_event_p99_us"] == 1000.0
-    assert one["meets_budget"] == (one["sample_to_event"]["p99_us"] <= 1000.0)
+    assert one["meets_budget"] == (one["ratio_to_baseline"]["sample_to_event"]["p99"] <= 1.5)
     assert doc["latency"]["two_processes"]["endpoint"].startswith("tcp/127.0.0.1:")
     assert doc["machine"]["cpus"] >= 1
 

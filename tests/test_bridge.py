@@ -89,19 +89,19 @@ def test_the_cells_streams_arrive_with_ros2_types(bridged):
     cell, _, received, _, _ = bridged
     got = received["received"]
     record = {round(w[0] * 1e9): list(w[1:]) for w in cell.recorder.wrench}
-    assert len(got["wrench"]) > 1000
+    assert len(got["wrench"]) > 900  # the ROS 2 e-stop at 1 s ends the run
     for stamp, *values, frame in got["wrench"]:
         assert values == record[stamp] and frame == "ft_sensor"
     stamps = [w[0] for w in got["wrench"]]
     assert stamps == sorted(stamps)  # reliable, in order
     poses = {round(p[0] * 1e9): list(p[1:]) for p in cell.recorder.path}
-    assert len(got["pose"]) > 500
+    assert len(got["pose"]) > 450
     for stamp, *xyz in got["pose"]:
         assert xyz == poses[stamp]
     glr = {round(t * 1e9): (g, a) for t, g, a in cell.recorder.glr}
     for stamp, g, alarm, threshold in got["glr"]:
         assert (g, alarm) == glr[stamp] and threshold == 1000.0
-    assert len(got["glr"]) > 1000
+    assert len(got["glr"]) > 900
 
 
 def test_joint_states_images_and_detections_are_the_buses(bridged):
@@ -119,7 +119,7 @@ def test_joint_states_images_and_detections_are_the_buses(bridged):
               if m.topic == "/vfd/cell1/arm/state"}
     for stamp, names, position in got["joints"]:
         assert names == joints[stamp].name and position == joints[stamp].position.tolist()
-    assert len(got["joints"]) > 500 and len(names) == 7
+    assert len(got["joints"]) > 450 and len(names) == 7
     events = [(round(e.header.stamp * 1e9), e.t_s, e.position.tolist())
               for e in cell.recorder.events]
     assert events and sorted(events) == sorted((s, t, p) for s, _, t, p in got["event"])
@@ -134,6 +134,9 @@ def test_the_estop_from_ros2_stops_the_arm(bridged):
     assert estops[0]["detail"] == "e-stop on vfd/cell1/estop"
     assert estops[0]["t_s"] >= sent_at[0] * 1e-9
     assert "1 e-stop(s) forwarded" in bridge_err
+    # a latched e-stop ends the run at once, with its name (docs: summary.md)
+    assert summary["status"] == "estop" and summary["exit_code"] == 12
+    assert summary["duration_s"] < estops[0]["t_s"] + 0.05
 
 
 def test_payloads_are_the_dds_bytes_of_every_type():
@@ -172,7 +175,7 @@ def _random_payload(name: str, rng, store) -> bytes:
             return bool(rng.integers(0, 2))
         if t.startswith("float"):
             return float(rng.normal())
-        if t == "uint8" and fname == "kind":
+        if t == "uint8" and fname in ("kind", "severity"):  # enumerations: a valid value
             return int(rng.integers(0, 2))
         return int(rng.integers(0, 200))
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, field_validator, model_validator
 
 from vfd_hal.calibration import NOMINAL, Calibration, load_calibration
 from vfd_hal.control.visual_force import ControlConfig
@@ -24,7 +24,7 @@ from vfd_hal.fusion.force import ForceDetectorConfig
 from vfd_hal.fusion.gate import GateConfig
 from vfd_hal.fusion.light import LightConfig
 from vfd_hal.runtime.realtime import RealtimeConfig
-from vfd_hal.transport import TransportConfig
+from vfd_hal.transport import TransportConfig, check_endpoint
 from vfd_hal.validation import (
     FINITE,
     SEED_MAX,
@@ -169,6 +169,23 @@ class SupervisorConfig(_Model):
         "$VFD_KEYS_DIR/<cell> or ~/.local/share/vfd/keys/<cell>")
     listen: str = Field("tls/127.0.0.1:0", description="the supervisor's router endpoint "
                         "(port 0: a free port, passed to the node processes)")
+    allow_remote: StrictBool = Field(False, description="let `listen` be a non-loopback "
+                                     "address (nodes on other hosts)")
+    external: list[Literal["ft", "camera", "laser", "arm", "detector", "controller"]] = Field(
+        default_factory=list, description="nodes started elsewhere (`vfd node`, e.g. on "
+        "another host): the supervisor waits for them instead of starting them")
+    link_lease_ms: int = Field(1000, ge=100, le=60000, description="a silent link (a cut "
+                               "cable) is declared dead after this; its nodes are lost")
+
+    @model_validator(mode="after")
+    def _loopback_unless_allowed(self) -> SupervisorConfig:
+        # port 0 (a free port, chosen at start) is checked as any other port
+        listen = self.listen[:-2] + ":1" if self.listen.endswith(":0") else self.listen
+        try:
+            check_endpoint(listen, self.allow_remote)
+        except ValueError as exc:
+            raise FieldError(("listen",), str(exc)) from None
+        return self
 
 
 class SafetyConfig(_Model):

@@ -196,13 +196,14 @@ class TransportConfig(BaseModel):
         return self
 
     def zenoh_config(self, *, mode: str | None = None, credential: Any = None,
-                     access_control: dict | None = None) -> zenoh.Config:
+                     access_control: dict | None = None,
+                     lease_ms: int | None = None) -> zenoh.Config:
         """The zenoh config: our endpoints, and scouting/gossip forced off.
 
         `mode` overrides the config's (the supervisor's session is a `router`);
         `credential` (a `vfd_hal.keys.Credential`) turns on mutual TLS with the cell's CA for
         `tls/` endpoints, both listening and connecting; `access_control` is a zenoh ACL
-        (see `vfd_hal.runtime.acl`)."""
+        (see `vfd_hal.runtime.acl`); `lease_ms` bounds how long a silent link stays up."""
         c = zenoh.Config()
         c.insert_json5("mode", json.dumps(mode or self.mode))
         c.insert_json5("listen/endpoints", json.dumps(self.listen))
@@ -220,6 +221,11 @@ class TransportConfig(BaseModel):
             }))
         if access_control is not None:
             c.insert_json5("access_control", json.dumps(access_control))
+        if lease_ms is not None:
+            # how long a silent link (a cut cable: no FIN, no RST) takes to be declared dead,
+            # and with it every liveliness token that came over it
+            c.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+            c.insert_json5("transport/link/tx/keep_alive", "4")
         return c
 
 

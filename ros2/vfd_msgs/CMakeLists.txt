@@ -15,6 +15,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/LaserCommand.msg"
   "msg/LaserState.msg"
   "msg/LineObservation.msg"
+  "msg/RunEvent.msg"
   DEPENDENCIES geometry_msgs std_msgs
 )
 

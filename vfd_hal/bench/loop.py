@@ -71,7 +71,7 @@ from vfd_hal.types import Header, Wrench
 
 HELP = "1 kHz wall-clock loop, and sensor sample → detection latency through zenoh (JSON)"
 RATE_HZ = 1000.0
-LATENCY_BUDGET_P99_US = 1000.0  # DESIGN.md: sample → detection event, one process
+LATENCY_BUDGET_RATIO = 1.5  # DESIGN.md: sample → detection event p99 ≤ 1.5 × bare zenoh echo
 BASE_FORCE_N = 10.0
 NOISE_N = 0.2
 WINDOW = 100
@@ -169,6 +169,36 @@ def bench_loop(seconds: float, spin_s: float, seed: int) -> dict[str, Any]:
         "exec_p99_us": exe_stats["p99_us"],
         "meets_budget": missed == 0,
     }
+
+
+def bench_bare_loop(seconds: float) -> dict[str, Any]:
+    """The baseline: a bare Python 1 kHz loop (time.sleep to each deadline, no work, no
+    runtime code), measured in the same run, so that what the runtime's loop misses can be
+    told apart from what this machine's scheduler misses by itself."""
+    p = period_ns(RATE_HZ)
+    n_max = int(seconds * RATE_HZ) + 2
+    late = np.empty(n_max, dtype=np.int64)
+    mono = time.monotonic_ns
+    deadline = mono() + p
+    end_ns = deadline + int(round(seconds * 1e9))
+    first, cycles = deadline, 0
+    while deadline <= end_ns:
+        rem = deadline - mono()
+        if rem > 0:
+            time.sleep(rem * 1e-9)
+        now = mono()
+        while now < deadline:
+            now = mono()
+        late[cycles] = now - deadline
+        cycles += 1
+        deadline += p
+        if now > deadline:
+            deadline += ((now - deadline) // p + 1) * p
+    late = late[:cycles]
+    st = _pct(late / 1e3)
+    return {"seconds": seconds, "deadlines": int((end_ns - first) // p + 1), "cycles": cycles,
+            "missed_deadlines": int((late >= p).sum()), "lateness_p50_us": st["p50_us"],
+            "lateness_p99_us": st["p99_us"], "lateness_max_us": st["max_us"]}
 
 
 # --------------------------------------------------------------------------- signals
@@ -400,9 +430,9 @@ def bench_one_process(cell: str, signal: Signal) -> dict[str, Any]:
         finally:
             session.close()
     out = _with_ratios(baseline, pipeline)
-    p99 = out["sample_to_event"]["p99_us"]
-    out["budget_event_p99_us"] = LATENCY_BUDGET_P99_US
-    out["meets_budget"] = bool(np.isfinite(p99) and p99 <= LATENCY_BUDGET_P99_US)
+    ratio = out["ratio_to_baseline"]["sample_to_event"]["p99"]
+    out["budget_event_p99_ratio"] = LATENCY_BUDGET_RATIO
+    out["meets_budget"] = bool(np.isfinite(ratio) and ratio <= LATENCY_BUDGET_RATIO)
     return out
 
 
@@ -472,6 +502,7 @@ def run(args: argparse.Namespace) -> int:
         "loop_1khz": {
             "rate_hz": RATE_HZ,
             "work": "ForceJumpDetector.update per cycle",
+            "bare_python_loop": bench_bare_loop(seconds),
             "sleep": bench_loop(seconds, 0.0, args.seed),
             "sleep_spin": bench_loop(seconds, args.spin_us * 1e-6, args.seed),
         },
@@ -484,6 +515,10 @@ def run(args: argparse.Namespace) -> int:
             "two_processes": bench_two_processes(args.cell, signal),
         },
     }
+    loops = doc["loop_1khz"]
+    bare = loops["bare_python_loop"]["missed_deadlines"]
+    loops["no_worse_than_bare_loop"] = {  # DESIGN: vs a bare Python loop in the same run
+        v: loops[v]["missed_deadlines"] <= bare for v in ("sleep", "sleep_spin")}
     doc["machine"]["load_avg_1m_end"] = round(os.getloadavg()[0], 2)
     print(json.dumps(doc, indent=2))
     return 0

@@ -15,7 +15,7 @@ from vfd_hal.errors import BackendError, ConfigError, InputError, VfdError
 from vfd_hal.keys import KeysError
 
 # Sub-command modules, in the order `vfd --help` lists them.
-COMMANDS = ("run", "check", "backends", "probe", "calibrate", "echo", "analyze", "bench",
+COMMANDS = ("run", "node", "check", "backends", "probe", "calibrate", "echo", "analyze", "bench",
             "replay", "bag", "view", "bridge", "keys")
 
 

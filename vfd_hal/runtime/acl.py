@@ -19,7 +19,8 @@ on the keys of its role:
 | `supervisor` | `supervisor/**`, `clock/tick/*`, the e-stop key, `laser/cmd`      |
 | `operator`   | the e-stop key, `operator/**`                                     |
 
-and every node process `clock/ack/<its node>` (lockstep splits) and `<its node>/events`.
+and every node process `clock/ack/<its node>` (lockstep splits), `<its node>/events` and
+`<its node>/report` (its final report, for a supervisor on another host).
 Messages the router itself publishes (its local session) are not subject to these rules.
 zenoh-python 1.x `access_control` schema: rules (id, messages, flows, permission,
 key_exprs), subjects (id, cert_common_names), policies (rules, subjects)
@@ -79,7 +80,7 @@ def access_control(cell: str, estop_key: str) -> dict:
     for ident, keys in rights.items():
         own = list(keys)
         for n in members(ident):
-            own += [f"{c}/clock/ack/{n}", f"{c}/{n}/events"]
+            own += [f"{c}/clock/ack/{n}", f"{c}/{n}/events", f"{c}/{n}/report"]
         rules.append({"id": f"put_{ident}", "messages": ["put", "delete"],
                       "flows": ["ingress"], "permission": "allow",
                       "key_exprs": sorted(set(own))})

@@ -169,14 +169,25 @@ class Supervisor:
         if port == "0":
             listen = f"{proto}/{host}:{free_port()}"
         self.endpoint = listen
-        self.bus = Bus(TransportConfig(listen=[listen]), cell=cell, mode="router",
-                       accounting=False,
+        sup = self.cfg.supervisor
+        self.bus = Bus(TransportConfig(listen=[listen], allow_remote=sup.allow_remote),
+                       cell=cell, mode="router", accounting=False, lease_ms=sup.link_lease_ms,
                        credential=keys.credential(self.keys_dir, "supervisor"),
                        access_control=access_control(cell, self.cfg.safety.estop_key))
         self._time = serve_time(self.bus.session, cell)
         self.bus.declare_alive("supervisor")
         self.recorder.on_fatal = lambda m: self._fatal_seen.set()
         self.recorder.attach(self.bus, cell)
+        self._reports: dict[str, dict] = {}
+
+        def on_report(sample) -> None:
+            try:
+                rep = json.loads(bytes(sample.payload.to_bytes()))
+                self._reports[rep["identity"]] = rep
+            except (ValueError, KeyError, TypeError):
+                pass
+
+        self.bus.subscribe(f"vfd/{cell}/*/report", None, on_report)
         self._alive_sub = self.bus.session.liveliness().declare_subscriber(
             f"vfd/{cell}/alive/*", self._on_token, history=True)
         self._start_pub = self.bus.session.declare_publisher(start_key(cell))
@@ -241,6 +252,17 @@ class Supervisor:
         self.procs.append(proc)
         return proc
 
+    def _external(self, identity: str, nodes: tuple[str, ...]) -> Proc:
+        """A node process started elsewhere (`vfd node`, another host): only waited for."""
+        d = self.work_dir
+        proc = Proc(identity, nodes, d / f"{identity}.spec.json", d / f"{identity}.report.json",
+                    d / f"{identity}.log")
+        print(f"vfd: waiting for node(s) {', '.join(nodes)}: start them with `vfd node "
+              f"{self.loaded.path} {' '.join(nodes)} --connect {self.endpoint}`",
+              file=sys.stderr)
+        self.procs.append(proc)
+        return proc
+
     def _wait_ready(self, proc: Proc) -> None:
         deadline = time.monotonic() + self.cfg.supervisor.start_timeout_s
         while True:
@@ -248,7 +270,7 @@ class Supervisor:
                 ready = all(self._alive.get(n) == "alive" for n in proc.nodes)
             if ready:
                 return
-            code = proc.popen.poll()
+            code = proc.popen.poll() if proc.popen is not None else None
             if code is not None or time.monotonic() > deadline or self._stop.is_set():
                 rep = proc.read_report()
                 why = rep.get("reason") or (
@@ -273,7 +295,8 @@ class Supervisor:
                 if any(e["source"] == "arm" and e["kind"] in ("estop", "node_lost")
                        for e in self.recorder.run_events):
                     return
-            if all(p.popen.poll() is not None for p in self.procs if "arm" in p.nodes):
+            if all(p.popen is not None and p.popen.poll() is not None
+                   for p in self.procs if "arm" in p.nodes):
                 return  # the arm's process is gone: its controller's own watchdog brakes
             time.sleep(0.005)
 
@@ -317,22 +340,31 @@ class Supervisor:
         try:
             previous = _install_signals(on_signal)
             try:
+                external = set(self.cfg.supervisor.external)
                 for identity, nodes in plan(self.loaded):
-                    self._wait_ready(self._spawn(identity, nodes))
+                    if external & set(nodes):
+                        if not external >= set(nodes):
+                            raise _StartFailed("config", f"nodes {', '.join(nodes)} share one "
+                                               "process: make all of them external or none")
+                        self._wait_ready(self._external(identity, nodes))
+                    else:
+                        self._wait_ready(self._spawn(identity, nodes))
             except _StartFailed as exc:
                 self.failure = exc.reason
                 self._start_status = exc.status
             else:
                 self._t0_ns = time.monotonic_ns() + int(START_MARGIN_S * 1e9)
                 self._end_ns = self._t0_ns + int(self.duration_s * 1e9)
-                self._start_pub.put(START.pack(self._t0_ns))
+                self._start_pub.put(START.pack(self._t0_ns, int(self.duration_s * 1e9)))
                 self._watch()
         finally:
             self._stop_all()
             _restore_signals(previous)
             self.progress.done()
+        time.sleep(0.2 if any(p.popen is None for p in self.procs) else 0.0)
         for p in self.procs:
-            p.read_report()
+            if not p.read_report() and p.identity in self._reports:
+                p.report = self._reports[p.identity]  # an external node's, over the bus
         wall = time.perf_counter() - wall0
         if self.bag is not None:
             self.bag.close()
@@ -348,12 +380,13 @@ class Supervisor:
             now = time.monotonic_ns()
             if now >= end + int(self.cfg.supervisor.stop_timeout_s * 1e9):
                 break  # every node should have ended by itself at `end`
-            if now >= end and all(p.popen.poll() is not None for p in self.procs):
+            if now >= end and all(p.popen is None or p.popen.poll() is not None
+                                  for p in self.procs):
                 break
             if self._fatal_seen.is_set():
                 break
             for p in self.procs:
-                code = p.popen.poll()
+                code = p.popen.poll() if p.popen is not None else None
                 if code is not None and now < end and p.identity not in self._exited:
                     self._exited.add(p.identity)
                     rep = p.read_report()

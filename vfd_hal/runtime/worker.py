@@ -29,7 +29,7 @@ import traceback
 from pathlib import Path
 from typing import Any
 
-START = struct.Struct("<q")  # the start instant, supervisor clock (ns)
+START = struct.Struct("<qq")  # the start instant (supervisor clock, ns), the duration (ns)
 
 
 def start_key(cell: str) -> str:
@@ -64,8 +64,11 @@ def run(spec: dict[str, Any]) -> int:
     cfg = loaded.model
     cell = cfg.cell
     cred = keys.credential(Path(spec["keys_dir"]), spec["identity"])
-    bus = Bus(TransportConfig(mode="client", connect=[spec["connect"]]), cell=cell,
-              credential=cred, accounting=False)  # wall clock: no lockstep barrier
+    sup = cfg.supervisor
+    bus = Bus(TransportConfig(mode="client", connect=[spec["connect"]],
+                              allow_remote=sup.allow_remote), cell=cell,
+              credential=cred, accounting=False,  # wall clock: no lockstep barrier
+              lease_ms=sup.link_lease_ms)
     stop = threading.Event()
     sup_alive = {"seen": False, "lost": False}
 
@@ -84,7 +87,7 @@ def run(spec: dict[str, Any]) -> int:
     started = threading.Event()
 
     def on_start(sample) -> None:
-        start_ns.append(START.unpack(sample.payload.to_bytes()[:START.size])[0])
+        start_ns.extend(START.unpack(sample.payload.to_bytes()[:START.size]))
         started.set()
 
     bus.subscribe(start_key(cell), None, on_start)
@@ -112,6 +115,7 @@ def run(spec: dict[str, Any]) -> int:
                 report.update(status="interrupted", reason="stopped before the start")
                 return exit_code("interrupted")
         clock.set_epoch(start_ns[0])
+        cellrun.duration_s = start_ns[1] * 1e-9  # the supervisor's (it may be elsewhere)
         sched = cellrun.make_scheduler()
         threading.Thread(target=lambda: (stop.wait(), sched.request_stop()),
                          daemon=True, name="stop-watch").start()
@@ -153,6 +157,11 @@ def run(spec: dict[str, Any]) -> int:
             report["safety"] = [e.as_dict() for e in arm.safety.events] if arm else []
         report["dropped"] = bus.dropped()
         _report(report_path, report)
+        try:  # the supervisor may be on another host: the report goes over the bus too
+            bus.session.put(f"vfd/{cell}/{nodes[0]}/report", json.dumps(report).encode(),
+                            encoding="application/json")
+        except Exception:  # noqa: BLE001 - the file is written; the bus may be gone
+            pass
         bus.close()
 
 
