@@ -64,11 +64,12 @@ def _write_private(path: Path, data: bytes) -> None:
 
 
 def init_keys(directory: Path, cell: str, names: tuple[str, ...] = IDENTITIES,
-              force: bool = False) -> list[Path]:
+              force: bool = False, hosts: tuple[str, ...] = ()) -> list[Path]:
     """Create the cell's CA and a certificate per identity; returns the files written.
 
     Existing files are kept unless `force` (then everything is re-issued: old certificates
-    stop working)."""
+    stop working). `hosts`: more names or addresses the certificates are valid for (the
+    supervisor's listen address on another host: zenoh's TLS checks it when connecting)."""
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
     from cryptography.hazmat.primitives.asymmetric import ec
@@ -106,9 +107,8 @@ def init_keys(directory: Path, cell: str, names: tuple[str, ...] = IDENTITIES,
     else:
         ca = x509.load_pem_x509_certificate(ca_cert_path.read_bytes())
         ca_key = serialization.load_pem_private_key(ca_key_path.read_bytes(), password=None)
-    san = x509.SubjectAlternativeName([
-        x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1")),
-        x509.IPAddress(ipaddress.ip_address("::1"))])
+    san = x509.SubjectAlternativeName([_san(h) for h in ("localhost", "127.0.0.1", "::1",
+                                                          *hosts)])
     for ident in names:
         cert_path, key_path = directory / f"{ident}.pem", directory / f"{ident}.key"
         if not force and cert_path.exists() and key_path.exists():
@@ -129,6 +129,31 @@ def init_keys(directory: Path, cell: str, names: tuple[str, ...] = IDENTITIES,
         cert_path.write_bytes(cert.public_bytes(pem))
         written += [cert_path, key_path]
     return written
+
+
+def _san(host: str):
+    from cryptography import x509
+
+    try:
+        return x509.IPAddress(ipaddress.ip_address(host))
+    except ValueError:
+        return x509.DNSName(host)
+
+
+def ensure_server_name(directory: Path, cell: str, host: str) -> bool:
+    """Make the supervisor's certificate valid for `host` (re-issued if it is not);
+    True if it was re-issued."""
+    from cryptography import x509
+
+    cert = x509.load_pem_x509_certificate((directory / "supervisor.pem").read_bytes())
+    names = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    have = {str(n.value) for n in names}
+    if host in have:
+        return False
+    extra = tuple(sorted(have - {"localhost", "127.0.0.1", "::1"})) + (host,)
+    (directory / "supervisor.pem").unlink()
+    init_keys(directory, cell, ("supervisor",), hosts=extra)
+    return True
 
 
 def credential(directory: Path, name: str) -> Credential:

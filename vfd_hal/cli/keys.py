@@ -12,6 +12,9 @@ def add_parser(sub) -> None:
     p.add_argument("--dir", default=None, metavar="DIR",
                    help="key folder (default $VFD_KEYS_DIR/<cell> or "
                         "~/.local/share/vfd/keys/<cell>)")
+    p.add_argument("--host", action="append", default=[], metavar="ADDR",
+                   help="another name or address the certificates are valid for (the "
+                        "supervisor's address when nodes run on other hosts); repeatable")
     p.add_argument("--force", action="store_true",
                    help="re-issue everything (old certificates stop working)")
     p.set_defaults(func=run)
@@ -22,7 +25,8 @@ def run(args) -> int:
 
     directory = Path(args.dir).expanduser() if args.dir else keys.default_dir(args.cell)
     if args.action == "init":
-        written = keys.init_keys(directory, args.cell, force=args.force)
+        written = keys.init_keys(directory, args.cell, force=args.force,
+                                 hosts=tuple(args.host))
         if written:
             for f in written:
                 print(f"wrote {f} ({oct(f.stat().st_mode & 0o777)})")

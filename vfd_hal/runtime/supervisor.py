@@ -111,6 +111,17 @@ def plan(loaded: LoadedConfig) -> list[tuple[str, tuple[str, ...]]]:
     return out
 
 
+def _is_loopback(host: str) -> bool:
+    import ipaddress
+
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -163,14 +174,21 @@ class Supervisor:
         if keys.ensure_keys(self.keys_dir, cell):
             print(f"vfd: created the cell's credentials in {self.keys_dir} "
                   "(vfd keys init)", file=sys.stderr)
-        listen = self.cfg.supervisor.listen
+        sup = self.cfg.supervisor
+        listen = sup.listen
         proto, _, rest = listen.partition("/")
         host, _, port = rest.rpartition(":")
+        host = host.strip("[]")
         if port == "0":
-            listen = f"{proto}/{host}:{free_port()}"
-        self.endpoint = listen
-        sup = self.cfg.supervisor
-        self.bus = Bus(TransportConfig(listen=[listen], allow_remote=sup.allow_remote),
+            listen = f"{proto}/{rest.rpartition(':')[0]}:{free_port()}"
+        self.endpoint = listen  # for nodes on other hosts (`vfd node`)
+        # the node processes started here connect over loopback, whatever the listen
+        # address: a link to another host going down must not cut them off too
+        self.local_endpoint = listen if _is_loopback(host) else f"tls/127.0.0.1:{free_port()}"
+        if keys.ensure_server_name(self.keys_dir, cell, host):
+            print(f"vfd: the supervisor's certificate now also names {host}", file=sys.stderr)
+        endpoints = sorted({listen, self.local_endpoint})
+        self.bus = Bus(TransportConfig(listen=endpoints, allow_remote=sup.allow_remote),
                        cell=cell, mode="router", accounting=False, lease_ms=sup.link_lease_ms,
                        credential=keys.credential(self.keys_dir, "supervisor"),
                        access_control=access_control(cell, self.cfg.safety.estop_key))
@@ -239,7 +257,7 @@ class Supervisor:
         proc = Proc(identity, nodes, d / f"{identity}.spec.json", d / f"{identity}.report.json",
                     d / f"{identity}.log")
         spec = {"config": str(self.loaded.path), "nodes": list(nodes), "identity": identity,
-                "connect": self.endpoint, "keys_dir": str(self.keys_dir),
+                "connect": self.local_endpoint, "keys_dir": str(self.keys_dir),
                 "report": str(proc.report_path), "duration_s": self.duration_s}
         proc.spec_path.write_text(json.dumps(spec))
         log = proc.log_path.open("wb")
