@@ -1,0 +1,720 @@
+"""Analytic renderer of the eye-in-hand camera view: the same images as `SceneRenderer`
+(sim/render.py, the per-pixel reference) at a fraction of the cost.
+
+The surface (vfd_hal/surface.py) is two or three planes — the base plane, the raised or
+tilted side, the step face — and every boundary on them is a line parallel to the
+discontinuity: the parts' own edges, and the shadows of the edges as seen from the camera
+(occlusion) and from the laser (cast shadow). So on each plane the region the camera sees,
+and the region the laser also lights, is a union of strips across the line, found by
+projecting the edges from the viewpoint onto the plane and testing one point per interval
+with the reference ray cast (`Surface.ray_t_soa`). A strip maps to the image as the region
+between two image lines (the plane–image homography maps lines to lines), so:
+
+* rings: each ring's two boundary cones (half-angle ± half the line width) are intersected
+  with each plane in closed form (polylines of `SAMPLES` azimuths, projected), the band
+  between them clipped to the plane's lit-and-visible strips in the image;
+* marks: each mark's outline on each plane (lifted vertically onto it, as the reference
+  paints by the hit point's x, y), clipped to the plane's visible strips;
+* shading: per plane the reference's matte term |n·ray|/|ray| is linear in the pixel's
+  normalised coordinates times a precomputed 1/|ray| map, evaluated over the plane's region.
+
+Polygons are edge lists rasterised by the even-odd rule at pixel centres (the reference
+samples pixel centres too; OpenCV's fillPoly dilates by half a pixel, so it is not used),
+clipped by a half-plane with the crossing points paired along the clip line. Noise is
+cv2.randn seeded from the caller's generator per frame (deterministic; the numpy generator
+costs ~1 ms per 320×240 frame here). Differences to the reference are confined to pixels
+whose centre lies within the polyline's chord error (< 0.05 px) or float32 rounding of a
+boundary: tests/test_sim_render.py compares the two on randomised poses and surfaces.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from vfd_hal.surface import Surface
+from vfd_hal.types import CameraIntrinsics
+from vfd_sim.render import Mark, RingLaser, _as_pose
+
+SAMPLES = 128          # azimuths per ring boundary (chord error ≈ r·π²/(2·N²): 0.05 px at 150 px)
+MARK_SAMPLES = 48      # vertices of a disc mark's outline (0.04 px chord error at r = 20 px)
+_INF = float("inf")
+_NEAR_M = 1e-4         # points closer to the camera plane than this are not drawn
+_FAR_T = 1e3           # laser rays hitting a plane farther than this (m) are dropped
+
+
+def _equal_area(n: int) -> float:
+    """Radius factor of a regular n-gon with the area of its circle."""
+    return float(np.sqrt(2 * np.pi / (n * np.sin(2 * np.pi / n))))
+
+
+@dataclass(frozen=True)
+class _Part:
+    """One planar part of the surface: n·X = c; across-line coordinate w = g·X − g0 (the
+    signed distance to the line on the base/raised/tilted side, the height on the face);
+    the part exists for w in [lo, hi]."""
+
+    label: int
+    n: np.ndarray
+    c: float
+    g: np.ndarray
+    g0: float
+    lo: float
+    hi: float
+
+    def point(self, w: float, along: float, surf: Surface) -> np.ndarray:
+        """The point of this part at across-coordinate w and `along` the line."""
+        p0 = np.array([surf.point[0], surf.point[1], 0.0])
+        d = np.array([surf.direction[0], surf.direction[1], 0.0])
+        if self.label == 2:  # face: w is the height
+            return p0 + along * d + np.array([0.0, 0.0, w])
+        q = p0 + along * d + w * np.array([surf.line_normal[0], surf.line_normal[1], 0.0])
+        q[2] = (self.c - self.n[0] * q[0] - self.n[1] * q[1]) / self.n[2]
+        return q
+
+
+def _parts(surf: Surface) -> tuple[list[_Part], list[np.ndarray]]:
+    """The surface's planar parts (labels as `Surface.ray_t_soa`) and its edge lines (a
+    point of each; all run along the discontinuity's direction)."""
+    normals = surf.part_normals()
+    n2 = surf.line_normal
+    g = np.array([n2[0], n2[1], 0.0])
+    p0 = np.array([surf.point[0], surf.point[1], 0.0])
+    g0 = float(g @ p0)
+    if surf.kind == "flat":
+        return [_Part(0, normals[0], 0.0, g, g0, -_INF, _INF)], []
+    base = _Part(0, normals[0], 0.0, g, g0, -_INF, 0.0)
+    if surf.kind == "step":
+        h = float(surf.height_m)
+        raised = _Part(1, normals[1], h, g, g0, 0.0, _INF)
+        face = _Part(2, np.array([n2[0], n2[1], 0.0]), g0, np.array([0.0, 0.0, 1.0]), 0.0,
+                     min(0.0, h), max(0.0, h))
+        return [base, raised, face], [p0, p0 + np.array([0.0, 0.0, h])]
+    n1 = normals[1]
+    return [base, _Part(1, n1, float(n1 @ p0), g, g0, 0.0, _INF)], [p0]
+
+
+def _spans(part: _Part, edges: Sequence[np.ndarray], O: np.ndarray
+           ) -> list[tuple[float, float]]:
+    """Intervals of w on `part` between the projections of the edges from O onto its plane
+    (visibility from O is constant on each: it changes only where a sight line grazes an
+    edge)."""
+    den0 = part.c - part.n @ O
+    cuts = {part.lo, part.hi}
+    for e in edges:
+        den = part.n @ (e - O)
+        if abs(den) > 1e-15:
+            t = den0 / den
+            if t > 0.0:
+                cuts.add(float(part.g @ (O + t * (e - O)) - part.g0))
+    ws = sorted(w for w in cuts if part.lo <= w <= part.hi)
+    return [(a, b) for a, b in zip(ws[:-1], ws[1:], strict=True) if b > a]
+
+
+def _test_point(surf: Surface, part: _Part, span: tuple[float, float], O: np.ndarray
+                ) -> np.ndarray:
+    """A point of `part` inside `span`, near the foot of O on the line."""
+    a, b = span
+    if a == -_INF and b == _INF:
+        w = 0.0
+    elif a == -_INF:
+        w = b - max(1.0, abs(b))
+    elif b == _INF:
+        w = a + max(1.0, abs(a))
+    else:
+        w = 0.5 * (a + b)
+    d2 = surf.direction
+    along = float((O[0] - surf.point[0]) * d2[0] + (O[1] - surf.point[1]) * d2[1])
+    return part.point(w, along, surf)
+
+
+def _merge(spans: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    out: list[tuple[float, float]] = []
+    for a, b in spans:
+        if out and out[-1][1] == a:
+            out[-1] = (out[-1][0], b)
+        else:
+            out.append((a, b))
+    return out
+
+
+def visible_intervals(surf: Surface, parts: Sequence[_Part], edges: Sequence[np.ndarray],
+                      viewpoints: Sequence[np.ndarray]) -> list[list[list[tuple[float, float]]]]:
+    """For each viewpoint and each part, the intervals of w whose points are the first
+    surface hit seen from the viewpoint (one reference ray cast per candidate interval)."""
+    cand, O_rows, V_rows = [], [], []
+    for vi, O in enumerate(viewpoints):
+        for pi, part in enumerate(parts):
+            for span in _spans(part, edges, O):
+                cand.append((vi, pi, span))
+                O_rows.append(O)
+                V_rows.append(_test_point(surf, part, span, O) - O)
+    out = [[[] for _ in parts] for _ in viewpoints]
+    if not cand:
+        return out
+    Os, Vs = np.array(O_rows), np.array(V_rows)
+    t, lab = surf.ray_t_soa(Os[:, 0], Os[:, 1], Os[:, 2], Vs[:, 0], Vs[:, 1], Vs[:, 2])
+    for (vi, pi, span), ti, li in zip(cand, t.tolist(), lab.tolist(), strict=True):
+        if ti >= 1.0 - 1e-9 and li == parts[pi].label:
+            out[vi][pi].append(span)
+    return [[_merge(s) for s in per_view] for per_view in out]
+
+
+def _intersect(A: list[tuple[float, float]], B: list[tuple[float, float]]
+               ) -> list[tuple[float, float]]:
+    out = []
+    for a0, a1 in A:
+        for b0, b1 in B:
+            lo, hi = max(a0, b0), min(a1, b1)
+            if hi > lo:
+                out.append((lo, hi))
+    return out
+
+
+def clip_edges(A: np.ndarray, B: np.ndarray, line: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Clip closed polygons given as edges A[i]→B[i] (E, 2) to the half-plane
+    line·(x, y, 1) ≥ 0, for even-odd filling: the parts of edges inside are kept and the
+    crossing points, sorted along the line, are joined in pairs (a closed outline crosses
+    the line an even number of times; the pairs are the outline's inside along it). With
+    two crossings the closing edge keeps the outline's orientation (exit → entry)."""
+    fa = A @ line[:2] + line[2]
+    ia = fa >= 0.0
+    if ia.all():          # every edge start inside: so is every end (closed outlines)
+        return A, B
+    if not ia.any():
+        return A[:0], B[:0]
+    fb = B @ line[:2] + line[2]
+    ib = fb >= 0.0
+    cross = ia != ib
+    keep = ia | ib
+    s = (fa[cross] / (fa[cross] - fb[cross]))[:, None]
+    X = A[cross] + s * (B[cross] - A[cross])
+    A2, B2 = A.copy(), B.copy()
+    out_a = cross & ~ia
+    out_b = cross & ~ib
+    A2[out_a] = X[out_a[cross]]
+    B2[out_b] = X[out_b[cross]]
+    if X.shape[0] == 2:
+        exit_first = bool(ia[cross][0])           # the first crossing leaves the half-plane
+        Xa, Xb = (X[:1], X[1:]) if exit_first else (X[1:], X[:1])
+    else:
+        X = X[np.argsort(X @ np.array([-line[1], line[0]]), kind="stable")]
+        Xa, Xb = X[0::2], X[1::2]
+    return np.concatenate([A2[keep], Xa]), np.concatenate([B2[keep], Xb])
+
+
+def clip_all(A: np.ndarray, B: np.ndarray, lines: Sequence[np.ndarray]
+             ) -> tuple[np.ndarray, np.ndarray]:
+    for ln in lines:
+        A, B = clip_edges(A, B, ln)
+        if A.shape[0] == 0:
+            break
+    return A, B
+
+
+def edges_area(A: np.ndarray, B: np.ndarray) -> float:
+    """Signed area of consistently oriented closed outlines (shoelace)."""
+    return 0.5 * float(np.sum(A[:, 0] * B[:, 1] - B[:, 0] * A[:, 1]))
+
+
+def _clip_convex(poly, lines: Sequence[np.ndarray]) -> np.ndarray:
+    """Sutherland–Hodgman clip of a convex polygon (K, 2) to lines·(x, y, 1) ≥ 0 (plain
+    Python: the image rectangle and two or three lines)."""
+    pts = [tuple(p) for p in np.asarray(poly, dtype=np.float64).tolist()]
+    for ln in lines:
+        a, b, c = (float(v) for v in ln)
+        out = []
+        n = len(pts)
+        for i in range(n):
+            p, q = pts[i], pts[(i + 1) % n]
+            fp, fq = a * p[0] + b * p[1] + c, a * q[0] + b * q[1] + c
+            if fp >= 0.0:
+                out.append(p)
+            if (fp >= 0.0) != (fq >= 0.0):
+                s = fp / (fp - fq)
+                out.append((p[0] + s * (q[0] - p[0]), p[1] + s * (q[1] - p[1])))
+        pts = out
+        if len(pts) < 3:
+            return np.zeros((0, 2))
+    return np.array(pts)
+
+
+def _area(poly: np.ndarray) -> float:
+    x, y = poly[:, 0], poly[:, 1]
+    return 0.5 * abs(float(x[:-1] @ y[1:] - y[:-1] @ x[1:] + x[-1] * y[0] - y[-1] * x[0]))
+
+
+def _row_spans(A: np.ndarray, B: np.ndarray, shape: tuple[int, int]
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Even-odd spans of edges A→B (pixel coordinates, pixel centres at integers): per span
+    its row, first column and length (pixels whose centre has an odd number of edge
+    crossings to its left). None when empty."""
+    h, w = shape
+    if A.shape[0] == 0:
+        return None
+    ya, yb = A[:, 1], B[:, 1]
+    r_lo = np.clip(np.ceil(np.minimum(ya, yb)), 0, h).astype(np.intp)
+    r_hi = np.clip(np.ceil(np.maximum(ya, yb)), 0, h).astype(np.intp)  # rows r_lo..r_hi−1
+    cnt = r_hi - r_lo
+    total = int(cnt.sum())
+    if total == 0:
+        return None
+    e = np.repeat(np.arange(A.shape[0]), cnt)
+    rows = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt) + r_lo[e]
+    xa = A[e, 0]
+    x = xa + (rows - ya[e]) * ((B[e, 0] - xa) / (yb[e] - ya[e]))
+    x = np.clip(x, -1.0, w + 1.0)
+    order = np.argsort(rows * (w + 3.0) + x, kind="stable")
+    rows, x = rows[order], x[order]
+    start = np.clip(np.ceil(x[0::2]), 0, w).astype(np.intp)
+    n = np.clip(np.ceil(x[1::2]), 0, w).astype(np.intp) - start
+    return rows[0::2], start, n
+
+
+def fill_even_odd(A: np.ndarray, B: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Rasterise edges A→B by the even-odd rule at pixel centres: the flat indices
+    (row-major) of the pixels inside, so that the cost follows the outline and the area,
+    not the bounding box."""
+    sp = _row_spans(A, B, shape)
+    if sp is None:
+        return np.zeros(0, dtype=np.intp)
+    rows, start, n = sp
+    n = np.maximum(n, 0)
+    total = int(n.sum())
+    first = rows * shape[1] + start
+    return np.repeat(first - (np.cumsum(n) - n), n) + np.arange(total)
+
+
+def fill_mask(A: np.ndarray, B: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """`fill_even_odd` as a full-frame boolean mask (cheaper for large regions)."""
+    h, w = shape
+    sp = _row_spans(A, B, shape)
+    if sp is None:
+        return np.zeros(shape, dtype=bool)
+    rows, start, n = sp
+    ok = n > 0
+    rows, start, n = rows[ok], start[ok], n[ok]
+    base = rows * (w + 1)
+    acc = np.bincount(np.concatenate([base + start, base + start + n]),
+                      weights=np.concatenate([np.ones(rows.size), -np.ones(rows.size)]),
+                      minlength=h * (w + 1))
+    return np.cumsum(acc.reshape(h, w + 1)[:, :w], axis=1) > 0.5
+
+
+def _loop_edges(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Edges of closed polylines P (..., N, 2) → (E, 2), (E, 2)."""
+    return (P.reshape(-1, 2),
+            np.concatenate([P[..., 1:, :], P[..., :1, :]], axis=-2).reshape(-1, 2))
+
+
+class AnalyticRenderer:
+    """Drop-in replacement of `SceneRenderer` (same constructor and `render`), analytic."""
+
+    def __init__(self, intrinsics: CameraIntrinsics, surface: Surface,
+                 marks: Sequence[Mark] = (), laser: RingLaser | None = None, *,
+                 background: int = 45, noise_sigma: float = 0.0) -> None:
+        if not 0 <= background < 256:
+            raise ValueError("background must be within 0..255")
+        self.intrinsics, self.surface = intrinsics, surface
+        self.marks, self.laser = tuple(marks), laser or RingLaser()
+        self.background, self.noise_sigma = background, float(noise_sigma)
+        w, h = intrinsics.width, intrinsics.height
+        self._shape = (h, w)
+        self.K = intrinsics.matrix()
+        self.K_inv = np.linalg.inv(self.K)
+        u = (np.arange(w, dtype=np.float32) - np.float32(intrinsics.cx)) / np.float32(
+            intrinsics.fx)
+        v = (np.arange(h, dtype=np.float32) - np.float32(intrinsics.cy)) / np.float32(
+            intrinsics.fy)
+        self._xn = np.ascontiguousarray(np.broadcast_to(u, (h, w)))
+        self._yn = np.ascontiguousarray(np.broadcast_to(v[:, None], (h, w)))
+        self._inv_len = (1.0 / np.sqrt(self._xn**2 + self._yn**2 + 1.0)).astype(np.float32)
+        self._img = np.empty((h, w), np.float32)
+        self._tmp = np.empty((h, w), np.float32)
+        self._noise = np.empty((h, w), np.float32)
+        # image rectangle (pixel footprints) for the regions, counter-clockwise
+        self._rect = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5],
+                               [-0.5, h - 0.5]])
+        self._parts, self._edges = _parts(surface)
+        # ring boundary directions in the camera frame: (2·rings, SAMPLES, 3), lo then hi
+        la = self.laser
+        a = np.asarray(la.axis, dtype=np.float64)
+        a /= np.linalg.norm(a)
+        e1 = np.cross(a, [0.0, 1.0, 0.0] if abs(a[1]) < 0.9 else [1.0, 0.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(a, e1)
+        half = np.deg2rad(np.asarray(la.half_angles_deg, dtype=np.float64))
+        dth = np.deg2rad(la.thickness_deg) / 2
+        lo, hi = np.maximum(half - dth, 0.0), half + dth
+        phi = np.linspace(0.0, 2 * np.pi, SAMPLES, endpoint=False)
+        ring = np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2      # (N, 3)
+        # vertices slightly outside the cone, so that the polygon's chords cross the curve
+        # and enclose its area (no systematic shrinking of the outlines by the chords)
+        ang = np.arctan(np.tan(np.concatenate([lo, hi])) * _equal_area(SAMPLES))
+        self._cone_dirs = (np.cos(ang)[:, None, None] * a
+                           + np.sin(ang)[:, None, None] * ring[None])   # (2R, N, 3)
+        self._n_rings = len(half)
+        # bands that overlap (line width ≥ ring spacing) would cancel under even-odd: fill
+        # such rings one at a time
+        self._bands_overlap = bool(np.any(lo[1:] <= hi[:-1]))
+        self._offset = np.asarray(la.offset_m, dtype=np.float64)
+        self._axis = a
+        self._bands = list(zip(lo.tolist(), hi.tolist(), strict=True))
+        self._mark_groups = self._group_marks()
+        self._R = np.eye(3)
+        self.last_lit: np.ndarray | None = None   # lit pixels of the last frame (flat indices)
+
+    def _group_marks(self) -> list[tuple[float, np.ndarray, np.ndarray]]:
+        """Marks in paint order, grouped into runs of one grey and one outline size whose
+        bounding boxes do not overlap (one fill per run; overlapping marks paint over
+        earlier ones, as in the reference). Per run: grey, outlines (M, K, 2) and their
+        vertices' signed distances to the line (M, K)."""
+        base = self._parts[0]
+        groups: list[tuple[float, list, list]] = []
+        for m in self.marks:
+            o = self._outline(m)
+            box = (*o.min(axis=0), *o.max(axis=0))
+            last = groups[-1] if groups else None
+            if last is not None and last[0] == float(m.grey) and \
+                    last[1][0].shape == o.shape and not any(
+                        box[0] <= b[2] and b[0] <= box[2] and box[1] <= b[3] and b[1] <= box[3]
+                        for b in last[2]):
+                last[1].append(o)
+                last[2].append(box)
+            else:
+                groups.append((float(m.grey), [o], [box]))
+        out = []
+        for grey, outlines, _ in groups:
+            o = np.array(outlines)
+            out.append((grey, o, o @ base.g[:2] - base.g0))
+        return out
+
+    @staticmethod
+    def _outline(m: Mark) -> np.ndarray:
+        r = m.size_m / 2
+        if m.shape == "disc":
+            r *= _equal_area(MARK_SAMPLES)
+            a = np.linspace(0.0, 2 * np.pi, MARK_SAMPLES, endpoint=False)
+            return np.column_stack([m.center[0] + r * np.cos(a), m.center[1] + r * np.sin(a)])
+        c = np.array(m.center[:2])
+        return c + r * np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+
+    # -- geometry of one frame ----------------------------------------------------------------
+    def _strip_lines(self, part: _Part, R: np.ndarray, C: np.ndarray, a: float, b: float
+                     ) -> list[np.ndarray] | None:
+        """Image lines ℓ (ℓ·(u, v, 1) ≥ 0) bounding the pixels whose ray hits `part` in front
+        of the camera with w in [a, b]; None when the camera lies in the plane."""
+        k = part.c - float(part.n @ C)
+        if abs(k) < 1e-12:
+            return None
+        n_c, g_c = R.T @ part.n, R.T @ part.g
+        w_c = float(part.g @ C) - part.g0
+        hs = [np.sign(k) * n_c]
+        if a > -_INF:
+            hs.append(g_c - (a - w_c) / k * n_c)
+        if b < _INF:
+            hs.append((b - w_c) / k * n_c - g_c)
+        return [self.K_inv.T @ h for h in hs]
+
+    def _frame_geometry(self, R: np.ndarray, C: np.ndarray, L: np.ndarray):
+        """Per visible part: its visible strips' image lines and the lit-and-visible ones."""
+        parts = self._parts
+        vis_all, lit_all = visible_intervals(self.surface, parts, self._edges, (C, L))
+        out = []
+        for part, vis, las in zip(parts, vis_all, lit_all, strict=True):
+            if not vis:
+                continue
+            lines = [self._strip_lines(part, R, C, a, b) for a, b in vis]
+            lit_l = [ln for ln in (self._strip_lines(part, R, C, a, b)
+                                   for a, b in _intersect(vis, las)) if ln]
+            vis_l = [ln for ln in lines if ln]
+            if vis_l:
+                out.append((part, vis_l, lit_l))
+        return out
+
+    def _project(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Camera-frame points (..., 3) → pixels (..., 2) and their depth."""
+        z = p[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = np.stack([self.K[0, 0] * p[..., 0] / z + self.K[0, 2],
+                           self.K[1, 1] * p[..., 1] / z + self.K[1, 2]], axis=-1)
+        return uv, z
+
+    def _loops_in(self, uv: np.ndarray, lines: Sequence[np.ndarray]
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        """Edges of the closed loops uv (M, K, 2) inside all `lines`, for even-odd filling:
+        loops wholly inside are taken as they are, loops across a line are clipped together
+        (clipping each loop of an annulus on its own is exact under the even-odd rule), loops
+        wholly outside one line dropped."""
+        inside = np.ones(uv.shape[0], dtype=bool)
+        keep = np.ones(uv.shape[0], dtype=bool)
+        cut = []
+        for ln in lines:
+            f = uv @ ln[:2] + ln[2]
+            lo, hi = f.min(axis=1), f.max(axis=1)
+            keep &= hi >= 0.0
+            crossing = lo < 0.0
+            if (crossing & keep).any():
+                cut.append(ln)
+            inside &= ~crossing
+        A, B = _loop_edges(uv[keep & inside])
+        rest = keep & ~inside
+        if rest.any():
+            a, b = clip_all(*_loop_edges(uv[rest]), cut)
+            A, B = np.concatenate([A, a]), np.concatenate([B, b])
+        return A, B
+
+    def _cone_hits(self, part: _Part, R: np.ndarray, C: np.ndarray):
+        """The ring boundaries on the (infinite) plane of `part`: pixels (2R, N, 2) and
+        which are valid (in front of the laser and the camera)."""
+        n_c = R.T @ part.n
+        k = part.c - float(part.n @ C)             # plane in the camera frame: n_c·p = k
+        D = self._cone_dirs
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (k - n_c @ self._offset) / (D @ n_c)
+            p = self._offset + t[..., None] * D
+        uv, z = self._project(p)
+        return uv, (t > 0.0) & (t < _FAR_T) & (z > _NEAR_M)
+
+    def _ring_edges(self, part: _Part, R: np.ndarray, C: np.ndarray,
+                    strips: list[list[np.ndarray]]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Edges (pixels) of every ring's band on the plane of `part`, clipped to the image
+        `strips` (lists of lines); one edge list, or one per ring when the bands overlap."""
+        uv, ok = self._cone_hits(part, R, C)
+        nr = self._n_rings
+        both = ok[:nr] & ok[nr:]
+        full = both.all(axis=1)
+        groups = ([np.array([i]) for i in range(nr)] if self._bands_overlap
+                  else [np.arange(nr)])
+        out = []
+        for grp in groups:
+            whole = grp[full[grp]]
+            loops = uv[np.concatenate([whole, whole + nr])]
+            partial = [self._band_runs(both[i], uv[i], uv[i + nr])
+                       for i in grp[~full[grp] & both[grp].any(axis=1)]]
+            A, B = [], []
+            for lines in strips:
+                a, b = self._loops_in(loops, lines)
+                A.append(a)
+                B.append(b)
+                for pa, pb in partial:
+                    a, b = clip_all(pa, pb, lines)
+                    A.append(a)
+                    B.append(b)
+            A, B = np.concatenate(A), np.concatenate(B)
+            if A.shape[0]:
+                out.append((A, B))
+        return out
+
+    @staticmethod
+    def _band_runs(ok: np.ndarray, inner: np.ndarray, outer: np.ndarray):
+        """Closed outlines of the band between two open polylines over the runs of `ok`."""
+        n = ok.size
+        start = int(np.flatnonzero(~ok)[0])          # rotate so that no run wraps around
+        idx = (np.arange(n) + start) % n
+        okr = ok[idx]
+        A, B = [np.zeros((0, 2))], [np.zeros((0, 2))]
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], okr.astype(np.int8), [0]])))
+        for s, e in zip(edges[0::2], edges[1::2], strict=True):
+            sel = idx[s:e]
+            if sel.size < 2:
+                continue
+            a, b = _loop_edges(np.concatenate([outer[sel], inner[sel][::-1]]))
+            A.append(a)
+            B.append(b)
+        return np.concatenate(A), np.concatenate(B)
+
+    def _face_lit(self, part: _Part, R: np.ndarray, C: np.ndarray,
+                  strips: list[list[np.ndarray]]) -> np.ndarray:
+        """Lit pixels on the step face, tested one by one: the face is a thin strip in the
+        image, and its rings are open curves (the cone meets a plane along its axis)."""
+        idx = [fill_even_odd(*_loop_edges(_clip_convex(self._rect, lines)), self._shape)
+               for lines in strips]
+        idx = np.concatenate(idx) if idx else np.zeros(0, dtype=np.intp)
+        if idx.size == 0:
+            return idx
+        n_c = R.T @ part.n
+        k = part.c - float(part.n @ C)
+        xn = self._xn.reshape(-1)[idx].astype(np.float64)
+        yn = self._yn.reshape(-1)[idx].astype(np.float64)
+        tau = k / (n_c[0] * xn + n_c[1] * yn + n_c[2])
+        v = np.stack([tau * xn, tau * yn, tau], axis=1) - self._offset
+        cosang = (v @ self._axis) / np.linalg.norm(v, axis=1)
+        ang = np.arccos(np.clip(cosang, -1.0, 1.0))
+        inside = np.zeros(idx.size, dtype=bool)
+        for lo, hi in self._bands:
+            inside |= (ang >= lo) & (ang <= hi)
+        return idx[inside]
+
+    def _face_mark_quads(self, outlines: np.ndarray, s: np.ndarray, part: _Part,
+                         R: np.ndarray, C: np.ndarray) -> np.ndarray | None:
+        """Quads (M, 4, 2) (pixels) of the marks on the step face: each outline's chord along
+        the line × the face's height (the reference paints by the hit point's x, y)."""
+        surf = self.surface
+        p0, d = np.asarray(surf.point), surf.direction
+        quads = []
+        for o, so in zip(outlines, s, strict=True):
+            s2 = np.roll(so, -1)
+            cr = (so >= 0) != (s2 >= 0)
+            if not cr.any():
+                continue
+            lam = (o - p0) @ d
+            lam2 = np.roll(lam, -1)
+            lc = lam[cr] + so[cr] / (so[cr] - s2[cr]) * (lam2[cr] - lam[cr])
+            l0, l1 = float(lc.min()), float(lc.max())
+            base = np.array([p0[0], p0[1], 0.0])
+            d3 = np.array([d[0], d[1], 0.0])
+            z0, z1 = np.array([0, 0, part.lo]), np.array([0, 0, part.hi])
+            quads.append([base + l0 * d3 + z0, base + l1 * d3 + z0, base + l1 * d3 + z1,
+                          base + l0 * d3 + z1])
+        if not quads:
+            return None
+        uv, z = self._project((np.array(quads) - C) @ R)
+        return uv[(z > _NEAR_M).all(axis=1)]
+
+    # -- rendering ------------------------------------------------------------------------------
+    def render(self, T_world_cam, laser_on: bool = True,
+               rng: np.random.Generator | None = None) -> np.ndarray:
+        """One frame (uint8, H×W). `rng` adds Gaussian noise of `noise_sigma` grey levels."""
+        R, C = _as_pose(T_world_cam)
+        self._R = R
+        L = R @ self._offset + C
+        geo = self._frame_geometry(R, C, L)
+        img = self._img
+        k0 = 0.55 * self.background            # shading offset, added with the noise
+        self._shade_regions(geo, R)
+        for grey, outlines, s_line in self._mark_groups:
+            self._paint_marks(grey - k0, outlines, s_line, geo, R, C)
+        self.last_lit = None
+        if laser_on:
+            lit = self._filter_lit(self._laser_mask(geo, R, C), R, C)
+            if lit.size:
+                img.reshape(-1)[lit] = np.float32(self.laser.intensity - k0)
+            self.last_lit = lit
+        if rng is not None and self.noise_sigma > 0.0:
+            cv2.setRNGSeed(int(rng.integers(0, 2**31 - 1)))
+            cv2.randn(self._noise, k0, self.noise_sigma)
+        else:
+            self._noise.fill(k0)
+        return cv2.add(img, self._noise, dtype=cv2.CV_8U)
+
+    def _shade_regions(self, geo, R: np.ndarray) -> None:
+        """Shading of every visible region: the largest one's plane over the whole frame,
+        then the regions of planes with another normal (and black where rays miss)."""
+        shape, img = self._shape, self._img
+        regions = []
+        for part, vis_l, _ in geo:
+            for lines in vis_l:
+                poly = _clip_convex(self._rect, lines)
+                if len(poly) >= 3:
+                    regions.append((part, poly, _area(poly)))
+        k0 = 0.55 * self.background
+        if not regions:
+            img.fill(-k0)
+            return
+        big = max(regions, key=lambda r: r[2])[0]
+        self._shade(big)
+        h, w = shape
+        if sum(r[2] for r in regions) < h * w - 0.5:     # some rays miss the surface
+            seen = np.zeros(h * w, dtype=bool)
+            for _, poly, _ in regions:
+                seen[fill_even_odd(*_loop_edges(poly), shape)] = True
+            np.copyto(img, np.float32(-k0), where=~seen.reshape(shape))
+        for part, poly, _ in regions:
+            if part is big or np.allclose(part.n, big.n) or np.allclose(part.n, -big.n):
+                continue   # same plane orientation: same shading
+            if _area(poly) > 0.2 * h * w:     # large: a mask beats gathering pixels
+                self._shade(part, mask=fill_mask(*_loop_edges(poly), shape))
+                continue
+            idx = fill_even_odd(*_loop_edges(poly), shape)
+            if idx.size:
+                self._shade(part, idx)
+
+    def _paint_marks(self, value: float, outlines: np.ndarray, s_line: np.ndarray,
+                     geo, R: np.ndarray, C: np.ndarray) -> None:
+        """Paint marks of one grey that do not overlap (one fill): outlines (M, K, 2) in
+        world x, y, lifted onto each visible plane and clipped to its visible strips."""
+        A, B = [], []
+        for part, vis_l, _ in geo:
+            if part.label == 2:
+                uv = self._face_mark_quads(outlines, s_line, part, R, C)
+            else:
+                z = (part.c - outlines @ part.n[:2]) / part.n[2]
+                X = np.concatenate([outlines, z[..., None]], axis=-1)
+                uv, zc = self._project((X - C) @ R)
+                uv = uv[(zc > _NEAR_M).all(axis=1)]
+            if uv is None or uv.shape[0] == 0:
+                continue
+            for lines in vis_l:
+                a, b = self._loops_in(uv, lines[1:])  # lines[0], the camera's front, holds
+                A.append(a)
+                B.append(b)
+        if A:
+            self._paint(np.concatenate(A), np.concatenate(B), value)
+
+    def _shade(self, part: _Part, idx: np.ndarray | None = None,
+               mask: np.ndarray | None = None) -> None:
+        """The reference's matte shading, bg·(0.55 + 0.45·|n·ray|/|ray|) less the 0.55·bg
+        that the noise adds, at the flat pixel indices `idx`, under `mask`, or over the
+        whole frame."""
+        n_c = self._R.T @ part.n
+        s = 0.45 * self.background
+        if idx is None:
+            tmp = self._img if mask is None else self._tmp
+            cv2.addWeighted(self._xn, s * n_c[0], self._yn, s * n_c[1], s * n_c[2], dst=tmp)
+            np.abs(tmp, out=tmp)
+            cv2.multiply(tmp, self._inv_len, dst=tmp)
+            if mask is not None:
+                np.copyto(self._img, tmp, where=mask)
+            return
+        xn, yn, il = (a.reshape(-1)[idx] for a in (self._xn, self._yn, self._inv_len))
+        v = np.abs(np.float32(s * n_c[0]) * xn + np.float32(s * n_c[1]) * yn
+                   + np.float32(s * n_c[2])) * il
+        self._img.reshape(-1)[idx] = v
+
+    def _paint(self, A: np.ndarray, B: np.ndarray, value: float) -> None:
+        idx = fill_even_odd(A, B, self._shape)
+        if idx.size:
+            self._img.reshape(-1)[idx] = value
+
+    def _laser_mask(self, geo, R: np.ndarray, C: np.ndarray) -> np.ndarray:
+        """Flat indices of the pixels lit by a ring where the camera sees the lit point."""
+        groups: list[tuple[list, list]] = []
+        faces = []
+        for part, _, lit_l in geo:
+            if not lit_l:
+                continue
+            if part.label == 2:
+                faces.append(self._face_lit(part, R, C, lit_l))
+                continue
+            # lines[0], the camera's front, holds for points on the plane in front
+            for gi, (A, B) in enumerate(self._ring_edges(part, R, C,
+                                                         [ln[1:] for ln in lit_l])):
+                if gi == len(groups):
+                    groups.append(([], []))
+                groups[gi][0].append(A)
+                groups[gi][1].append(B)
+        out = [fill_even_odd(np.concatenate(As), np.concatenate(Bs), self._shape)
+               for As, Bs in groups if As] + [f for f in faces if f.size]
+        if not out:
+            return np.zeros(0, dtype=np.intp)
+        # parts' regions are disjoint; overlapping bands may repeat a pixel (harmless)
+        return out[0] if len(out) == 1 else np.concatenate(out)
+
+    def _filter_lit(self, lit: np.ndarray, R: np.ndarray, C: np.ndarray) -> np.ndarray:
+        """Hook for occluders the surface model does not know (the PyBullet tool): takes
+        and returns flat indices of lit pixels."""
+        return lit
+
+    def hit_points(self, idx: np.ndarray, R: np.ndarray, C: np.ndarray) -> np.ndarray:
+        """World points (N, 3) the camera sees at the flat pixel indices `idx` (the
+        reference ray cast, for the few pixels a caller needs)."""
+        rows, cols = np.divmod(idx, self._shape[1])
+        xy1 = np.column_stack([cols, rows, np.ones(len(idx))]) @ self.K_inv.T
+        d = xy1 @ R.T
+        t, _ = self.surface.ray_t_soa(C[0], C[1], C[2], d[:, 0], d[:, 1], d[:, 2])
+        return C + t[:, None] * d
