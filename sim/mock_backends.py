@@ -27,8 +27,7 @@ from vfd_hal.types import (
     Twist,
     Wrench,
 )
-from vfd_sim.render import mock_cell_laser
-from vfd_sim.world import MockCamera3D, shared_world
+from vfd_sim.world import MockCamera3D, Renderer, load_truth, shared_world
 
 
 class MockArmParams(Params):
@@ -108,6 +107,13 @@ class MockCameraParams(Params):
     cx: float | None = Field(None, description="default: image centre")
     cy: float | None = None
     ring_thickness_deg: float = Field(0.3, gt=0, description="angular width of a ring")
+    truth: str | None = Field(
+        None, description="calibration file (vfd-calibration/1) with the simulated cell's "
+        "true camera intrinsics, hand-eye pose and laser geometry, merged over the nominal "
+        "ones; the camera still reports the intrinsics above")
+    renderer: Renderer = Field(
+        "analytic", description="analytic: rings and marks from the cone/plane geometry "
+        "(fast); reference: per-pixel ray casting (the test oracle)")
 
     def intrinsics(self) -> CameraIntrinsics:
         return CameraIntrinsics(self.width, self.height, self.fx, self.fy,
@@ -121,9 +127,11 @@ class MockCamera(Camera):
     Params = MockCameraParams
 
     def _on_configure(self) -> None:
-        self.intrinsics = self.params.intrinsics()
-        laser = mock_cell_laser(self.params.ring_thickness_deg)
-        self.scene = MockCamera3D(shared_world(self.context), self.intrinsics, laser)
+        prm = self.params
+        self.intrinsics = prm.intrinsics()
+        self.scene = MockCamera3D(shared_world(self.context), self.intrinsics,
+                                  prm.ring_thickness_deg,
+                                  load_truth(prm.truth, self.context.base_dir), prm.renderer)
 
     def _read(self) -> Image:
         t = self.context.now()

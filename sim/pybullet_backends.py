@@ -13,12 +13,14 @@ header frames and sign conventions.
   tool gives f_z < 0), plus the scenario's noise model (bias, white noise, and the
   stick-slip chatter the mock adds in friction patches — Bullet's Coulomb friction has
   none), seeded from the cell's seed.
-* camera: sim.render.SceneRenderer (via sim.world.MockCamera3D) from the camera link's
-  PyBullet pose. PyBullet's getCameraImage (TinyRenderer) costs tens of ms per 320×240
-  frame on this machine, too slow for 100 Hz (see `vfd bench sim`). The laser rings keep
-  the renderer's analytic shadowing by the surface (exact for the world's boxes; default
-  `laser_occlusion: analytic`); `raycast` also tests the lit pixels whose beam passes the
-  tool with p.rayTestBatch, so the tool's own shadow appears, at a few ms per frame.
+* camera: sim.world.MockCamera3D (the analytic renderer of sim/analytic_render.py by
+  default, `renderer: reference` for the per-pixel one) from the flange link's PyBullet
+  pose and the true hand-eye transform (`truth`, as the mock camera). PyBullet's
+  getCameraImage (TinyRenderer) costs tens of ms per 320×240 frame on this machine, too
+  slow for 100 Hz (see `vfd bench sim`). The laser rings keep the renderer's analytic
+  shadowing by the surface (exact for the world's boxes; default `laser_occlusion:
+  analytic`); `raycast` also tests the lit pixels whose beam passes the tool with
+  p.rayTestBatch, so the tool's own shadow appears, at a few ms per frame.
 * laser: an on/off flag in the world that the camera sees.
 """
 
@@ -42,10 +44,11 @@ from vfd_hal.types import (
     Twist,
     Wrench,
 )
+from vfd_sim.analytic_render import AnalyticRenderer
 from vfd_sim.mock_backends import MockArmParams, MockCameraParams, MockLaser
 from vfd_sim.pybullet_world import PyBulletWorld, cross, p, shared_world
-from vfd_sim.render import SceneRenderer, mock_cell_laser
-from vfd_sim.world import MockCamera3D
+from vfd_sim.render import SceneRenderer
+from vfd_sim.world import MockCamera3D, load_truth
 
 _RAY_BATCH = 16384          # PyBullet's MAX_RAY_INTERSECTION_BATCH_SIZE
 _RAY_BACKOFF_M = 5e-4       # rays stop short of the lit point so that it cannot hit itself
@@ -199,31 +202,25 @@ def segment_distances(a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1: np.nda
     return np.sqrt(np.einsum("ij,ij->i", gap, gap))
 
 
-class _RayCastRenderer(SceneRenderer):
-    """SceneRenderer whose lit laser pixels are also tested against the PyBullet bodies.
+class _ToolShadow:
+    """Which laser beams the tool blocks: the beams L → P[i] that pass within the tool's
+    bounding capsule are cast with p.rayTestBatch against the PyBullet bodies.
 
     Only the tool below the sensor (tool body, stylus, ball) can lie between the projector,
-    which sits beside the sensor at the height of its origin, and the surface. A ray is cast
-    with p.rayTestBatch for every lit pixel whose beam passes within the tool's bounding
-    capsule; the rest keep the renderer's analytic verdict. PyBullet ray tests cost
-    5–25 µs each here, so this mode adds a few ms per frame (see docs/readme/pybullet.md).
+    which sits beside the sensor at the height of its origin, and the surface. PyBullet ray
+    tests cost 5–25 µs each here, so this adds a few ms per frame (see `vfd bench sim`).
     """
 
-    def __init__(self, base: SceneRenderer, world: PyBulletWorld) -> None:
-        self.__dict__.update(base.__dict__)
+    def __init__(self, world: PyBulletWorld) -> None:
         self.world = world
         self.rays_cast = 0    # diagnostics of the last frame
         self.lit_blocked = 0
 
-    def _paint_laser(self, img, px, py, pz, hit, R, t) -> None:
-        before = img.copy()
-        super()._paint_laser(img, px, py, pz, hit, R, t)
-        lit = np.flatnonzero(img != before)
+    def blocked(self, L: np.ndarray, P: np.ndarray) -> np.ndarray:
         self.rays_cast = self.lit_blocked = 0
-        if lit.size == 0:
-            return
-        L = R @ np.asarray(self.laser.offset_m, dtype=np.float64) + t
-        P = np.column_stack([px[lit], py[lit], pz[lit]]).astype(np.float64)
+        out = np.zeros(len(P), dtype=bool)
+        if len(P) == 0:
+            return out
         v = P - L
         P = P - v * (_RAY_BACKOFF_M / np.linalg.norm(v, axis=1))[:, None]
         w = self.world
@@ -232,17 +229,42 @@ class _RayCastRenderer(SceneRenderer):
         near = np.flatnonzero(segment_distances(np.broadcast_to(L, P.shape), P, S, Q)
                               < _TOOL_CAPSULE_RADIUS_M)
         self.rays_cast = int(near.size)
-        if near.size == 0:
-            return
-        blocked = np.zeros(near.size, dtype=bool)
         Ls = [L.tolist()]
         for i in range(0, near.size, _RAY_BATCH):
-            ends = P[near[i:i + _RAY_BATCH]].tolist()
-            res = p.rayTestBatch(Ls * len(ends), ends, physicsClientId=w.cid)
-            blocked[i:i + len(ends)] = [r[0] != -1 for r in res]
-        gone = lit[near[blocked]]
+            sel = near[i:i + _RAY_BATCH]
+            res = p.rayTestBatch(Ls * len(sel), P[sel].tolist(), physicsClientId=w.cid)
+            out[sel] = [r[0] != -1 for r in res]
+        self.lit_blocked = int(out.sum())
+        return out
+
+
+class _AnalyticRayCast(AnalyticRenderer):
+    """The analytic renderer, its lit pixels also tested against the PyBullet bodies."""
+
+    def __init__(self, base: AnalyticRenderer, world: PyBulletWorld) -> None:
+        self.__dict__.update(base.__dict__)
+        self.shadow = _ToolShadow(world)
+
+    def _filter_lit(self, lit: np.ndarray, R: np.ndarray, C: np.ndarray) -> np.ndarray:
+        L = R @ self._offset + C
+        return lit[~self.shadow.blocked(L, self.hit_points(lit, R, C))]
+
+
+class _ReferenceRayCast(SceneRenderer):
+    """The per-pixel renderer, its lit pixels also tested against the PyBullet bodies."""
+
+    def __init__(self, base: SceneRenderer, world: PyBulletWorld) -> None:
+        self.__dict__.update(base.__dict__)
+        self.shadow = _ToolShadow(world)
+
+    def _paint_laser(self, img, px, py, pz, hit, R, t) -> None:
+        before = img.copy()
+        super()._paint_laser(img, px, py, pz, hit, R, t)
+        lit = np.flatnonzero(img != before)
+        L = R @ np.asarray(self.laser.offset_m, dtype=np.float64) + t
+        P = np.column_stack([px[lit], py[lit], pz[lit]]).astype(np.float64)
+        gone = lit[self.shadow.blocked(L, P)]
         img[gone] = before[gone]
-        self.lit_blocked = int(gone.size)
 
 
 class PyBulletCamera(Camera):
@@ -254,10 +276,11 @@ class PyBulletCamera(Camera):
         prm = self.params
         self.intrinsics = prm.intrinsics()
         self.world = _acquire(self)
-        laser = mock_cell_laser(prm.ring_thickness_deg)
-        self.scene = MockCamera3D(self.world, self.intrinsics, laser)
+        self.scene = MockCamera3D(self.world, self.intrinsics, prm.ring_thickness_deg,
+                                  load_truth(prm.truth, self.context.base_dir), prm.renderer)
         if prm.laser_occlusion == "raycast":
-            self.scene.renderer = _RayCastRenderer(self.scene.renderer, self.world)
+            wrap = _AnalyticRayCast if prm.renderer == "analytic" else _ReferenceRayCast
+            self.scene.renderer = wrap(self.scene.renderer, self.world)
 
     def _read(self) -> Image:
         t = self.context.now()

@@ -11,13 +11,18 @@ from __future__ import annotations
 import math
 import threading
 from collections.abc import Callable
+from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
 from vfd_drivers.pa10 import model as pa10_model
+from vfd_hal.calibration import NOMINAL, Calibration, load_geometry
+from vfd_hal.errors import ConfigError
 from vfd_hal.scenario import Scenario
 from vfd_hal.types import CameraIntrinsics
-from vfd_sim.render import Mark, RingLaser, SceneRenderer
+from vfd_sim.analytic_render import AnalyticRenderer
+from vfd_sim.render import Mark, SceneRenderer, mock_cell_laser
 
 TIP_RADIUS_M = pa10_model.TIP_RADIUS  # radius of the tool's ball tip (the one model)
 
@@ -88,6 +93,8 @@ class MockWorld:
         with self.lock:
             if frame == "tool":
                 T = pa10_model.fk(self.q)
+            elif frame == "flange":
+                T = pa10_model.PA10.flange_pose(self.q)
             else:
                 T = pa10_model.PA10.pose(self.q, frame)
             return self.T_world_base @ T
@@ -145,23 +152,68 @@ class MockWorld:
         return force, torque
 
 
-class MockCamera3D:
-    """The mock camera's renderer, built from the scenario and the mount of pa10_model."""
+Renderer = Literal["analytic", "reference"]
+TRUTH_SECTIONS = ("camera", "hand_eye", "laser")
 
-    def __init__(self, world: MockWorld, intrinsics: CameraIntrinsics, laser: RingLaser,
+
+def load_truth(path: str | Path | None, base_dir: str | Path = ".") -> Calibration:
+    """The simulated cell's true geometry: the nominal one (`vfd_hal.calibration.NOMINAL`)
+    with the sections of the calibration file at `path` (relative to `base_dir`) merged in.
+
+    The simulated cameras render with its `camera` (intrinsics; default: the backend's
+    params), `hand_eye` (T_flange_camera) and `laser` (apex, axis, ring half-angles), so that
+    calibration can be tested against a known truth that differs from nominal. The worlds'
+    kinematics and physics keep the nominal tool and F/T mounts, so a truth that changes them
+    is refused rather than half applied; so is lens distortion (the renderers are pinhole).
+    """
+    if path is None:
+        return NOMINAL
+    p = Path(path).expanduser()
+    if not p.is_absolute():
+        p = Path(base_dir) / p
+    if not p.is_file():
+        raise ConfigError(f"calibration file not found: {p}", key="truth")
+    cal = load_geometry([p])
+    for sec in ("tool", "ft_sensor"):
+        if not np.allclose(getattr(cal, sec).matrix(), getattr(NOMINAL, sec).matrix(),
+                           atol=1e-9):
+            raise ConfigError(f"{sec}: the simulated worlds model the nominal {sec} mount; "
+                              f"a truth file may change {', '.join(TRUTH_SECTIONS)} only",
+                              file=str(p), key=sec)
+    if cal.camera is not None and cal.camera.distorted:
+        raise ConfigError("camera.distortion: the simulated cameras are pinhole cameras; "
+                          "give zero distortion", file=str(p), key="camera.distortion")
+    return cal
+
+
+class MockCamera3D:
+    """The simulated camera: renders the scenario's surface, marks and the laser's rings
+    from the world's flange pose, through the true geometry (`load_truth`)."""
+
+    def __init__(self, world, intrinsics: CameraIntrinsics, thickness_deg: float = 0.3,
+                 truth: Calibration = NOMINAL, renderer: Renderer = "analytic",
                  mark_shape: str = "disc") -> None:
         sc = world.scenario
         marks = [Mark(center=tuple(p), size_m=sc.marks.size_m, grey=sc.marks.grey,
                       shape=mark_shape) for p in sc.marks_world()]
-        self.renderer = SceneRenderer(intrinsics, world.surface, marks, laser,
-                                      background=sc.surface.shade,
-                                      noise_sigma=sc.image_noise_std)
+        cam = truth.camera
+        render_intr = (cam.scaled_to(intrinsics.width, intrinsics.height).intrinsics()
+                       if cam is not None else intrinsics)
+        cls = AnalyticRenderer if renderer == "analytic" else SceneRenderer
+        self.renderer = cls(render_intr, world.surface, marks,
+                            mock_cell_laser(thickness_deg, truth),
+                            background=sc.surface.shade, noise_sigma=sc.image_noise_std)
+        self.T_flange_camera = truth.T_flange_camera()
         self.world = world
+
+    def pose(self) -> np.ndarray:
+        """The camera's true world pose (4×4)."""
+        return self.world.world_pose("flange") @ self.T_flange_camera
 
     def render(self) -> np.ndarray:
         w = self.world
         with w.lock:
-            T = w.world_pose("camera")
+            T = self.pose()
             on = w.laser_on if w.laser_source is None else w.laser_source()
         return self.renderer.render(T, laser_on=on, rng=w.rng_cam)
 

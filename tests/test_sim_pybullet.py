@@ -173,7 +173,7 @@ def test_raycast_occlusion_agrees_with_the_analytic_shadows_on_the_open_surface(
     try:
         c.laser.write(LaserCommand(True))
         img = c.camera.read().data
-        r = c.camera.scene.renderer
+        r = c.camera.scene.renderer.shadow
         assert r.rays_cast > 0                       # beams pass the tool and were tested
         assert r.lit_blocked <= 0.05 * np.count_nonzero(img > 120)
         assert np.count_nonzero(img > 120) > 300

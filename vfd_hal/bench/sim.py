@@ -110,7 +110,7 @@ def _raycast_frame_us(scenario, seed: int, width: int, height: int, frames: int 
         a = time.perf_counter_ns()
         cam.read()
         ns.append(time.perf_counter_ns() - a)
-    r = cam.scene.renderer
+    r = cam.scene.renderer.shadow
     out = {"median_frame_us": float(np.median(ns) / 1e3), "rays_per_frame": r.rays_cast,
            "pixels_shadowed_by_tool": r.lit_blocked}
     _close(devs)
