@@ -20,11 +20,12 @@ between two image lines (the plane–image homography maps lines to lines), so:
 
 Polygons are edge lists rasterised by the even-odd rule at pixel centres (the reference
 samples pixel centres too; OpenCV's fillPoly dilates by half a pixel, so it is not used),
-clipped by a half-plane with the crossing points paired along the clip line. Noise is
-cv2.randn seeded from the caller's generator per frame (deterministic; the numpy generator
-costs ~1 ms per 320×240 frame here). Differences to the reference are confined to pixels
-whose centre lies within the polyline's chord error (< 0.05 px) or float32 rounding of a
-boundary: tests/test_sim_render.py compares the two on randomised poses and surfaces.
+clipped by a half-plane with the crossing points paired along the clip line. Noise is a
+window of a seeded pool of Gaussian samples at an offset drawn from the caller's generator
+(deterministic; drawing a frame of normals costs ~1 ms per 320×240 frame here).
+Differences to the reference are confined to pixels whose centre lies within the
+polyline's chord error (< 0.05 px) of a boundary or at float32 rounding of it:
+tests/test_sim_analytic_render.py compares the two on randomised poses and surfaces.
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ MARK_SAMPLES = 48      # vertices of a disc mark's outline (0.04 px chord error 
 _INF = float("inf")
 _NEAR_M = 1e-4         # points closer to the camera plane than this are not drawn
 _FAR_T = 1e3           # laser rays hitting a plane farther than this (m) are dropped
+NOISE_POOL_FRAMES = 16  # frames of Gaussian samples the noise windows are cut from
 
 
 def _equal_area(n: int) -> float:
@@ -312,20 +314,25 @@ def _loop_edges(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 class AnalyticRenderer:
-    """Drop-in replacement of `SceneRenderer` (same constructor and `render`), analytic."""
+    """Drop-in replacement of `SceneRenderer` (same constructor and `render`), analytic.
+    `noise_seed` seeds the pool the per-frame noise is cut from (see `_noise_frame`)."""
 
     def __init__(self, intrinsics: CameraIntrinsics, surface: Surface,
                  marks: Sequence[Mark] = (), laser: RingLaser | None = None, *,
-                 background: int = 45, noise_sigma: float = 0.0) -> None:
+                 background: int = 45, noise_sigma: float = 0.0, noise_seed: int = 0) -> None:
         if not 0 <= background < 256:
             raise ValueError("background must be within 0..255")
         self.intrinsics, self.surface = intrinsics, surface
+        self.noise_seed = noise_seed
+        self._pool: np.ndarray | None = None
         self.marks, self.laser = tuple(marks), laser or RingLaser()
         self.background, self.noise_sigma = background, float(noise_sigma)
         w, h = intrinsics.width, intrinsics.height
         self._shape = (h, w)
         self.K = intrinsics.matrix()
         self.K_inv = np.linalg.inv(self.K)
+        self._f = np.array([intrinsics.fx, intrinsics.fy])
+        self._c = np.array([intrinsics.cx, intrinsics.cy])
         u = (np.arange(w, dtype=np.float32) - np.float32(intrinsics.cx)) / np.float32(
             intrinsics.fx)
         v = (np.arange(h, dtype=np.float32) - np.float32(intrinsics.cy)) / np.float32(
@@ -335,7 +342,7 @@ class AnalyticRenderer:
         self._inv_len = (1.0 / np.sqrt(self._xn**2 + self._yn**2 + 1.0)).astype(np.float32)
         self._img = np.empty((h, w), np.float32)
         self._tmp = np.empty((h, w), np.float32)
-        self._noise = np.empty((h, w), np.float32)
+        self._flat = np.full((h, w), 0.55 * background, np.float32)
         # image rectangle (pixel footprints) for the regions, counter-clockwise
         self._rect = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5],
                                [-0.5, h - 0.5]])
@@ -440,8 +447,7 @@ class AnalyticRenderer:
         """Camera-frame points (..., 3) → pixels (..., 2) and their depth."""
         z = p[..., 2]
         with np.errstate(divide="ignore", invalid="ignore"):
-            uv = np.stack([self.K[0, 0] * p[..., 0] / z + self.K[0, 2],
-                           self.K[1, 1] * p[..., 1] / z + self.K[1, 2]], axis=-1)
+            uv = p[..., :2] / z[..., None] * self._f + self._c
         return uv, z
 
     def _loops_in(self, uv: np.ndarray, lines: Sequence[np.ndarray]
@@ -596,11 +602,23 @@ class AnalyticRenderer:
                 img.reshape(-1)[lit] = np.float32(self.laser.intensity - k0)
             self.last_lit = lit
         if rng is not None and self.noise_sigma > 0.0:
-            cv2.setRNGSeed(int(rng.integers(0, 2**31 - 1)))
-            cv2.randn(self._noise, k0, self.noise_sigma)
-        else:
-            self._noise.fill(k0)
-        return cv2.add(img, self._noise, dtype=cv2.CV_8U)
+            return cv2.add(img, self._noise_frame(rng), dtype=cv2.CV_8U)
+        return cv2.add(img, self._flat, dtype=cv2.CV_8U)
+
+    def _noise_frame(self, rng: np.random.Generator) -> np.ndarray:
+        """This frame's noise (plus the shading offset): a window of a pool of seeded
+        Gaussian samples at an offset drawn from `rng`. Drawing 76 800 normals costs ~1 ms
+        here, a window nothing; each frame's pixels are still independent N(0, σ²) samples,
+        and pixel i of two frames are distinct samples of the pool unless the offsets
+        coincide (chance 1 in `NOISE_POOL_FRAMES`·H·W)."""
+        if self._pool is None:
+            h, w = self._shape
+            g = np.random.default_rng(self.noise_seed)
+            self._pool = (g.standard_normal((NOISE_POOL_FRAMES + 1) * h * w, dtype=np.float32)
+                          * np.float32(self.noise_sigma) + np.float32(0.55 * self.background))
+        n = self._shape[0] * self._shape[1]
+        off = int(rng.integers(0, NOISE_POOL_FRAMES * n + 1))
+        return self._pool[off:off + n].reshape(self._shape)
 
     def _shade_regions(self, geo, R: np.ndarray) -> None:
         """Shading of every visible region: the largest one's plane over the whole frame,
@@ -625,7 +643,7 @@ class AnalyticRenderer:
                 seen[fill_even_odd(*_loop_edges(poly), shape)] = True
             np.copyto(img, np.float32(-k0), where=~seen.reshape(shape))
         for part, poly, _ in regions:
-            if part is big or np.allclose(part.n, big.n) or np.allclose(part.n, -big.n):
+            if part is big or abs(float(part.n @ big.n)) > 1.0 - 1e-12:
                 continue   # same plane orientation: same shading
             if _area(poly) > 0.2 * h * w:     # large: a mask beats gathering pixels
                 self._shade(part, mask=fill_mask(*_loop_edges(poly), shape))

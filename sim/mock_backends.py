@@ -69,7 +69,7 @@ class MockArm(Arm):
         with w.lock:
             w.advance(self.context.now())
             q, qd = w.q.copy(), w.qdot.copy()
-        T = pa10_model.fk(q)
+            T = w.base_pose("tool")
         t = self.context.now()
         h = Header(t, 0, "base")
         js = JointState(list(pa10_model.JOINT_NAMES), q, qd, np.zeros(7), h)

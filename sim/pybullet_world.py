@@ -114,6 +114,7 @@ class PyBulletWorld:
     def __init__(self, scenario: Scenario, seed: int, t0: float = 0.0,
                  urdf_path: str | Path = URDF_PATH) -> None:
         self.scenario = scenario
+        self.seed = seed
         self.surface = scenario.surface_model()  # analytic twin of the boxes (camera, truth)
         self.T_world_base = scenario.base_transform()
         self.lock = threading.RLock()

@@ -27,6 +27,12 @@ from vfd_sim.render import Mark, SceneRenderer, mock_cell_laser
 TIP_RADIUS_M = pa10_model.TIP_RADIUS  # radius of the tool's ball tip (the one model)
 
 
+def _cross(a, b) -> np.ndarray:
+    """3-vector cross product (np.cross costs ~10 µs per call, this ~1 µs)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                     a[0] * b[1] - a[1] * b[0]])
+
+
 def _footprint(r: float, rings: int = 4, per_ring: int = 12):
     """Sample points of the ball's footprint and the lift of the ball at each (m)."""
     xs, ys, lift = [0.0], [0.0], [0.0]
@@ -59,6 +65,7 @@ class MockWorld:
 
     def __init__(self, scenario: Scenario, seed: int) -> None:
         self.scenario = scenario
+        self.seed = seed
         self.surface = scenario.surface_model()
         self.T_world_base = scenario.base_transform()
         self.q = start_configuration(scenario)
@@ -73,6 +80,9 @@ class MockWorld:
         self.q_source: Callable[[], tuple[np.ndarray, np.ndarray]] | None = None
         # ... and whether the laser emits comes from its (emulated) TTL line
         self.laser_source: Callable[[], bool] | None = None
+        self._kin_key: bytes | None = None
+        self._kin: tuple[np.ndarray, np.ndarray] | None = None
+        self._tool_to: dict[str, np.ndarray] = {}
 
     # -- arm -------------------------------------------------------------------------------
     def advance(self, t: float) -> None:
@@ -89,19 +99,42 @@ class MockWorld:
             self.q = np.clip(q, pa10_model.Q_MIN, pa10_model.Q_MAX)
             self.t = t
 
-    def world_pose(self, frame: str) -> np.ndarray:
+    def _kinematics(self) -> tuple[np.ndarray, np.ndarray]:
+        """Tool-tip pose in the base frame and the tool Jacobian at the current q, computed
+        once per q (the F/T, the arm and the camera all ask at the same instant)."""
+        key = self.q.tobytes()
+        if key != self._kin_key:
+            self._kin = pa10_model.PA10.fk_jacobian(self.q)
+            self._kin_key = key
+        return self._kin
+
+    def base_pose(self, frame: str) -> np.ndarray:
+        """Pose of a frame of the arm in the base frame: 'tool' or a PA-10 attachment or
+        'flange'."""
         with self.lock:
-            if frame == "tool":
-                T = pa10_model.fk(self.q)
-            elif frame == "flange":
-                T = pa10_model.PA10.flange_pose(self.q)
-            else:
-                T = pa10_model.PA10.pose(self.q, frame)
-            return self.T_world_base @ T
+            T_tool = self._kinematics()[0]
+        if frame == "tool":
+            return T_tool.copy()
+        return T_tool @ self._from_tool(frame)
+
+    def world_pose(self, frame: str) -> np.ndarray:
+        return self.T_world_base @ self.base_pose(frame)
+
+    def _from_tool(self, frame: str) -> np.ndarray:
+        T = self._tool_to.get(frame)
+        if T is None:
+            att = pa10_model.PA10.attachments
+            if frame != "flange" and frame not in att:
+                raise KeyError(f"unknown frame {frame!r}; frames: tool, flange, "
+                               f"{', '.join(att)}")
+            T_ft = np.linalg.inv(att[pa10_model.PA10.tool])      # tool → flange
+            T = T_ft if frame == "flange" else T_ft @ att[frame]
+            self._tool_to[frame] = T
+        return T
 
     def tip_velocity_world(self) -> np.ndarray:
         with self.lock:
-            return pa10_model.jacobian(self.q)[:3] @ self.qdot
+            return self._kinematics()[1][:3] @ self.qdot
 
     # -- contact ---------------------------------------------------------------------------
     def contact(self, t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -148,7 +181,7 @@ class MockWorld:
             noise_t = self.rng_ft.standard_normal(3) * sc.noise.torque_std_nm
         R = T_s[:3, :3]
         force = R.T @ f_world + np.asarray(sc.noise.bias_n) + noise_f
-        torque = R.T @ np.cross(tip - T_s[:3, 3], f_world) + noise_t
+        torque = R.T @ _cross(tip - T_s[:3, 3], f_world) + noise_t
         return force, torque
 
 
@@ -202,7 +235,8 @@ class MockCamera3D:
         cls = AnalyticRenderer if renderer == "analytic" else SceneRenderer
         self.renderer = cls(render_intr, world.surface, marks,
                             mock_cell_laser(thickness_deg, truth),
-                            background=sc.surface.shade, noise_sigma=sc.image_noise_std)
+                            background=sc.surface.shade, noise_sigma=sc.image_noise_std,
+                            **({"noise_seed": world.seed} if renderer == "analytic" else {}))
         self.T_flange_camera = truth.T_flange_camera()
         self.world = world
 
