@@ -102,10 +102,9 @@ def cross(a, b) -> np.ndarray:
 
 
 def _matrix(pos, orn) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = np.asarray(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
-    T[:3, 3] = pos
-    return T
+    m = p.getMatrixFromQuaternion(orn)
+    return np.array([[m[0], m[1], m[2], pos[0]], [m[3], m[4], m[5], pos[1]],
+                     [m[6], m[7], m[8], pos[2]], [0.0, 0.0, 0.0, 1.0]])
 
 
 class PyBulletWorld:
@@ -126,6 +125,7 @@ class PyBulletWorld:
         self.steps = 0
         self.qdot_cmd = np.zeros(7)
         self.users = 0  # devices holding the world (the last one to close disconnects)
+        self._poses: dict[str, np.ndarray] = {}   # link poses of the current step
         self.cid = p.connect(p.DIRECT)
         if self.cid < 0:
             raise BackendError("pybullet: cannot open a DIRECT physics client")
@@ -244,6 +244,8 @@ class PyBulletWorld:
         with self.lock:
             target = math.floor((t - self.t0) / DT + 1e-9)
             n = target - self.steps
+            if n > 0:
+                self._poses.clear()
             for _ in range(max(n, 0)):
                 self._update_friction()
                 p.stepSimulation(physicsClientId=self.cid)
@@ -267,6 +269,7 @@ class PyBulletWorld:
     def reset_joints(self, q) -> None:
         """Put the arm at q at rest (joint limits are the caller's business)."""
         with self.lock:
+            self._poses.clear()
             for j, qi in zip(self.arm_joints, np.asarray(q, dtype=np.float64), strict=True):
                 p.resetJointState(self.robot, j, float(qi), 0.0, physicsClientId=self.cid)
             self.set_joint_velocity(np.zeros(7))
@@ -289,16 +292,23 @@ class PyBulletWorld:
                 np.array([s[3] for s in st]))
 
     def world_pose(self, frame: str) -> np.ndarray:
-        """World pose (4×4) of a URDF link frame: 'tool' (= tool_tip), 'camera', 'laser',
-        'ft_sensor', 'flange', 'link1' … 'link7'."""
+        """World pose (4×4, read-only) of a URDF link frame: 'tool' (= tool_tip), 'camera',
+        'laser', 'ft_sensor', 'flange', 'link1' … 'link7'. Cached until the next physics
+        step (the F/T, the arm and the camera ask for the same instant)."""
         name = "tool_tip" if frame == "tool" else frame
+        T = self._poses.get(name)
+        if T is not None:
+            return T
         if name not in self.link_index:
             raise KeyError(f"pybullet world: unknown frame {frame!r}; frames: "
                            f"{', '.join(sorted(self.link_index))}")
         with self.lock:
             st = p.getLinkState(self.robot, self.link_index[name],
                                 computeForwardKinematics=True, physicsClientId=self.cid)
-        return _matrix(st[4], st[5])
+            T = _matrix(st[4], st[5])
+            T.flags.writeable = False
+            self._poses[name] = T
+        return T
 
     # -- contact and F/T -------------------------------------------------------------------
     def contact(self) -> tuple[float, np.ndarray]:
