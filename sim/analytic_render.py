@@ -45,7 +45,7 @@ MARK_SAMPLES = 48      # vertices of a disc mark's outline (0.04 px chord error 
 _INF = float("inf")
 _NEAR_M = 1e-4         # points closer to the camera plane than this are not drawn
 _FAR_T = 1e3           # laser rays hitting a plane farther than this (m) are dropped
-NOISE_POOL_FRAMES = 16  # frames of Gaussian samples the noise windows are cut from
+NOISE_POOL_FRAMES = 8   # frames of Gaussian samples the noise windows are cut from
 
 
 def _equal_area(n: int) -> float:
@@ -324,7 +324,6 @@ class AnalyticRenderer:
             raise ValueError("background must be within 0..255")
         self.intrinsics, self.surface = intrinsics, surface
         self.noise_seed = noise_seed
-        self._pool: np.ndarray | None = None
         self.marks, self.laser = tuple(marks), laser or RingLaser()
         self.background, self.noise_sigma = background, float(noise_sigma)
         w, h = intrinsics.width, intrinsics.height
@@ -343,6 +342,12 @@ class AnalyticRenderer:
         self._img = np.empty((h, w), np.float32)
         self._tmp = np.empty((h, w), np.float32)
         self._flat = np.full((h, w), 0.55 * background, np.float32)
+        # built here, not at the first frame: a wall-clock run must not stall mid-run
+        self._pool = None
+        if self.noise_sigma > 0.0:
+            g = np.random.default_rng(noise_seed)
+            self._pool = (g.standard_normal((NOISE_POOL_FRAMES + 1) * h * w, dtype=np.float32)
+                          * np.float32(self.noise_sigma) + np.float32(0.55 * background))
         # image rectangle (pixel footprints) for the regions, counter-clockwise
         self._rect = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5],
                                [-0.5, h - 0.5]])
@@ -611,11 +616,6 @@ class AnalyticRenderer:
         here, a window nothing; each frame's pixels are still independent N(0, σ²) samples,
         and pixel i of two frames are distinct samples of the pool unless the offsets
         coincide (chance 1 in `NOISE_POOL_FRAMES`·H·W)."""
-        if self._pool is None:
-            h, w = self._shape
-            g = np.random.default_rng(self.noise_seed)
-            self._pool = (g.standard_normal((NOISE_POOL_FRAMES + 1) * h * w, dtype=np.float32)
-                          * np.float32(self.noise_sigma) + np.float32(0.55 * self.background))
         n = self._shape[0] * self._shape[1]
         off = int(rng.integers(0, NOISE_POOL_FRAMES * n + 1))
         return self._pool[off:off + n].reshape(self._shape)
