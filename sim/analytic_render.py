@@ -11,7 +11,7 @@ with the reference ray cast (`Surface.ray_t_soa`). A strip maps to the image as 
 between two image lines (the plane–image homography maps lines to lines), so:
 
 * rings: each ring's two boundary cones (half-angle ± half the line width) are intersected
-  with each plane in closed form (polylines of `SAMPLES` azimuths, projected), the band
+  with each plane in closed form (polylines of 64–256 azimuths, projected), the band
   between them clipped to the plane's lit-and-visible strips in the image;
 * marks: each mark's outline on each plane (lifted vertically onto it, as the reference
   paints by the hit point's x, y), clipped to the plane's visible strips;
@@ -40,7 +40,10 @@ from vfd_hal.surface import Surface
 from vfd_hal.types import CameraIntrinsics
 from vfd_sim.render import Mark, RingLaser, _as_pose
 
-SAMPLES = 128          # azimuths per ring boundary (chord error ≈ r·π²/(2·N²): 0.05 px at 150 px)
+# azimuths per ring boundary, by the outer ring's radius in the image: the equal-area polygon
+# deviates from the curve by about r·π²/(4·N²), ≤ 0.04 px up to the radius given
+SAMPLES = (64, 128, 256)
+SAMPLES_RADIUS_PX = (60.0, 240.0)
 MARK_SAMPLES = 48      # vertices of a disc mark's outline (0.04 px chord error at r = 20 px)
 _INF = float("inf")
 _NEAR_M = 1e-4         # points closer to the camera plane than this are not drawn
@@ -57,7 +60,8 @@ def _equal_area(n: int) -> float:
 class _Part:
     """One planar part of the surface: n·X = c; across-line coordinate w = g·X − g0 (the
     signed distance to the line on the base/raised/tilted side, the height on the face);
-    the part exists for w in [lo, hi]."""
+    the part exists for w in [lo, hi]. `line` = (x0, y0, dx, dy): a point of the
+    discontinuity and its direction (plain floats: this runs per frame)."""
 
     label: int
     n: np.ndarray
@@ -66,16 +70,17 @@ class _Part:
     g0: float
     lo: float
     hi: float
+    line: tuple[float, float, float, float]
 
-    def point(self, w: float, along: float, surf: Surface) -> np.ndarray:
+    def point(self, w: float, along: float) -> tuple[float, float, float]:
         """The point of this part at across-coordinate w and `along` the line."""
-        p0 = np.array([surf.point[0], surf.point[1], 0.0])
-        d = np.array([surf.direction[0], surf.direction[1], 0.0])
+        x0, y0, dx, dy = self.line
+        x, y = x0 + along * dx, y0 + along * dy
         if self.label == 2:  # face: w is the height
-            return p0 + along * d + np.array([0.0, 0.0, w])
-        q = p0 + along * d + w * np.array([surf.line_normal[0], surf.line_normal[1], 0.0])
-        q[2] = (self.c - self.n[0] * q[0] - self.n[1] * q[1]) / self.n[2]
-        return q
+            return x, y, w
+        x, y = x - w * dy, y + w * dx          # the line's normal is (−dy, dx)
+        n0, n1, n2 = self.n.tolist()
+        return x, y, (self.c - n0 * x - n1 * y) / n2
 
 
 def _parts(surf: Surface) -> tuple[list[_Part], list[np.ndarray]]:
@@ -83,41 +88,48 @@ def _parts(surf: Surface) -> tuple[list[_Part], list[np.ndarray]]:
     point of each; all run along the discontinuity's direction)."""
     normals = surf.part_normals()
     n2 = surf.line_normal
+    d2 = surf.direction
+    line = (float(surf.point[0]), float(surf.point[1]), float(d2[0]), float(d2[1]))
     g = np.array([n2[0], n2[1], 0.0])
     p0 = np.array([surf.point[0], surf.point[1], 0.0])
     g0 = float(g @ p0)
     if surf.kind == "flat":
-        return [_Part(0, normals[0], 0.0, g, g0, -_INF, _INF)], []
-    base = _Part(0, normals[0], 0.0, g, g0, -_INF, 0.0)
+        return [_Part(0, normals[0], 0.0, g, g0, -_INF, _INF, line)], []
+    base = _Part(0, normals[0], 0.0, g, g0, -_INF, 0.0, line)
     if surf.kind == "step":
         h = float(surf.height_m)
-        raised = _Part(1, normals[1], h, g, g0, 0.0, _INF)
+        raised = _Part(1, normals[1], h, g, g0, 0.0, _INF, line)
         face = _Part(2, np.array([n2[0], n2[1], 0.0]), g0, np.array([0.0, 0.0, 1.0]), 0.0,
-                     min(0.0, h), max(0.0, h))
+                     min(0.0, h), max(0.0, h), line)
         return [base, raised, face], [p0, p0 + np.array([0.0, 0.0, h])]
     n1 = normals[1]
-    return [base, _Part(1, n1, float(n1 @ p0), g, g0, 0.0, _INF)], [p0]
+    return [base, _Part(1, n1, float(n1 @ p0), g, g0, 0.0, _INF, line)], [p0]
 
 
-def _spans(part: _Part, edges: Sequence[np.ndarray], O: np.ndarray
-           ) -> list[tuple[float, float]]:
+def _spans(part: _Part, edges: Sequence[tuple[float, float, float]],
+           O: tuple[float, float, float]) -> list[tuple[float, float]]:
     """Intervals of w on `part` between the projections of the edges from O onto its plane
     (visibility from O is constant on each: it changes only where a sight line grazes an
     edge)."""
-    den0 = part.c - part.n @ O
+    n0, n1, n2 = part.n.tolist()
+    g0_, g1_, g2_ = part.g.tolist()
+    ox, oy, oz = O
+    den0 = part.c - (n0 * ox + n1 * oy + n2 * oz)
     cuts = {part.lo, part.hi}
-    for e in edges:
-        den = part.n @ (e - O)
+    for ex, ey, ez in edges:
+        vx, vy, vz = ex - ox, ey - oy, ez - oz
+        den = n0 * vx + n1 * vy + n2 * vz
         if abs(den) > 1e-15:
             t = den0 / den
             if t > 0.0:
-                cuts.add(float(part.g @ (O + t * (e - O)) - part.g0))
+                cuts.add(g0_ * (ox + t * vx) + g1_ * (oy + t * vy) + g2_ * (oz + t * vz)
+                         - part.g0)
     ws = sorted(w for w in cuts if part.lo <= w <= part.hi)
     return [(a, b) for a, b in zip(ws[:-1], ws[1:], strict=True) if b > a]
 
 
-def _test_point(surf: Surface, part: _Part, span: tuple[float, float], O: np.ndarray
-                ) -> np.ndarray:
+def _test_point(part: _Part, span: tuple[float, float], O: tuple[float, float, float]
+                ) -> tuple[float, float, float]:
     """A point of `part` inside `span`, near the foot of O on the line."""
     a, b = span
     if a == -_INF and b == _INF:
@@ -128,9 +140,8 @@ def _test_point(surf: Surface, part: _Part, span: tuple[float, float], O: np.nda
         w = a + max(1.0, abs(a))
     else:
         w = 0.5 * (a + b)
-    d2 = surf.direction
-    along = float((O[0] - surf.point[0]) * d2[0] + (O[1] - surf.point[1]) * d2[1])
-    return part.point(w, along, surf)
+    x0, y0, dx, dy = part.line
+    return part.point(w, (O[0] - x0) * dx + (O[1] - y0) * dy)
 
 
 def _merge(spans: list[tuple[float, float]]) -> list[tuple[float, float]]:
@@ -148,12 +159,15 @@ def visible_intervals(surf: Surface, parts: Sequence[_Part], edges: Sequence[np.
     """For each viewpoint and each part, the intervals of w whose points are the first
     surface hit seen from the viewpoint (one reference ray cast per candidate interval)."""
     cand, O_rows, V_rows = [], [], []
-    for vi, O in enumerate(viewpoints):
+    edge_pts = [tuple(e.tolist()) for e in edges]
+    for vi, Ov in enumerate(viewpoints):
+        O = tuple(Ov.tolist())
         for pi, part in enumerate(parts):
-            for span in _spans(part, edges, O):
+            for span in _spans(part, edge_pts, O):
                 cand.append((vi, pi, span))
                 O_rows.append(O)
-                V_rows.append(_test_point(surf, part, span, O) - O)
+                X = _test_point(part, span, O)
+                V_rows.append((X[0] - O[0], X[1] - O[1], X[2] - O[2]))
     out = [[[] for _ in parts] for _ in viewpoints]
     if not cand:
         return out
@@ -183,13 +197,14 @@ def clip_edges(A: np.ndarray, B: np.ndarray, line: np.ndarray
     crossing points, sorted along the line, are joined in pairs (a closed outline crosses
     the line an even number of times; the pairs are the outline's inside along it). With
     two crossings the closing edge keeps the outline's orientation (exit → entry)."""
-    fa = A @ line[:2] + line[2]
+    la, lb, lc = line.tolist()
+    fa = A[:, 0] * la + A[:, 1] * lb + lc
     ia = fa >= 0.0
     if ia.all():          # every edge start inside: so is every end (closed outlines)
         return A, B
     if not ia.any():
         return A[:0], B[:0]
-    fb = B @ line[:2] + line[2]
+    fb = B[:, 0] * la + B[:, 1] * lb + lc
     ib = fb >= 0.0
     cross = ia != ib
     keep = ia | ib
@@ -259,8 +274,8 @@ def _row_spans(A: np.ndarray, B: np.ndarray, shape: tuple[int, int]
     if A.shape[0] == 0:
         return None
     ya, yb = A[:, 1], B[:, 1]
-    r_lo = np.clip(np.ceil(np.minimum(ya, yb)), 0, h).astype(np.intp)
-    r_hi = np.clip(np.ceil(np.maximum(ya, yb)), 0, h).astype(np.intp)  # rows r_lo..r_hi−1
+    r_lo = np.minimum(np.maximum(np.ceil(np.minimum(ya, yb)), 0), h).astype(np.intp)
+    r_hi = np.minimum(np.maximum(np.ceil(np.maximum(ya, yb)), 0), h).astype(np.intp)
     cnt = r_hi - r_lo
     total = int(cnt.sum())
     if total == 0:
@@ -269,11 +284,12 @@ def _row_spans(A: np.ndarray, B: np.ndarray, shape: tuple[int, int]
     rows = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt) + r_lo[e]
     xa = A[e, 0]
     x = xa + (rows - ya[e]) * ((B[e, 0] - xa) / (yb[e] - ya[e]))
-    x = np.clip(x, -1.0, w + 1.0)
-    order = np.argsort(rows * (w + 3.0) + x, kind="stable")
-    rows, x = rows[order], x[order]
-    start = np.clip(np.ceil(x[0::2]), 0, w).astype(np.intp)
-    n = np.clip(np.ceil(x[1::2]), 0, w).astype(np.intp) - start
+    # sort the crossings by row, then x, as one key: row·(w + 3) + (x + 1), x + 1 in [0, w + 2]
+    key = np.sort(rows * (w + 3.0) + (np.minimum(np.maximum(x, -1.0), w + 1.0) + 1.0))
+    rows = (key // (w + 3.0)).astype(np.intp)
+    x = key - rows * (w + 3.0) - 1.0
+    start = np.minimum(np.maximum(np.ceil(x[0::2]), 0), w).astype(np.intp)
+    n = np.minimum(np.maximum(np.ceil(x[1::2]), 0), w).astype(np.intp) - start
     return rows[0::2], start, n
 
 
@@ -362,13 +378,16 @@ class AnalyticRenderer:
         half = np.deg2rad(np.asarray(la.half_angles_deg, dtype=np.float64))
         dth = np.deg2rad(la.thickness_deg) / 2
         lo, hi = np.maximum(half - dth, 0.0), half + dth
-        phi = np.linspace(0.0, 2 * np.pi, SAMPLES, endpoint=False)
-        ring = np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2      # (N, 3)
-        # vertices slightly outside the cone, so that the polygon's chords cross the curve
-        # and enclose its area (no systematic shrinking of the outlines by the chords)
-        ang = np.arctan(np.tan(np.concatenate([lo, hi])) * _equal_area(SAMPLES))
-        self._cone_dirs = (np.cos(ang)[:, None, None] * a
-                           + np.sin(ang)[:, None, None] * ring[None])   # (2R, N, 3)
+        self._cones = {}   # azimuth count → (x, y, z) components, each (2R, N)
+        for n in SAMPLES:
+            phi = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+            ring = np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2      # (N, 3)
+            # vertices slightly outside the cone, so that the polygon's chords cross the
+            # curve and enclose its area (no systematic shrinking of the outlines)
+            ang = np.arctan(np.tan(np.concatenate([lo, hi])) * _equal_area(n))
+            dirs = (np.cos(ang)[:, None, None] * a
+                    + np.sin(ang)[:, None, None] * ring[None])   # (2R, N, 3)
+            self._cones[n] = tuple(np.ascontiguousarray(dirs[..., i]) for i in range(3))
         self._n_rings = len(half)
         # bands that overlap (line width ≥ ring spacing) would cancel under even-odd: fill
         # such rings one at a time
@@ -465,7 +484,8 @@ class AnalyticRenderer:
         keep = np.ones(uv.shape[0], dtype=bool)
         cut = []
         for ln in lines:
-            f = uv @ ln[:2] + ln[2]
+            a, b, c = ln.tolist()
+            f = uv[..., 0] * a + uv[..., 1] * b + c
             lo, hi = f.min(axis=1), f.max(axis=1)
             keep &= hi >= 0.0
             crossing = lo < 0.0
@@ -481,14 +501,30 @@ class AnalyticRenderer:
 
     def _cone_hits(self, part: _Part, R: np.ndarray, C: np.ndarray):
         """The ring boundaries on the (infinite) plane of `part`: pixels (2R, N, 2) and
-        which are valid (in front of the laser and the camera)."""
-        n_c = R.T @ part.n
+        which are valid (in front of the laser and the camera). N, the azimuths per
+        boundary, grows with the outer ring's size in the image (chord error ≤ 0.04 px)."""
+        for i, n in enumerate(SAMPLES):
+            uv, ok = self._cone_hits_n(part, R, C, n)
+            out = uv[-1][ok[-1]]
+            if i + 1 == len(SAMPLES) or out.shape[0] == 0:
+                return uv, ok
+            radius = float(np.max(np.abs(out - out.mean(axis=0))))
+            if radius <= SAMPLES_RADIUS_PX[i]:
+                return uv, ok
+
+    def _cone_hits_n(self, part: _Part, R: np.ndarray, C: np.ndarray, n: int):
+        n0, n1, n2 = (R.T @ part.n).tolist()
         k = part.c - float(part.n @ C)             # plane in the camera frame: n_c·p = k
-        D = self._cone_dirs
+        ox, oy, oz = self._offset.tolist()
+        Dx, Dy, Dz = self._cones[n]
         with np.errstate(divide="ignore", invalid="ignore"):
-            t = (k - n_c @ self._offset) / (D @ n_c)
-            p = self._offset + t[..., None] * D
-        uv, z = self._project(p)
+            t = (k - (n0 * ox + n1 * oy + n2 * oz)) / (n0 * Dx + n1 * Dy + n2 * Dz)
+            z = oz + t * Dz
+            uv = np.empty(Dx.shape + (2,))
+            uv[..., 0] = (ox + t * Dx) / z
+            uv[..., 1] = (oy + t * Dy) / z
+        uv *= self._f
+        uv += self._c
         return uv, (t > 0.0) & (t < _FAR_T) & (z > _NEAR_M)
 
     def _ring_edges(self, part: _Part, R: np.ndarray, C: np.ndarray,
