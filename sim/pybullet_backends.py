@@ -149,14 +149,15 @@ class PyBulletForceTorque(ForceTorqueSensor):
         with w.lock:
             w.advance(t)
             force, torque, T_s = w.ft_reaction()
-            fn, n = w.contact()
             tip = w.world_pose("tool")[:3, 3]
+            # stick-slip in high-friction patches, as the mock models it: the tool digs in
+            # and chatters along the contact normal while it sticks (the contact query only
+            # where it matters)
+            excess = max(sc.friction_at(tip) - sc.surface.friction, 0.0)
+            fn, n = w.contact() if excess > 0.0 else (0.0, None)
             rng = w.rng_ft
             noise_f = rng.standard_normal(3) * sc.noise.std_n
             noise_t = rng.standard_normal(3) * sc.noise.torque_std_nm
-        # stick-slip in high-friction patches, as the mock models it: the tool digs in and
-        # chatters along the contact normal while it sticks
-        excess = max(sc.friction_at(tip) - sc.surface.friction, 0.0)
         if excess > 0.0 and fn > 0.0:
             ns = sc.noise
             chatter = ns.stick_slip_n * excess * fn / max(sc.contact_force_n, 1e-9) * (
