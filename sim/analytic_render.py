@@ -265,62 +265,50 @@ def _area(poly: np.ndarray) -> float:
     return 0.5 * abs(float(x[:-1] @ y[1:] - y[:-1] @ x[1:] + x[-1] * y[0] - y[-1] * x[0]))
 
 
-def _row_spans(A: np.ndarray, B: np.ndarray, shape: tuple[int, int]
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """Even-odd spans of edges A→B (pixel coordinates, pixel centres at integers): per span
-    its row, first column and length (pixels whose centre has an odd number of edge
-    crossings to its left). None when empty."""
+def fill_many(sets: Sequence[tuple[np.ndarray, np.ndarray]], shape: tuple[int, int]
+              ) -> list[np.ndarray]:
+    """`fill_even_odd` of several edge sets in one pass (one sort for all of them): a list
+    of flat index arrays, one per set."""
     h, w = shape
-    if A.shape[0] == 0:
-        return None
+    sizes = [a.shape[0] for a, _ in sets]
+    empty = [np.zeros(0, dtype=np.intp) for _ in sets]
+    if not sets or sum(sizes) == 0:
+        return empty
+    A = np.concatenate([a for a, _ in sets])
+    B = np.concatenate([b for _, b in sets])
+    sid = np.repeat(np.arange(len(sets)), sizes)
     ya, yb = A[:, 1], B[:, 1]
     r_lo = np.minimum(np.maximum(np.ceil(np.minimum(ya, yb)), 0), h).astype(np.intp)
     r_hi = np.minimum(np.maximum(np.ceil(np.maximum(ya, yb)), 0), h).astype(np.intp)
     cnt = r_hi - r_lo
     total = int(cnt.sum())
     if total == 0:
-        return None
+        return empty
     e = np.repeat(np.arange(A.shape[0]), cnt)
     rows = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt) + r_lo[e]
     xa = A[e, 0]
     x = xa + (rows - ya[e]) * ((B[e, 0] - xa) / (yb[e] - ya[e]))
-    # sort the crossings by row, then x, as one key: row·(w + 3) + (x + 1), x + 1 in [0, w + 2]
-    key = np.sort(rows * (w + 3.0) + (np.minimum(np.maximum(x, -1.0), w + 1.0) + 1.0))
-    rows = (key // (w + 3.0)).astype(np.intp)
-    x = key - rows * (w + 3.0) - 1.0
+    # one sort key: (set·h + row)·(w + 3) + (x + 1), with x + 1 clipped to [0, w + 2]
+    key = np.sort((sid[e] * h + rows) * (w + 3.0)
+                  + (np.minimum(np.maximum(x, -1.0), w + 1.0) + 1.0))
+    q = (key // (w + 3.0)).astype(np.intp)
+    x = key - q * (w + 3.0) - 1.0
+    q = q[0::2]
     start = np.minimum(np.maximum(np.ceil(x[0::2]), 0), w).astype(np.intp)
-    n = np.minimum(np.maximum(np.ceil(x[1::2]), 0), w).astype(np.intp) - start
-    return rows[0::2], start, n
+    n = np.maximum(np.minimum(np.maximum(np.ceil(x[1::2]), 0), w).astype(np.intp) - start, 0)
+    total = int(n.sum())
+    first = (q % h) * w + start
+    idx = np.repeat(first - (np.cumsum(n) - n), n) + np.arange(total)
+    counts = np.bincount(q // h, weights=n, minlength=len(sets)).astype(np.intp)
+    return np.split(idx, np.cumsum(counts)[:-1])
 
 
 def fill_even_odd(A: np.ndarray, B: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """Rasterise edges A→B by the even-odd rule at pixel centres: the flat indices
-    (row-major) of the pixels inside, so that the cost follows the outline and the area,
-    not the bounding box."""
-    sp = _row_spans(A, B, shape)
-    if sp is None:
-        return np.zeros(0, dtype=np.intp)
-    rows, start, n = sp
-    n = np.maximum(n, 0)
-    total = int(n.sum())
-    first = rows * shape[1] + start
-    return np.repeat(first - (np.cumsum(n) - n), n) + np.arange(total)
-
-
-def fill_mask(A: np.ndarray, B: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """`fill_even_odd` as a full-frame boolean mask (cheaper for large regions)."""
-    h, w = shape
-    sp = _row_spans(A, B, shape)
-    if sp is None:
-        return np.zeros(shape, dtype=bool)
-    rows, start, n = sp
-    ok = n > 0
-    rows, start, n = rows[ok], start[ok], n[ok]
-    base = rows * (w + 1)
-    acc = np.bincount(np.concatenate([base + start, base + start + n]),
-                      weights=np.concatenate([np.ones(rows.size), -np.ones(rows.size)]),
-                      minlength=h * (w + 1))
-    return np.cumsum(acc.reshape(h, w + 1)[:, :w], axis=1) > 0.5
+    """Rasterise edges A→B (pixel coordinates, pixel centres at integers) by the even-odd
+    rule: the flat indices (row-major) of the pixels whose centre has an odd number of edge
+    crossings to its left, found by spans per row, so that the cost follows the outline and
+    the area, not the bounding box."""
+    return fill_many([(A, B)], shape)[0]
 
 
 def _loop_edges(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -575,13 +563,11 @@ class AnalyticRenderer:
             B.append(b)
         return np.concatenate(A), np.concatenate(B)
 
-    def _face_lit(self, part: _Part, R: np.ndarray, C: np.ndarray,
-                  strips: list[list[np.ndarray]]) -> np.ndarray:
-        """Lit pixels on the step face, tested one by one: the face is a thin strip in the
-        image, and its rings are open curves (the cone meets a plane along its axis)."""
-        idx = [fill_even_odd(*_loop_edges(_clip_convex(self._rect, lines)), self._shape)
-               for lines in strips]
-        idx = np.concatenate(idx) if idx else np.zeros(0, dtype=np.intp)
+    def _face_lit(self, part: _Part, R: np.ndarray, C: np.ndarray, idx: np.ndarray
+                  ) -> np.ndarray:
+        """The lit pixels among `idx`, pixels of a lit strip of the step face, tested one by
+        one: the face is a thin strip in the image, and its rings are open curves (the cone
+        meets a plane along its axis)."""
         if idx.size == 0:
             return idx
         n_c = R.T @ part.n
@@ -631,16 +617,79 @@ class AnalyticRenderer:
         self._R = R
         L = R @ self._offset + C
         geo = self._frame_geometry(R, C, L)
-        img = self._img
+        img, shape = self._img, self._shape
+        h, w = shape
         k0 = 0.55 * self.background            # shading offset, added with the noise
-        self._shade_regions(geo, R)
+        # every outline of the frame, filled in one pass: regions to shade, the marks, the
+        # rings, the step face's lit strips (whose pixels are then tested one by one)
+        sets: list[tuple[np.ndarray, np.ndarray]] = []
+        regions = []
+        for part, vis_l, _ in geo:
+            for lines in vis_l:
+                poly = _clip_convex(self._rect, lines)
+                if len(poly) >= 3:
+                    regions.append((part, poly, _area(poly)))
+        big = max(regions, key=lambda r: r[2])[0] if regions else None
+        misses = sum(r[2] for r in regions) < h * w - 0.5      # some rays miss the surface
+        shade = []
+        for part, poly, area in regions:
+            if misses or (part is not big and abs(float(part.n @ big.n)) < 1.0 - 1e-12):
+                shade.append((part, area, len(sets)))
+                sets.append(_loop_edges(poly))
+        marks = []
         for grey, outlines, s_line in self._mark_groups:
-            self._paint_marks(grey - k0, outlines, s_line, geo, R, C)
+            e = self._mark_edges(outlines, s_line, geo, R, C)
+            if e is not None:
+                marks.append((grey, len(sets)))
+                sets.append(e)
+        rings, faces = [], []
+        if laser_on:
+            for part, _, lit_l in geo:
+                if not lit_l:
+                    continue
+                if part.label == 2:
+                    for lines in lit_l:
+                        poly = _clip_convex(self._rect, lines)
+                        if len(poly) >= 3:
+                            faces.append((part, len(sets)))
+                            sets.append(_loop_edges(poly))
+                    continue
+                # lines[0], the camera's front, holds for points on the plane in front
+                for e in self._ring_edges(part, R, C, [ln[1:] for ln in lit_l]):
+                    rings.append(len(sets))
+                    sets.append(e)
+        idx = fill_many(sets, shape)
+        # shading, marks, laser: painted in this order, as in the reference
+        if big is None:
+            img.fill(-k0)
+        else:
+            self._shade(big)
+        if misses:
+            seen = np.zeros(h * w, dtype=bool)
+            for _, _, i in shade:
+                seen[idx[i]] = True
+            np.copyto(img, np.float32(-k0), where=~seen.reshape(shape))
+        for part, area, i in shade:
+            if part is big or abs(float(part.n @ big.n)) > 1.0 - 1e-12:
+                continue   # same plane orientation: same shading
+            if area > 0.2 * h * w:     # large: a mask beats gathering pixels
+                mask = np.zeros(h * w, dtype=bool)
+                mask[idx[i]] = True
+                self._shade(part, mask=mask.reshape(shape))
+            elif idx[i].size:
+                self._shade(part, idx[i])
+        flat = img.reshape(-1)
+        for grey, i in marks:
+            flat[idx[i]] = np.float32(grey - k0)
         self.last_lit = None
         if laser_on:
-            lit = self._filter_lit(self._laser_mask(geo, R, C), R, C)
+            lit = [idx[i] for i in rings] + [self._face_lit(part, R, C, idx[i])
+                                             for part, i in faces]
+            lit = (np.concatenate(lit) if len(lit) > 1 else lit[0] if lit
+                   else np.zeros(0, dtype=np.intp))
+            lit = self._filter_lit(lit, R, C)
             if lit.size:
-                img.reshape(-1)[lit] = np.float32(self.laser.intensity - k0)
+                flat[lit] = np.float32(self.laser.intensity - k0)
             self.last_lit = lit
         if rng is not None and self.noise_sigma > 0.0:
             return cv2.add(img, self._noise_frame(rng), dtype=cv2.CV_8U)
@@ -656,42 +705,10 @@ class AnalyticRenderer:
         off = int(rng.integers(0, NOISE_POOL_FRAMES * n + 1))
         return self._pool[off:off + n].reshape(self._shape)
 
-    def _shade_regions(self, geo, R: np.ndarray) -> None:
-        """Shading of every visible region: the largest one's plane over the whole frame,
-        then the regions of planes with another normal (and black where rays miss)."""
-        shape, img = self._shape, self._img
-        regions = []
-        for part, vis_l, _ in geo:
-            for lines in vis_l:
-                poly = _clip_convex(self._rect, lines)
-                if len(poly) >= 3:
-                    regions.append((part, poly, _area(poly)))
-        k0 = 0.55 * self.background
-        if not regions:
-            img.fill(-k0)
-            return
-        big = max(regions, key=lambda r: r[2])[0]
-        self._shade(big)
-        h, w = shape
-        if sum(r[2] for r in regions) < h * w - 0.5:     # some rays miss the surface
-            seen = np.zeros(h * w, dtype=bool)
-            for _, poly, _ in regions:
-                seen[fill_even_odd(*_loop_edges(poly), shape)] = True
-            np.copyto(img, np.float32(-k0), where=~seen.reshape(shape))
-        for part, poly, _ in regions:
-            if part is big or abs(float(part.n @ big.n)) > 1.0 - 1e-12:
-                continue   # same plane orientation: same shading
-            if _area(poly) > 0.2 * h * w:     # large: a mask beats gathering pixels
-                self._shade(part, mask=fill_mask(*_loop_edges(poly), shape))
-                continue
-            idx = fill_even_odd(*_loop_edges(poly), shape)
-            if idx.size:
-                self._shade(part, idx)
-
-    def _paint_marks(self, value: float, outlines: np.ndarray, s_line: np.ndarray,
-                     geo, R: np.ndarray, C: np.ndarray) -> None:
-        """Paint marks of one grey that do not overlap (one fill): outlines (M, K, 2) in
-        world x, y, lifted onto each visible plane and clipped to its visible strips."""
+    def _mark_edges(self, outlines: np.ndarray, s_line: np.ndarray, geo, R: np.ndarray,
+                    C: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Edges of marks of one grey that do not overlap: outlines (M, K, 2) in world x, y,
+        lifted onto each visible plane and clipped to its visible strips."""
         A, B = [], []
         for part, vis_l, _ in geo:
             if part.label == 2:
@@ -707,8 +724,9 @@ class AnalyticRenderer:
                 a, b = self._loops_in(uv, lines[1:])  # lines[0], the camera's front, holds
                 A.append(a)
                 B.append(b)
-        if A:
-            self._paint(np.concatenate(A), np.concatenate(B), value)
+        if not A:
+            return None
+        return np.concatenate(A), np.concatenate(B)
 
     def _shade(self, part: _Part, idx: np.ndarray | None = None,
                mask: np.ndarray | None = None) -> None:
@@ -729,35 +747,6 @@ class AnalyticRenderer:
         v = np.abs(np.float32(s * n_c[0]) * xn + np.float32(s * n_c[1]) * yn
                    + np.float32(s * n_c[2])) * il
         self._img.reshape(-1)[idx] = v
-
-    def _paint(self, A: np.ndarray, B: np.ndarray, value: float) -> None:
-        idx = fill_even_odd(A, B, self._shape)
-        if idx.size:
-            self._img.reshape(-1)[idx] = value
-
-    def _laser_mask(self, geo, R: np.ndarray, C: np.ndarray) -> np.ndarray:
-        """Flat indices of the pixels lit by a ring where the camera sees the lit point."""
-        groups: list[tuple[list, list]] = []
-        faces = []
-        for part, _, lit_l in geo:
-            if not lit_l:
-                continue
-            if part.label == 2:
-                faces.append(self._face_lit(part, R, C, lit_l))
-                continue
-            # lines[0], the camera's front, holds for points on the plane in front
-            for gi, (A, B) in enumerate(self._ring_edges(part, R, C,
-                                                         [ln[1:] for ln in lit_l])):
-                if gi == len(groups):
-                    groups.append(([], []))
-                groups[gi][0].append(A)
-                groups[gi][1].append(B)
-        out = [fill_even_odd(np.concatenate(As), np.concatenate(Bs), self._shape)
-               for As, Bs in groups if As] + [f for f in faces if f.size]
-        if not out:
-            return np.zeros(0, dtype=np.intp)
-        # parts' regions are disjoint; overlapping bands may repeat a pixel (harmless)
-        return out[0] if len(out) == 1 else np.concatenate(out)
 
     def _filter_lit(self, lit: np.ndarray, R: np.ndarray, C: np.ndarray) -> np.ndarray:
         """Hook for occluders the surface model does not know (the PyBullet tool): takes

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from vfd_hal.surface import Surface
-from vfd_sim.analytic_render import AnalyticRenderer, fill_even_odd, fill_mask
+from vfd_sim.analytic_render import AnalyticRenderer, fill_even_odd, fill_many
 from vfd_sim.render import (
     DEMO_LASER,
     Mark,
@@ -151,4 +151,8 @@ def test_rasteriser_fills_exactly_the_pixel_centres_inside(seed):
     got = np.zeros(shape[0] * shape[1], dtype=bool)
     got[fill_even_odd(A, B, shape)] = True
     assert np.array_equal(got.reshape(shape), want)
-    assert np.array_equal(fill_mask(A, B, shape), want)
+    # several sets in one pass: each is filled on its own (a shifted copy overlaps it)
+    shifted = poly + [7.3, -4.1]
+    one, two = fill_many([(A, B), (shifted, np.roll(shifted, -1, axis=0))], shape)
+    assert np.array_equal(np.sort(one), np.flatnonzero(want))
+    assert np.array_equal(np.sort(two), np.flatnonzero(_inside_polygon(shifted, shape)))
