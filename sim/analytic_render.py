@@ -423,21 +423,27 @@ class AnalyticRenderer:
         return c + r * np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
 
     # -- geometry of one frame ----------------------------------------------------------------
-    def _strip_lines(self, part: _Part, R: np.ndarray, C: np.ndarray, a: float, b: float
-                     ) -> list[np.ndarray] | None:
-        """Image lines ℓ (ℓ·(u, v, 1) ≥ 0) bounding the pixels whose ray hits `part` in front
-        of the camera with w in [a, b]; None when the camera lies in the plane."""
+    def _strip_lines(self, part: _Part, R: np.ndarray, C: np.ndarray,
+                     spans: list[tuple[float, float]]) -> list[list[np.ndarray]]:
+        """Per span [a, b] of w: the image lines ℓ (ℓ·(u, v, 1) ≥ 0) bounding the pixels
+        whose ray hits `part` in front of the camera with w in [a, b] (none when the camera
+        lies in the plane)."""
         k = part.c - float(part.n @ C)
-        if abs(k) < 1e-12:
-            return None
-        n_c, g_c = R.T @ part.n, R.T @ part.g
+        if abs(k) < 1e-12 or not spans:
+            return []
+        Ki = self.K_inv.T
+        n_l, g_l = Ki @ (R.T @ part.n), Ki @ (R.T @ part.g)   # the lines are linear in h
         w_c = float(part.g @ C) - part.g0
-        hs = [np.sign(k) * n_c]
-        if a > -_INF:
-            hs.append(g_c - (a - w_c) / k * n_c)
-        if b < _INF:
-            hs.append((b - w_c) / k * n_c - g_c)
-        return [self.K_inv.T @ h for h in hs]
+        front = n_l if k > 0 else -n_l
+        out = []
+        for a, b in spans:
+            lines = [front]
+            if a > -_INF:
+                lines.append(g_l - (a - w_c) / k * n_l)
+            if b < _INF:
+                lines.append((b - w_c) / k * n_l - g_l)
+            out.append(lines)
+        return out
 
     def _frame_geometry(self, R: np.ndarray, C: np.ndarray, L: np.ndarray):
         """Per visible part: its visible strips' image lines and the lit-and-visible ones."""
@@ -447,10 +453,8 @@ class AnalyticRenderer:
         for part, vis, las in zip(parts, vis_all, lit_all, strict=True):
             if not vis:
                 continue
-            lines = [self._strip_lines(part, R, C, a, b) for a, b in vis]
-            lit_l = [ln for ln in (self._strip_lines(part, R, C, a, b)
-                                   for a, b in _intersect(vis, las)) if ln]
-            vis_l = [ln for ln in lines if ln]
+            vis_l = self._strip_lines(part, R, C, vis)
+            lit_l = self._strip_lines(part, R, C, _intersect(vis, las))
             if vis_l:
                 out.append((part, vis_l, lit_l))
         return out
@@ -496,8 +500,7 @@ class AnalyticRenderer:
             out = uv[-1][ok[-1]]
             if i + 1 == len(SAMPLES) or out.shape[0] == 0:
                 return uv, ok
-            radius = float(np.max(np.abs(out - out.mean(axis=0))))
-            if radius <= SAMPLES_RADIUS_PX[i]:
+            if 0.5 * float((out.max(axis=0) - out.min(axis=0)).max()) <= SAMPLES_RADIUS_PX[i]:
                 return uv, ok
 
     def _cone_hits_n(self, part: _Part, R: np.ndarray, C: np.ndarray, n: int):
@@ -520,6 +523,14 @@ class AnalyticRenderer:
         """Edges (pixels) of every ring's band on the plane of `part`, clipped to the image
         `strips` (lists of lines); one edge list, or one per ring when the bands overlap."""
         uv, ok = self._cone_hits(part, R, C)
+        if not self._bands_overlap and ok.all():     # the usual case: closed rings
+            A, B = [], []
+            for lines in strips:
+                a, b = self._loops_in(uv, lines)
+                A.append(a)
+                B.append(b)
+            A, B = (A[0], B[0]) if len(A) == 1 else (np.concatenate(A), np.concatenate(B))
+            return [(A, B)] if A.shape[0] else []
         nr = self._n_rings
         both = ok[:nr] & ok[nr:]
         full = both.all(axis=1)
@@ -710,13 +721,22 @@ class AnalyticRenderer:
         """Edges of marks of one grey that do not overlap: outlines (M, K, 2) in world x, y,
         lifted onto each visible plane and clipped to its visible strips."""
         A, B = [], []
+        s_lo, s_hi = float(s_line.min()), float(s_line.max())
         for part, vis_l, _ in geo:
             if part.label == 2:
+                if not s_lo < 0.0 < s_hi:
+                    continue
                 uv = self._face_mark_quads(outlines, s_line, part, R, C)
+            elif s_hi < part.lo or s_lo > part.hi:
+                continue
             else:
-                z = (part.c - outlines @ part.n[:2]) / part.n[2]
-                X = np.concatenate([outlines, z[..., None]], axis=-1)
-                uv, zc = self._project((X - C) @ R)
+                # camera coordinates of the lifted outline: R^T (x, y, z(x, y)) − R^T C,
+                # z linear in x, y on the plane, so one affine map of the (x, y) outline
+                n0, n1, n2 = part.n.tolist()
+                M = np.array([[1.0, 0.0, -n0 / n2], [0.0, 1.0, -n1 / n2]]) @ R
+                off = (np.array([0.0, 0.0, part.c / n2]) - C) @ R
+                p = outlines.reshape(-1, 2) @ M + off
+                uv, zc = self._project(p.reshape(outlines.shape[:-1] + (3,)))
                 uv = uv[(zc > _NEAR_M).all(axis=1)]
             if uv is None or uv.shape[0] == 0:
                 continue
