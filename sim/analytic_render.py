@@ -40,11 +40,12 @@ from vfd_hal.surface import Surface
 from vfd_hal.types import CameraIntrinsics
 from vfd_sim.render import Mark, RingLaser, _as_pose
 
-# azimuths per ring boundary, by the outer ring's radius in the image: the equal-area polygon
-# deviates from the curve by about r·π²/(4·N²), ≤ 0.04 px up to the radius given
+# azimuths per ring boundary, by the outer ring's radius r in the image: the equal-area
+# polygon deviates from the curve by at most 0.0008·r at 64 azimuths, 0.0002·r at 128 and
+# 0.00005·r at 256, so ≤ 0.05 px up to the radius given
 SAMPLES = (64, 128, 256)
 SAMPLES_RADIUS_PX = (60.0, 240.0)
-MARK_SAMPLES = 48      # vertices of a disc mark's outline (0.04 px chord error at r = 20 px)
+MARK_SAMPLES = 32      # vertices of a disc mark's outline (equal-area: ≤ 0.07 px off at r = 20 px)
 _INF = float("inf")
 _NEAR_M = 1e-4         # points closer to the camera plane than this are not drawn
 _FAR_T = 1e3           # laser rays hitting a plane farther than this (m) are dropped
@@ -494,7 +495,7 @@ class AnalyticRenderer:
     def _cone_hits(self, part: _Part, R: np.ndarray, C: np.ndarray):
         """The ring boundaries on the (infinite) plane of `part`: pixels (2R, N, 2) and
         which are valid (in front of the laser and the camera). N, the azimuths per
-        boundary, grows with the outer ring's size in the image (chord error ≤ 0.04 px)."""
+        boundary, grows with the outer ring's size in the image (≤ 0.05 px off the curve)."""
         for i, n in enumerate(SAMPLES):
             uv, ok = self._cone_hits_n(part, R, C, n)
             out = uv[-1][ok[-1]]
