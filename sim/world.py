@@ -210,12 +210,12 @@ def load_truth(path: str | Path | None, base_dir: str | Path = ".") -> Calibrati
     for sec in ("tool", "ft_sensor"):
         if not np.allclose(getattr(cal, sec).matrix(), getattr(NOMINAL, sec).matrix(),
                            atol=1e-9):
-            raise ConfigError(f"{sec}: the simulated worlds model the nominal {sec} mount; "
-                              f"a truth file may change {', '.join(TRUTH_SECTIONS)} only",
+            raise ConfigError(f"the simulated worlds model the nominal {sec} mount; a truth "
+                              f"file may change {', '.join(TRUTH_SECTIONS)} only",
                               file=str(p), key=sec)
     if cal.camera is not None and cal.camera.distorted:
-        raise ConfigError("camera.distortion: the simulated cameras are pinhole cameras; "
-                          "give zero distortion", file=str(p), key="camera.distortion")
+        raise ConfigError("the simulated cameras are pinhole cameras; give zero distortion",
+                          file=str(p), key="camera.distortion")
     return cal
 
 
