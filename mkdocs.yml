@@ -46,6 +46,7 @@ nav:
       - lasiris: backends/lasiris.md
   - Real drivers and protocols: drivers.md
   - Hardware in the loop: hil.md
+  - Simulation and renderers: sim.md
   - Processes and real time: realtime.md
   - Security: security.md
   - Live view (Foxglove): live-view.md

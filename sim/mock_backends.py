@@ -16,7 +16,6 @@ from vfd_drivers.pa10 import model as pa10_model
 from vfd_hal.calibration import (
     Calibration,
     CameraCalibration,
-    LaserCalibration,
     RigidTransform,
 )
 from vfd_hal.device import Arm, Camera, ForceTorqueSensor, Laser, Params
@@ -33,8 +32,7 @@ from vfd_hal.types import (
     Twist,
     Wrench,
 )
-from vfd_sim.render import RingLaser, mock_cell_laser
-from vfd_sim.world import MockCamera3D, shared_world
+from vfd_sim.world import MockCamera3D, Renderer, load_truth, shared_world
 
 ARM_UNITS = {"position": "rad", "velocity": "rad/s", "effort": "N·m", "tool_pose": "m, xyzw"}
 
@@ -86,7 +84,7 @@ class MockArm(Arm):
         with w.lock:
             w.advance(self.context.now())
             q, qd = w.q.copy(), w.qdot.copy()
-        T = pa10_model.fk(q)
+            T = w.base_pose("tool")
         t = self.context.now()
         h = Header(t, 0, "base")
         js = JointState(list(pa10_model.JOINT_NAMES), q, qd, np.zeros(7), h)
@@ -131,6 +129,13 @@ class MockCameraParams(Params):
     cx: float | None = Field(None, description="principal point u (px); default: image centre")
     cy: float | None = Field(None, description="principal point v (px); default: image centre")
     ring_thickness_deg: float = Field(0.3, gt=0, description="angular width of a ring")
+    truth: str | None = Field(
+        None, description="calibration file (vfd-calibration/1) with the simulated cell's "
+        "true camera intrinsics, hand-eye pose and laser geometry, merged over the nominal "
+        "ones; the camera still reports the intrinsics above")
+    renderer: Renderer = Field(
+        "analytic", description="analytic: rings and marks from the cone/plane geometry "
+        "(fast); reference: per-pixel ray casting (the test oracle)")
 
     def intrinsics(self) -> CameraIntrinsics:
         return CameraIntrinsics(self.width, self.height, self.fx, self.fy,
@@ -144,22 +149,18 @@ def camera_identity(model: str, k: CameraIntrinsics) -> dict:
             "units": {"image": "mono8 grey levels"}}
 
 
-def cell_truth(k: CameraIntrinsics, laser: RingLaser, backend: str) -> Calibration:
-    """The geometry a simulated cell is built with, in the calibration format: the camera's
-    pinhole intrinsics (no distortion), the mounts of the one PA-10 model and the laser the
-    renderer draws (`vfd calibrate truth`)."""
-    a = np.asarray(laser.axis, dtype=np.float64)
-    att = pa10_model.ATTACHMENTS
-    return Calibration(
-        camera=CameraCalibration(width=k.width, height=k.height, fx=k.fx, fy=k.fy, cx=k.cx,
-                                 cy=k.cy, distortion=(0.0,) * 5),
-        hand_eye=RigidTransform.from_matrix(att["camera"]),
-        tool=RigidTransform.from_matrix(att["tool_tip"]),
-        ft_sensor=RigidTransform.from_matrix(att["ft_sensor"]),
-        laser=LaserCalibration(apex_m=tuple(map(float, laser.offset_m)),
-                               axis=tuple(map(float, a / np.linalg.norm(a))),
-                               half_angles_deg=tuple(map(float, laser.half_angles_deg))),
-        source={"what": f"true geometry of the simulated cell ({backend} backends)"})
+def cell_truth(params: MockCameraParams, base_dir, backend: str) -> Calibration:
+    """The geometry a simulated cell is built with, in the calibration format
+    (`vfd calibrate truth`): its `truth:` file merged over the nominal mounts, and the
+    camera's own pinhole intrinsics where the truth gives none (no distortion)."""
+    truth = load_truth(params.truth, base_dir)
+    k = params.intrinsics()
+    camera = truth.camera or CameraCalibration(width=k.width, height=k.height, fx=k.fx,
+                                               fy=k.fy, cx=k.cx, cy=k.cy,
+                                               distortion=(0.0,) * 5)
+    return truth.model_copy(update={
+        "camera": camera,
+        "source": {"what": f"true geometry of the simulated cell ({backend} backends)"}})
 
 
 class MockCamera(Camera):
@@ -168,9 +169,11 @@ class MockCamera(Camera):
     Params = MockCameraParams
 
     def _on_configure(self) -> None:
-        self.intrinsics = self.params.intrinsics()
-        laser = mock_cell_laser(self.params.ring_thickness_deg)
-        self.scene = MockCamera3D(shared_world(self.context), self.intrinsics, laser)
+        prm = self.params
+        self.intrinsics = prm.intrinsics()
+        self.scene = MockCamera3D(shared_world(self.context), self.intrinsics,
+                                  prm.ring_thickness_deg,
+                                  load_truth(prm.truth, self.context.base_dir), prm.renderer)
 
     def _read(self) -> Image:
         t = self.context.now()
@@ -182,11 +185,8 @@ class MockCamera(Camera):
                                                         self.params.intrinsics())}
 
     def true_calibration(self) -> Calibration:
-        """The geometry this camera renders with (after configure: its renderer's)."""
-        scene = getattr(self, "scene", None)
-        laser = scene.renderer.laser if scene is not None else \
-            mock_cell_laser(self.params.ring_thickness_deg)
-        return cell_truth(self.params.intrinsics(), laser, "mock")
+        """The geometry this camera renders with."""
+        return cell_truth(self.params, self.context.base_dir, "mock")
 
 
 class MockLaserParams(Params):
