@@ -47,6 +47,16 @@ def test_loop_counts_are_consistent(doc: dict, variant: str, spin_us: float) -> 
     assert 0.0 < r["exec_p50_us"] <= r["exec_p99_us"]
 
 
+def test_the_bare_python_loop_is_measured_in_the_same_run(doc: dict) -> None:
+    loops = doc["loop_1khz"]
+    bare = loops["bare_python_loop"]
+    assert bare["deadlines"] == 201 and bare["cycles"] <= bare["deadlines"]
+    _ordered(bare, "lateness_")
+    for v in ("sleep", "sleep_spin"):  # the DESIGN criterion, judged in this very run
+        assert loops["no_worse_than_bare_loop"][v] == (
+            loops[v]["missed_deadlines"] <= bare["missed_deadlines"])
+
+
 @pytest.mark.parametrize("mode", ["one_process", "two_processes"])
 def test_latency_counts_and_ratios(doc: dict, mode: str) -> None:
     lat = doc["latency"]
@@ -70,7 +80,7 @@ def test_latency_counts_and_ratios(doc: dict, mode: str) -> None:
 
 def test_one_process_budget_flag_and_two_process_endpoint(doc: dict) -> None:
     one = doc["latency"]["one_process"]
-    assert one["budget_event_p99_us"] == 1000.0
+    assert one["budget_event_p99_ratio"] == 1.5
     assert one["meets_budget"] == (one["ratio_to_baseline"]["sample_to_event"]["p99"] <= 1.5)
     assert doc["latency"]["two_processes"]["endpoint"].startswith("tcp/127.0.0.1:")
     assert doc["machine"]["cpus"] >= 1
