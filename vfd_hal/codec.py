@@ -471,6 +471,8 @@ class _Reader:
                       f"{self.pos - _BASE} (wrong message type?)")
 
 
+_CLASS_OF: dict[Any, type] = {}  # type name or class → class, filled below (hot path)
+
 _FAST_DECODERS: dict[type, tuple[int, Callable[[Header, tuple], Any]]] = {
     Wrench: (6, lambda h, v: Wrench(np.array(v[:3]), np.array(v[3:]), h)),
     Twist: (6, lambda h, v: Twist(np.array(v[:3]), np.array(v[3:]), h)),
@@ -633,6 +635,8 @@ _CODECS: dict[str, tuple[type, Callable[[Any], bytes], Callable[[_Reader], Any]]
 
 #: Wire type name ↔ Python class.
 MESSAGE_TYPES: dict[str, type] = {name: c[0] for name, c in _CODECS.items()}
+_CLASS_OF.update(MESSAGE_TYPES)
+_CLASS_OF.update({c: c for c in MESSAGE_TYPES.values()})
 TYPE_NAMES: dict[type, str] = {cls: name for name, cls in MESSAGE_TYPES.items()}
 _ENCODERS: dict[type, Callable[[Any], bytes]] = {c[0]: c[1] for c in _CODECS.values()}
 _DECODERS: dict[type, tuple[str, Callable[[_Reader], Any]]] = {
@@ -695,7 +699,7 @@ def decode(msg_type: type | str, payload: bytes | bytearray | memoryview) -> Any
     Raises `CodecError` (and nothing else) on a malformed payload. An `Image`'s data is a
     view on `payload`, which must therefore stay alive and unmodified while it is used.
     """
-    cls = message_class(msg_type)
+    cls = _CLASS_OF.get(msg_type) or message_class(msg_type)
     fast = _FAST_DECODERS.get(cls)
     if fast is not None:
         got = _dec_stamped(payload, fast[0])

@@ -341,6 +341,74 @@ class Publisher:
         self._pub.undeclare()
 
 
+class _Fanout:
+    """One zenoh subscriber per key expression of a Bus, shared by every subscription on it.
+
+    zenoh calls Python once per zenoh subscriber, and that call is the expensive part of a
+    local delivery (measured here: a put reaching one subscriber 12 µs, four subscribers on
+    the same key 160 µs). So the Bus declares one per key expression, checks and decodes
+    each sample once per message type and hands the same decoded message to each of its
+    subscriptions (read-only by convention: nodes copy what they keep changing).
+    """
+
+    def __init__(self, bus: Bus, key_expr: str) -> None:
+        self.bus, self.key = bus, key_expr
+        self.subs: tuple[Subscription, ...] = ()  # replaced, never mutated: no lock to read
+        self._sub = bus.session.declare_subscriber(zenoh.KeyExpr(key_expr), self._on_sample)
+
+    def _check(self, sub: Subscription, sample: zenoh.Sample, k: str, cache: dict):
+        """The decoded message for `sub`'s type, or (reason, detail) to drop it."""
+        name = sub.type_name
+        if name in cache:
+            return cache[name]
+        enc = sample.encoding
+        if enc != sub._encoding_obj and str(enc) != sub._encoding:
+            # the type travels in the encoding: a Twist payload (same layout as a Wrench)
+            # on a wrench key is not a wrench
+            out = ("wrong_type", f"encoding {str(enc)!r}, expected {sub._encoding!r}")
+        else:
+            if "payload" not in cache:
+                cache["payload"] = sample.payload.to_bytes()
+            try:
+                msg = codec.decode(name, cache["payload"])
+            except codec.CodecError as exc:
+                out = ("malformed", str(exc))
+            else:
+                bad = codec.nonfinite_fields(msg)
+                out = ("non_finite", f"NaN/Inf in {', '.join(bad)}") if bad else msg
+        cache[name] = out
+        return out
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        # Runs on a zenoh thread: nothing may escape from here.
+        bus = self.bus
+        subs = self.subs
+        local, seq = False, 0
+        try:
+            k = str(sample.key_expr)
+            att = sample.attachment
+            if att is not None:
+                raw = att.to_bytes()
+                if len(raw) == _ATTACHMENT.size:
+                    seq, origin = _ATTACHMENT.unpack(raw)
+                    local = origin == bus.origin
+        except Exception:  # noqa: BLE001 - a bug here: log, never raise into zenoh
+            log.exception("%s: subscription wrapper failed", self.key)
+            return
+        cache: dict = {}
+        for sub in subs:
+            try:
+                sub._deliver(sample, k, seq, self, cache)
+            except Exception:  # noqa: BLE001 - never raise into zenoh
+                log.exception("%s: subscription wrapper failed", self.key)
+            finally:
+                if local and bus.accounting:
+                    bus._delivered(1)
+
+    def undeclare(self) -> None:
+        self._sub.undeclare()
+
+
 class Subscription:
     """A decoded subscription; `undeclare()` stops it."""
 
@@ -357,62 +425,35 @@ class Subscription:
         self._last_stamp: dict[str, float] = {}
         self.ke = zenoh.KeyExpr(key_expr)
         self._warned: set[tuple[str, str]] = set()
-        self._sub = bus.session.declare_subscriber(self.ke, self._on_sample)
 
     def _drop(self, k: str, reason: str, detail: str) -> None:
         self.bus._count(k, reason)
         self._warn_once(k, reason, f"{k}: dropping a message ({reason}: {detail}); further "
                         "ones are only counted")
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        # Runs on a zenoh thread: nothing may escape from here.
+    def _deliver(self, sample: zenoh.Sample, k: str, seq: int, fanout: _Fanout,
+                 cache: dict) -> None:
         bus = self.bus
-        local = False
+        if self.type_name is None:  # raw: any payload (e.g. the e-stop)
+            bus._count(k, "received")
+            self.callback(sample)
+            return
+        msg = fanout._check(self, sample, k, cache)
+        if isinstance(msg, tuple):
+            self._drop(k, *msg)
+            return
+        if self.stamps is not None and not self._stamp_ok(k, msg.header.stamp):
+            return
+        msg.header.seq = seq
+        bus._received(k)
         try:
-            k = str(sample.key_expr)
-            seq = 0
-            att = sample.attachment
-            if att is not None:
-                raw = att.to_bytes()
-                if len(raw) == _ATTACHMENT.size:
-                    seq, origin = _ATTACHMENT.unpack(raw)
-                    local = origin == bus.origin
-            if self.type_name is None:  # raw: any payload (e.g. the e-stop)
-                bus._count(k, "received")
-                self.callback(sample)
-                return
-            enc = sample.encoding
-            if enc != self._encoding_obj and str(enc) != self._encoding:
-                # the type travels in the encoding: a Twist payload (same layout as a
-                # Wrench) on a wrench key is not a wrench
-                self._drop(k, "wrong_type", f"encoding {enc!r}, expected {self._encoding!r}")
-                return
-            try:
-                msg = codec.decode(self.type_name, sample.payload.to_bytes())
-            except codec.CodecError as exc:
-                self._drop(k, "malformed", str(exc))
-                return
-            bad = codec.nonfinite_fields(msg)
-            if bad:
-                self._drop(k, "non_finite", f"NaN/Inf in {', '.join(bad)}")
-                return
-            if self.stamps is not None and not self._stamp_ok(k, msg.header.stamp):
-                return
-            msg.header.seq = seq
-            bus._received(k)
-            try:
-                self.callback(msg)
-            except Exception:
-                bus._count(k, "callback_errors")
-                if ("error", k) not in self._warned:
-                    self._warned.add(("error", k))
-                    log.exception("%s: subscriber callback raised; further errors are "
-                                  "only counted", k)
-        except Exception:  # a bug in this wrapper itself: log, never raise into zenoh
-            log.exception("%s: subscription wrapper failed", self.key)
-        finally:
-            if local and bus.accounting:
-                bus._delivered(1)
+            self.callback(msg)
+        except Exception:  # noqa: BLE001 - a node's callback: count, log once
+            bus._count(k, "callback_errors")
+            if ("error", k) not in self._warned:
+                self._warned.add(("error", k))
+                log.exception("%s: subscriber callback raised; further errors are "
+                              "only counted", k)
 
     def _stamp_ok(self, k: str, stamp: float) -> bool:
         pol = self.stamps
@@ -437,7 +478,6 @@ class Subscription:
 
     def undeclare(self) -> None:
         self.bus._forget(self)
-        self._sub.undeclare()
 
 
 _OPEN_BUSES: weakref.WeakSet = weakref.WeakSet()
@@ -474,6 +514,7 @@ class Bus:
         digest = hashlib.blake2b(zid + str(next(_bus_ids)).encode(), digest_size=8).digest()
         self.origin = int.from_bytes(digest, "little")
         self._subs: list[Subscription] = []
+        self._fanouts: dict[str, _Fanout] = {}
         self._subs_version = 0
         # the lockstep barrier's delivery accounting; wall-clock runs need none of it
         self.accounting = accounting
@@ -518,6 +559,12 @@ class Bus:
             if sub in self._subs:
                 self._subs.remove(sub)
                 self._subs_version += 1
+            fan = self._fanouts.get(sub.key)
+            if fan is not None:
+                fan.subs = tuple(s for s in fan.subs if s is not sub)
+                if not fan.subs:
+                    del self._fanouts[sub.key]
+                    fan.undeclare()
 
     # -- public API
     def key(self, device: str, stream: str) -> str:
@@ -545,6 +592,10 @@ class Bus:
         with self._cv:
             self._subs.append(sub)
             self._subs_version += 1
+            fan = self._fanouts.get(key_expr)
+            if fan is None:
+                fan = self._fanouts[key_expr] = _Fanout(self, key_expr)
+            fan.subs = fan.subs + (sub,)
         return sub
 
     def declare_alive(self, node: str) -> Any:

@@ -238,7 +238,7 @@ def _whole_run(config: Path, duration_s: float | None) -> dict:
     publishes, deliveries and the barrier (see the module docstring)."""
     from vfd_hal.config import load_config
     from vfd_hal.runtime.runner import CellRun
-    from vfd_hal.transport import Publisher, Subscription
+    from vfd_hal.transport import Publisher, _Fanout
 
     timers = _Timers()
     main = threading.get_ident()
@@ -271,7 +271,7 @@ def _whole_run(config: Path, duration_s: float | None) -> dict:
                     world._timed = True
             return started
 
-    put, on_sample = Publisher.put, Subscription._on_sample
+    put, on_sample = Publisher.put, _Fanout._on_sample
 
     def timed_put(self, msg):
         t0 = time.perf_counter_ns()
@@ -288,12 +288,12 @@ def _whole_run(config: Path, duration_s: float | None) -> dict:
             where = "main thread" if threading.get_ident() == main else "zenoh threads"
             timers.add(f"delivery (decode + callback, {where})", time.perf_counter_ns() - t0)
 
-    Publisher.put, Subscription._on_sample = timed_put, timed_sample
+    Publisher.put, _Fanout._on_sample = timed_put, timed_sample
     try:
         run = TimedRun(load_config(config), duration_s=duration_s, progress=False)
         summary = run.run()
     finally:
-        Publisher.put, Subscription._on_sample = put, on_sample
+        Publisher.put, _Fanout._on_sample = put, on_sample
     wall = float(summary["wall_time_s"])
     nodes = {n: float(np.sum(node.stats._exec_ns)) / 1e9 for n, node in run.nodes.items()}
     parts = {k: v / 1e9 for k, v in sorted(timers.ns.items())}
