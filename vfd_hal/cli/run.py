@@ -79,7 +79,7 @@ def run(args) -> int:
     record = out / "bag" if args.record else None
     if use_supervisor(loaded, args.node, tuple(args.remote)):
         cell = Supervisor(loaded, duration_s=args.duration, progress=not args.quiet,
-                          record=record)
+                          record=record, out_dir=out)
         how = "one process per node (supervised)"
     else:
         cell = CellRun(loaded, duration_s=args.duration, only_node=args.node,

@@ -137,13 +137,15 @@ class Supervisor:
 
     def __init__(self, loaded: LoadedConfig, *, duration_s: float | None = None,
                  progress: bool = True, record: Path | None = None,
-                 work_dir: Path | None = None) -> None:
+                 work_dir: Path | None = None, out_dir: Path | None = None) -> None:
         self.loaded = loaded
         self.cfg = loaded.model
         self.scenario = load_run_scenario(loaded)
         self.duration_s = run_duration(loaded, self.scenario, duration_s)
         self.progress = Progress(enabled=progress)
         self.record_path = record
+        # with out_dir, wrench.csv and a partial summary.json are written during the run
+        self.out_dir = Path(out_dir) if out_dir is not None else None
         self.recorder = Recorder()
         self.nodes: dict = {}
         self.on_built: list = []  # as CellRun.on_built: called once the bus is up
@@ -195,6 +197,11 @@ class Supervisor:
         self._time = serve_time(self.bus.session, cell)
         self.bus.declare_alive("supervisor")
         self.recorder.on_fatal = lambda m: self._fatal_seen.set()
+        if self.out_dir is not None:
+            from vfd_hal.recording import CsvStream
+            from vfd_hal.runtime.runner import WRENCH_COLUMNS
+
+            self.recorder.csv = CsvStream(self.out_dir / "wrench.csv", WRENCH_COLUMNS)
         self.recorder.attach(self.bus, cell)
         self._reports: dict[str, dict] = {}
 
@@ -352,6 +359,13 @@ class Supervisor:
             self._stop.set()
 
         self._open_bus()
+        checkpoints = None
+        if self.out_dir is not None:
+            from vfd_hal.recording import Checkpoints
+
+            checkpoints = Checkpoints([lambda: self._write_partial(wall0)]
+                                      + ([self.recorder.csv.flush] if self.recorder.csv
+                                         else []))
         for hook in self.on_built:
             if (attached := hook(self)) is not None:
                 self._attached.append(attached)
@@ -376,6 +390,8 @@ class Supervisor:
                 self._start_pub.put(START.pack(self._t0_ns, int(self.duration_s * 1e9)))
                 self._watch()
         finally:
+            if checkpoints is not None:
+                checkpoints.stop()
             self._stop_all()
             _restore_signals(previous)
             self.progress.done()
@@ -391,6 +407,14 @@ class Supervisor:
         summary = self.summary(wall, interrupted)
         self.bus.close()
         return summary
+
+    def _write_partial(self, wall0: float) -> None:
+        """summary.json as the run stands, status `running` (what a killed run leaves)."""
+        from vfd_hal.recording import write_json_atomic
+
+        s = self.summary(time.perf_counter() - wall0, False)
+        s.update(status="running", reason=None, fault=None, exit_code=None)
+        write_json_atomic(self.out_dir / "summary.json", s)
 
     def _watch(self) -> None:
         end = self._end_ns
