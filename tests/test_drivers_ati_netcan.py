@@ -1,14 +1,19 @@
-"""ATI Net CAN OEM: protocol byte vectors, the driver against its emulator, fault injection.
+"""ATI Net CAN OEM: protocol byte vectors, the driver against scripted sensors and its emulator.
 
-Byte vectors follow the frame layout of the public TRI driver
-(ToyotaResearchInstitute/tri_hardware_drivers, ati_netcanoem_ft_driver/src/
-ati_netcanoem_ft_driver/ati_netcanoem_ft_driver.cpp and its header): ID =
+Byte vectors follow the manual (ATI 9610-05-1030 §7.2 table 4.2; public copy in
+mairacanal/modern-cpp-study-group, challenge-1-force-sensor-read/ati-netcanoem.pdf) and the
+TRI driver (ToyotaResearchInstitute/tri_hardware_drivers, ati_netcanoem_ft_driver): ID =
 (base_id << 4) | opcode, big-endian fields; SG reply A = uint16 status + int16 SG0, SG2, SG4
 (DLC 8), SG reply B = int16 SG1, SG3, SG5 (DLC 6); matrix row = three frames (opcodes 2, 3, 4)
-of two float32; counts = two uint32; firmware = uint8 major, uint8 minor, uint16 build;
-serial = 8 ASCII bytes. Base ID 10 is the example of that driver's README
-(`sensor_base_can_id:=10`). The source has no literal hex dumps, so each vector below is
-written out by hand from that layout (float32 hex per IEEE 754).
+of two float32; counts = two uint32; unit codes = two bytes; firmware = uint8 major, uint8
+minor, uint16 build; serial = 8 ASCII bytes.
+
+Independent oracles: `ScriptedSensor` answers each request with frames written out here by
+hand (float32 hex per IEEE 754; counts, units and gauges chosen so that the wrench in N and
+N·m follows by mental arithmetic), or with frames copied from a candump of a real NETCANOEM
+(sensor-log.txt in the same repository; base ID 0x7F). The emulator tests compare with the
+physical wrench that was set, within the resolution of a Mini45-class sensor, not with the
+emulator's own arithmetic.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import itertools
 import threading
 from pathlib import Path
 
+import can
 import numpy as np
 import pytest
 
@@ -24,10 +30,12 @@ import vfd_hal
 from vfd_drivers.ati_netcan import protocol as p
 from vfd_drivers.ati_netcan.emulator import AtiNetCanEmulator
 from vfd_hal.device import DeviceContext, State
+from vfd_hal.emulation import CanEmulator, open_can_bus
 from vfd_hal.errors import BackendError, DeviceFault, DeviceTimeout
 
 _counter = itertools.count()
-T_OK = 1.0  # generous answer timeout where success is expected (shared, loaded CI cores)
+T_OK = 2.0  # answer timeout where success is expected: holds on a loaded 2-core machine
+F_TOL, T_TOL = 0.1, 0.005  # N, N·m: resolution of a 580 N / 20 N·m sensor on 16-bit gauges
 
 
 @pytest.fixture
@@ -35,16 +43,57 @@ def channel(request) -> str:
     return f"ati-{request.node.name}-{next(_counter)}"
 
 
-def quantization_bound(emu: AtiNetCanEmulator) -> np.ndarray:
-    """Worst-case wrench error from rounding each gauge to an integer (±0.5 count)."""
-    counts = p.counts_vector(emu.counts_per_force, emu.counts_per_torque)
-    return 0.5 * np.abs(emu.calibration).sum(axis=1) / counts + 1e-9
+class ScriptedSensor(CanEmulator):
+    """Answers request frames (ID, data hex) with literal reply frames; nothing computed."""
+
+    thread_name = "ati-scripted-sensor"
+
+    def __init__(self, channel: str, script: dict[tuple[int, str], list[tuple[int, str]]]):
+        super().__init__(channel)
+        self.script = {(i, bytes.fromhex(d)): [(ri, bytes.fromhex(rd)) for ri, rd in r]
+                       for (i, d), r in script.items()}
+
+    def _handle(self, msg):
+        if msg is None or self.silent:
+            return
+        for rid, rdata in self.script.get((msg.arbitration_id, bytes(msg.data[:msg.dlc])), []):
+            self.send_frame(rid, rdata)
+
+
+def handshake(base: int, *, matrix_rows: list[list[str]], counts: str | None, units: str | None,
+              firmware: str = "03 08 00 01", serial: str = "46 54 33 31 34 31 35 00"):
+    """The configure exchange for a sensor at `base` (replies as hex strings)."""
+    i = base << 4
+    script = {(i | 0x6, "00"): [(i | 0x6, "00")],
+              (i | 0x5, ""): [(i | 0x5, serial)],
+              (i | 0xF, ""): [(i | 0xF, firmware)]}
+    for r, row in enumerate(matrix_rows):
+        script[(i | 0x2, f"{r:02x}")] = [(i | 0x2, row[0]), (i | 0x3, row[1]), (i | 0x4, row[2])]
+    if counts is not None:
+        script[(i | 0x7, "")] = [(i | 0x7, counts)]
+    if units is not None:
+        script[(i | 0x8, "")] = [(i | 0x8, units)]
+    return script
+
+
+# diag(50000, 50000, 100000, 3000, 3000, 1500) as float32 rows
+DIAG_ROWS = [
+    ["47435000 00000000", "00000000 00000000", "00000000 00000000"],
+    ["00000000 47435000", "00000000 00000000", "00000000 00000000"],
+    ["00000000 00000000", "47C35000 00000000", "00000000 00000000"],
+    ["00000000 00000000", "00000000 453B8000", "00000000 00000000"],
+    ["00000000 00000000", "00000000 00000000", "453B8000 00000000"],
+    ["00000000 00000000", "00000000 00000000", "00000000 44BB8000"],
+]
+# status 0; SG0 200, SG2 1000, SG4 -800 | SG1 -100, SG3 400, SG5 2000
+DIAG_SG = [(0x000, "0000 00C8 03E8 FCE0"), (0x001, "FF9C 0190 07D0")]
 
 
 # -- protocol: byte vectors --------------------------------------------------------------
 def test_can_id_is_base_shifted_by_four_or_opcode():
     assert p.can_id(10, p.READ_SG_A) == 0x0A0
     assert p.can_id(10, p.READ_FIRMWARE_VERSION) == 0x0AF
+    assert p.can_id(0x20, p.RESET) == 0x20C  # the manual's example (§7.2)
     assert p.can_id(0x7F, 0xF) == 0x7FF
     with pytest.raises(ValueError, match="base_id"):
         p.can_id(0x80, 0)
@@ -73,12 +122,29 @@ def test_decode_matrix_row_vector():
     assert p.encode_matrix_row(10, row) == frames
 
 
-def test_decode_counts_serial_firmware_calibration_vectors():
-    assert p.decode_counts(p.Frame(0x0A7, bytes.fromhex("000F4240 00002710"))) == (1_000_000,
-                                                                                  10_000)
+def test_decode_counts_units_serial_firmware_calibration_vectors():
+    assert p.decode_counts(p.Frame(0x0A7, bytes.fromhex("000F4240 000003E8"))) == (1_000_000,
+                                                                                  1_000)
+    assert p.decode_units(p.Frame(0x7F8, bytes.fromhex("02 03"))) == (2, 3)  # real capture
     assert p.decode_serial(p.Frame(0x0A5, b"FT123456")) == "FT123456"
-    assert p.decode_firmware(p.Frame(0x0AF, bytes.fromhex("02 01 002A"))) == (2, 1, 42)
+    assert p.decode_firmware(p.Frame(0x0AF, bytes.fromhex("03 08 002A"))) == (3, 8, 42)
     assert p.decode_active_calibration(p.Frame(0x0A6, bytes([0x03]))) == 3
+
+
+def test_unit_codes_give_si_factors():
+    # the manual's codes; factors from the definitions 1 lbf = 4.4482216152605 N, 1 in =
+    # 25.4 mm, 1 ft = 304.8 mm, 1 kgf = 9.80665 N
+    assert p.si_scale(1, 1).tolist() == pytest.approx([4.4482216152605] * 3
+                                                      + [0.1129848290276167] * 3)
+    assert p.si_scale(2, 4).tolist() == pytest.approx([1.0] * 3 + [0.001] * 3)
+    assert p.si_scale(5, 5)[[0, 3]].tolist() == pytest.approx([9.80665, 0.0980665])
+    assert p.si_scale(3, 2)[[0, 3]].tolist() == pytest.approx([4448.2216152605,
+                                                               1.3558179483314004])
+    assert p.si_scale(6, 6)[[0, 3]].tolist() == pytest.approx([0.00980665, 1000.0])
+    with pytest.raises(p.ProtocolError, match="force unit code 7"):
+        p.si_scale(7, 3)
+    with pytest.raises(p.ProtocolError, match="torque unit code 0"):
+        p.si_scale(2, 0)
 
 
 @pytest.mark.parametrize("frame_a, frame_b, message", [
@@ -91,63 +157,159 @@ def test_decode_sg_rejects_wrong_layout(frame_a, frame_b, message):
         p.decode_sg(frame_a, frame_b)
 
 
-def test_decode_status_names_bits():
+def test_decode_status_names_bits_and_critical_ones():
     assert p.decode_status(0) == []
     assert p.decode_status(0x8021) == ["WATCHDOG_RESET", "SUPPLY_VOLTAGE_TOO_LOW", "ANY_ERROR"]
     assert p.decode_status(1 << 9) == ["BIT9"]
+    # manual table 4.3: bits 1-7, 11, 12 are critical (and 15, "any error")
+    assert p.critical_status(0x4000) == 0  # CAN bus error: the data stay valid
+    assert p.critical_status(0x4101) == 0  # + watchdog reset, invalid configuration
+    assert p.critical_status(0x0040) == 0x0040 and p.critical_status(0x1800) == 0x1800
+    assert p.critical_status(0x8000) == 0x8000
 
 
-def test_wrench_and_gauges_are_inverse():
-    rng = np.random.default_rng(3)
-    matrix = np.eye(6) * 50.0 + rng.standard_normal((6, 6))
-    bias = rng.uniform(-100, 100, 6)
-    wrench = np.array([5.0, -3.0, 12.0, 0.2, -0.1, 0.05])
-    gauges = p.gauges_from_wrench(matrix, wrench, bias, 1e4, 1e5)
-    np.testing.assert_allclose(p.wrench_from_gauges(matrix, gauges, bias, 1e4, 1e5), wrench,
-                               rtol=1e-10, atol=1e-12)
+# -- the driver against scripted sensors (hand-written frames) ---------------------------
+def test_wrench_from_hand_written_frames_with_distinct_counts_and_units(channel):
+    # counts 1,000,000 per N and 1,000 per N·mm; units N (2), N·mm (4). Hand arithmetic:
+    # Fx = 50000·200/1e6 = 10 N, Fy = 50000·(−100)/1e6 = −5 N, Fz = 100000·1000/1e6 = 100 N,
+    # Tx = 3000·400/1000 = 1200 N·mm = 1.2 N·m, Ty = 3000·(−800)/1000 = −2.4 N·m,
+    # Tz = 1500·2000/1000 = 3 N·m.
+    script = handshake(0x0A, matrix_rows=DIAG_ROWS, counts="000F4240 000003E8", units="02 04")
+    script[(0x0A0, "")] = [(0x0A0 | op, data) for op, data in DIAG_SG]
+    with ScriptedSensor(channel, script):
+        with vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel,
+                                 base_id=0x0A, timeout_s=T_OK) as ft:
+            assert (ft.serial, ft.firmware) == ("FT31415", (3, 8, 1))
+            assert (ft.counts_per_force, ft.counts_per_torque) == (1_000_000, 1_000)
+            assert (ft.force_unit, ft.torque_unit) == ("N", "N-mm")
+            w = ft.read()
+    np.testing.assert_allclose(w.force, [10.0, -5.0, 100.0], rtol=1e-12)
+    np.testing.assert_allclose(w.torque, [1.2, -2.4, 3.0], rtol=1e-12)
+
+
+def test_calibration_in_pounds_is_converted_to_newtons(channel):
+    # matrix 1e6·I (float32 49742400), counts 1e6, units lbf / lbf·in: SG 10 is 10 lbf
+    # (44.482216152605 N) on the force axes and 10 lbf·in (1.129848290276167 N·m) on torque.
+    rows = [["49742400 00000000", "00000000 00000000", "00000000 00000000"],
+            ["00000000 49742400", "00000000 00000000", "00000000 00000000"],
+            ["00000000 00000000", "49742400 00000000", "00000000 00000000"],
+            ["00000000 00000000", "00000000 49742400", "00000000 00000000"],
+            ["00000000 00000000", "00000000 00000000", "49742400 00000000"],
+            ["00000000 00000000", "00000000 00000000", "00000000 49742400"]]
+    script = handshake(0x21, matrix_rows=rows, counts="000F4240 000F4240", units="01 01")
+    script[(0x210, "")] = [(0x210, "0000 000A 000A 000A"), (0x211, "000A 000A 000A")]
+    with ScriptedSensor(channel, script):
+        with vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel,
+                                 base_id=0x21, timeout_s=T_OK) as ft:
+            w = ft.read()
+    np.testing.assert_allclose(w.force, [44.482216152605] * 3, rtol=1e-9)
+    np.testing.assert_allclose(w.torque, [1.129848290276167] * 3, rtol=1e-9)
+
+
+# Frames of a real NETCANOEM (base ID 0x7F): matrix rows, counts, units, two SG replies.
+REAL_ROWS = [
+    ["41 A7 5F A6 40 04 D4 56", "C2 F7 7D BA 44 E4 EE B0", "42 C3 5E FE C4 F6 64 66"],
+    ["42 4C FF 3C C5 0C 98 7D", "C1 49 E9 31 44 84 19 B3", "C2 C0 63 DC 44 8D 4C F2"],
+    ["45 44 34 4C C0 91 79 6F", "45 45 A4 DD 42 C0 63 CC", "45 47 71 2D C2 A8 53 B5"],
+    ["3F 54 C4 EF C1 40 85 C2", "42 38 07 FD 40 E6 98 BD", "C2 3A 43 29 40 DF DA A3"],
+    ["C2 4E 15 E1 BD F6 E1 FC", "41 DB 1D 60 C1 10 10 4C", "41 CA B4 D1 41 20 56 D4"],
+    ["3F 40 25 6A C1 DA D5 F4", "3F F8 5F 58 C1 CC ED 0E", "3F 9F F9 FC C1 DD 29 AD"],
+]
+
+
+def test_frames_of_a_real_sensor(channel):
+    script = handshake(0x7F, matrix_rows=REAL_ROWS, counts="00 0F 42 40 00 0F 42 40",
+                       units="02 03")
+    # status 0x4000 (CAN bus error, not critical) in every reply of the capture
+    script[(0x7F0, "")] = [(0x7F0, "40 00 00 12 FE 3A E6 A8"), (0x7F1, "04 FA FA 93 01 43")]
+    with ScriptedSensor(channel, script):
+        with vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel,
+                                 base_id=0x7F, timeout_s=T_OK) as ft:
+            w = ft.read()
+            assert ft.last_status == 0x4000 and ft.status_warnings == ["CAN_BUS_ERROR"]
+            assert ft.state is State.ACTIVE
+    # C·(18, 1274, −454, −1389, −6488, 323) / 1e6 with the capture's matrix
+    np.testing.assert_allclose(w.force, [-3.75515644, -3.33791561, -22.2494552], rtol=1e-6)
+    np.testing.assert_allclose(w.torque, [0.25816553, -0.162167172, -0.0171750105], rtol=1e-5)
+
+
+def test_unknown_unit_code_refuses_to_configure(channel):
+    script = handshake(0x0A, matrix_rows=DIAG_ROWS, counts="000F4240 000003E8", units="07 03")
+    with ScriptedSensor(channel, script):
+        ft = vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel,
+                                 base_id=0x0A, timeout_s=T_OK)
+        with pytest.raises(DeviceFault, match="force unit code 7 .*cannot convert to N"):
+            ft.configure()
+        ft.close()
+
+
+def test_old_firmware_needs_configured_units(channel):
+    # firmware 3.6 answers neither counts nor units (manual §10.1: 1,000,000 for both)
+    script = handshake(0x0A, matrix_rows=DIAG_ROWS, counts=None, units=None,
+                       firmware="03 06 00 10")
+    script[(0x0A0, "")] = [(0x0A0 | op, data) for op, data in DIAG_SG]
+    with ScriptedSensor(channel, script):
+        ft = vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel,
+                                 base_id=0x0A, timeout_s=T_OK)
+        with pytest.raises(DeviceFault, match="firmware 3.6.16 cannot report its units"):
+            ft.configure()
+        ft.close()
+        with vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel,
+                                 base_id=0x0A, timeout_s=T_OK, force_unit="N",
+                                 torque_unit="N-mm") as ft:
+            w = ft.read()
+    # Fx = 50000·200/1e6 = 10 N; Tz = 1500·2000/1e6 N·mm = 0.003 N·m
+    np.testing.assert_allclose(w.force, [10.0, -5.0, 100.0], rtol=1e-12)
+    np.testing.assert_allclose(w.torque, [0.0012, -0.0024, 0.003], rtol=1e-12)
 
 
 # -- driver against its emulator ---------------------------------------------------------
-def test_driver_reads_identity_and_wrench(channel):
-    wrench = (12.5, -4.0, 30.0, 0.8, -0.3, 0.05)
+def test_driver_reads_the_emulated_wrench(channel):
+    wrench = np.array([12.5, -4.0, 30.0, 0.8, -0.3, 0.05])
     with vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel,
                              emulate=True, timeout_s=T_OK, emulator_wrench=wrench) as ft:
-        emu = ft.emulator
         assert ft.state is State.ACTIVE
-        assert ft.serial == emu.serial and ft.firmware == emu.firmware
-        np.testing.assert_array_equal(ft.calibration_matrix, emu.calibration)
-        assert (ft.counts_per_force, ft.counts_per_torque) == (emu.counts_per_force,
-                                                               emu.counts_per_torque)
-        bound = quantization_bound(emu)
+        assert ft.serial == "FT27182" and ft.firmware == (3, 8, 1)
+        assert (ft.force_unit, ft.torque_unit) == ("N", "N-mm")
         first = ft.read()
-        got = np.concatenate([first.force, first.torque])
-        assert np.all(np.abs(got - wrench) <= bound)
+        assert np.all(np.abs(first.force - wrench[:3]) <= F_TOL)
+        assert np.all(np.abs(first.torque - wrench[3:]) <= T_TOL)
         assert first.header.frame_id == "ft_sensor"
-        emu.set_wrench([-100.0, 50.0, 0.0, -2.0, 1.5, 0.0])
+        ft.emulator.set_wrench([-100.0, 50.0, 0.0, -2.0, 1.5, 0.0])
         w = ft.read()
-        got = np.concatenate([w.force, w.torque])
-        assert np.all(np.abs(got - [-100.0, 50.0, 0.0, -2.0, 1.5, 0.0]) <= bound)
+        assert np.all(np.abs(w.force - [-100.0, 50.0, 0.0]) <= F_TOL)
+        assert np.all(np.abs(w.torque - [-2.0, 1.5, 0.0]) <= T_TOL)
         assert w.header.seq == first.header.seq + 1
 
 
+@pytest.mark.parametrize("units", [(1, 1), (5, 5), (4, 6)])
+def test_emulator_in_other_units_still_reads_si(channel, units):
+    wrench = np.array([40.0, -25.0, 300.0, 5.0, -3.0, 1.0])
+    with AtiNetCanEmulator(channel, force_unit=units[0], torque_unit=units[1]) as emu:
+        emu.set_wrench(wrench)
+        with vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel,
+                                 timeout_s=T_OK) as ft:
+            w = ft.read()
+    assert np.all(np.abs(w.force - wrench[:3]) <= F_TOL)
+    assert np.all(np.abs(w.torque - wrench[3:]) <= T_TOL)
+
+
 def test_tare_removes_gauge_offset(channel):
+    target = np.array([10.0, 0.0, -20.0, 0.0, 0.5, 0.0])
     with vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel,
                              emulate=True, timeout_s=T_OK) as ft:
         emu = ft.emulator
         emu.gauge_offset = np.array([800.0, -650.0, 1200.0, 300.0, -900.0, 50.0])
-        bound = quantization_bound(emu)
-        emu.set_wrench([10.0, 0.0, -20.0, 0.0, 0.5, 0.0])
+        emu.set_wrench(target)
         before = ft.read()
-        err_before = np.abs(np.concatenate([before.force, before.torque])
-                            - [10.0, 0.0, -20.0, 0.0, 0.5, 0.0])
-        assert np.any(err_before > 10 * bound)  # the offset is visible untared
+        assert np.abs(before.force - target[:3]).max() > 10.0  # offset of ~1000 counts shows
         emu.set_wrench(np.zeros(6))
         bias = ft.tare(n_samples=20)
         assert np.all(np.abs(bias - emu.gauge_offset) <= 0.5)
-        emu.set_wrench([10.0, 0.0, -20.0, 0.0, 0.5, 0.0])
+        emu.set_wrench(target)
         after = ft.read()
-        got = np.concatenate([after.force, after.torque])
-        assert np.all(np.abs(got - [10.0, 0.0, -20.0, 0.0, 0.5, 0.0]) <= 2 * bound)
+        assert np.all(np.abs(after.force - target[:3]) <= F_TOL)
+        assert np.all(np.abs(after.torque - target[3:]) <= T_TOL)
         ft.clear_bias()
         assert np.allclose(ft.bias, 0.0)
 
@@ -157,19 +319,19 @@ def test_external_emulator_with_wrench_source_and_base_id(channel):
     with AtiNetCanEmulator(channel, base_id=0x0A, serial="SN-EXT01",
                            wrench_source=lambda: [0.0, 0.0, next(samples), 0.0, 0.0, 0.0]) as emu:
         ft = vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel,
-                                 base_id=0x0A)
+                                 base_id=0x0A, timeout_s=T_OK)
         with ft:
             assert ft.serial == "SN-EXT01"
             fz = [ft.read().force[2] for _ in range(3)]
         assert np.all(np.diff(fz) > 0)  # each read asks the source for a new sample
-        assert emu.requests_served >= 3 + 10
+        assert emu.requests_served == 11 + 3  # handshake (manual §10.1 steps) + 3 reads
     assert not emu.running
 
 
 def test_calibration_index_refused(channel):
     with AtiNetCanEmulator(channel, n_calibrations=1):
         ft = vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel,
-                                 calibration=3)
+                                 calibration=3, timeout_s=T_OK)
         with pytest.raises(DeviceFault, match="refused calibration 3"):
             ft.configure()
         ft.close()
@@ -180,8 +342,7 @@ def test_shared_wrench_source(channel):
     with vfd_hal.open_device("ft", "ati-netcan", context=ctx, interface="virtual",
                              channel=channel, emulate=True, timeout_s=T_OK,
                              emulator_source="shared") as ft:
-        np.testing.assert_allclose(ft.read().force, [1.0, 2.0, 3.0],
-                                   atol=float(quantization_bound(ft.emulator)[:3].max()))
+        np.testing.assert_allclose(ft.read().force, [1.0, 2.0, 3.0], atol=F_TOL)
     ft2 = vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel + "b",
                               emulate=True, timeout_s=T_OK, emulator_source="shared")
     with pytest.raises(DeviceFault, match="context.shared\\['ft.wrench_source'\\]"):
@@ -191,11 +352,12 @@ def test_shared_wrench_source(channel):
 
 # -- faults ------------------------------------------------------------------------------
 def test_silence_times_out_and_faults_then_recovers(channel):
+    # A silent sensor can only time out, so the generous timeout costs time, never a flake.
     ft = vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel,
-                             emulate=True, timeout_s=0.1)
+                             emulate=True, timeout_s=1.0)
     with ft:
         ft.emulator.silence()
-        with pytest.raises(DeviceTimeout, match="no answer to read SG data within 100 ms"):
+        with pytest.raises(DeviceTimeout, match="no answer to read SG data within 1000 ms"):
             ft.read()
         assert ft.state is State.FAULT
         with pytest.raises(DeviceTimeout):
@@ -205,10 +367,33 @@ def test_silence_times_out_and_faults_then_recovers(channel):
         ft.recover()
         assert ft.state is State.INACTIVE
         ft.activate()
-        assert np.allclose(ft.read().force, 0.0, atol=0.1)
+        assert np.allclose(ft.read().force, 0.0, atol=F_TOL)
 
 
-def test_status_bits_become_fault_with_names(channel):
+def test_flood_on_the_sensor_ids_neither_breaks_reads_nor_recover(channel):
+    # 5000 frames shaped like SG part B (opcode 1) that no request asked for: the emulator
+    # ignores them, the driver must skip them, and recover() must empty its queue.
+    attacker = open_can_bus("virtual", channel)
+    try:
+        with vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel,
+                                 emulate=True, timeout_s=T_OK,
+                                 emulator_wrench=(5.0, 0, 0, 0, 0, 0)) as ft:
+            junk = can.Message(arbitration_id=0x001, data=bytes(6), is_extended_id=False)
+            for _ in range(5000):
+                attacker.send(junk)
+            assert abs(ft.read().force[0] - 5.0) <= F_TOL
+            ft.fault("test: as after a timeout")
+            for _ in range(5000):
+                attacker.send(junk)
+            ft.recover()
+            assert ft.state is State.INACTIVE
+            assert ft._bus.recv(timeout=0.0) is None
+            assert abs(ft.read().force[0] - 5.0) <= F_TOL
+    finally:
+        attacker.shutdown()
+
+
+def test_critical_status_bits_become_fault_with_names(channel):
     with vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel,
                              emulate=True, timeout_s=T_OK) as ft:
         ft.emulator.set_status((1 << 5) | (1 << 11) | (1 << 15))
@@ -219,6 +404,16 @@ def test_status_bits_become_fault_with_names(channel):
         for name in ("SUPPLY_VOLTAGE_TOO_LOW", "TEMP_TOO_HIGH", "ANY_ERROR"):
             assert name in msg
         assert ft.state is State.FAULT and "TEMP_TOO_HIGH" in ft.fault_reason
+
+
+def test_non_critical_status_is_a_warning(channel, caplog):
+    with vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel,
+                             emulate=True, timeout_s=T_OK,
+                             emulator_wrench=(0, 0, 7.0, 0, 0, 0)) as ft:
+        ft.emulator.set_status(1 << 14)
+        assert abs(ft.read().force[2] - 7.0) <= F_TOL
+        assert ft.status_warnings == ["CAN_BUS_ERROR"] and ft.state is State.ACTIVE
+        assert "0x4000" in caplog.text
 
 
 def test_malformed_frame_faults(channel):
@@ -241,7 +436,7 @@ def test_bus_error_frame_faults(channel):
 
 def test_tare_fault_enters_fault_state(channel):
     with vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel,
-                             emulate=True, timeout_s=0.02) as ft:
+                             emulate=True, timeout_s=T_OK) as ft:
         ft.emulator.silence()
         with pytest.raises(DeviceTimeout):
             ft.tare(n_samples=5)
@@ -250,7 +445,7 @@ def test_tare_fault_enters_fault_state(channel):
 
 def test_no_sensor_on_bus_fails_configure(channel):
     ft = vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel,
-                             timeout_s=0.02)
+                             timeout_s=0.2)
     with pytest.raises(DeviceTimeout, match="set active calibration"):
         ft.configure()
     assert ft.state is State.FAULT
@@ -264,6 +459,7 @@ def test_no_sensor_on_bus_fails_configure(channel):
     ({"base_id": 0x80}, "base_id"),
     ({"calibration": 16}, "calibration"),
     ({"timeout_s": 0.0}, "timeout_s"),
+    ({"force_unit": "stone"}, "force_unit"),
     ({"bogus": 1}, "bogus"),
 ])
 def test_bad_params_are_named(params, message):
@@ -289,10 +485,10 @@ VCAN = Path("/sys/class/net/vcan0")
 @pytest.mark.skipif(not VCAN.exists(), reason="no vcan0 interface here (create one with "
                     "`ip link add dev vcan0 type vcan && ip link set up vcan0`)")
 def test_socketcan_vcan_round_trip():
-    wrench = (3.0, -2.0, 25.0, 0.1, 0.0, -0.2)
+    wrench = np.array([3.0, -2.0, 25.0, 0.1, 0.0, -0.2])
     with vfd_hal.open_device("ft", "ati-netcan", interface="socketcan", channel="vcan0",
                              base_id=0x21, emulate=True, timeout_s=T_OK,
                              emulator_wrench=wrench) as ft:
         w = ft.read()
-        got = np.concatenate([w.force, w.torque])
-        assert np.all(np.abs(got - wrench) <= quantization_bound(ft.emulator))
+        assert np.all(np.abs(w.force - wrench[:3]) <= F_TOL)
+        assert np.all(np.abs(w.torque - wrench[3:]) <= T_TOL)

@@ -1,13 +1,25 @@
 """ATI Net CAN OEM force/torque sensor over python-can (backend `ft` / `ati-netcan`).
 
-Protocol details and their sources are in `drivers.ati_netcan.protocol`. The driver polls:
-each `read()` sends one "read SG data" request and waits at most `timeout_s` for the two
-reply frames, so it never blocks longer than that. Configure sets the active calibration
-and reads serial number, firmware version, the 6×6 calibration matrix and the counts per
-force/torque unit. The bias (tare) lives in software: `tare(n_samples)` averages gauges.
+Protocol details and their sources are in `vfd_drivers.ati_netcan.protocol`. The driver
+polls: each `read()` sends one "read SG data" request and waits at most `timeout_s` for the
+two reply frames, so it never blocks longer than that. Configure follows the manual's start-up
+steps (9610-05-1030 §10.1): set and verify the active calibration, read serial number,
+firmware version, the 6×6 calibration matrix, and — from firmware 3.7 on — the counts per
+force/torque unit and the unit codes. Older firmware uses 1,000,000 counts for both and
+cannot report its units: give `force_unit` and `torque_unit` from the calibration file.
+Wrenches are returned in N and N·m whatever the calibration's units; an unknown unit code
+refuses to configure.
 
-Any status bit, malformed frame, CAN error frame or bus failure raises `DeviceFault` (the
-device enters FAULT); a missing answer raises `DeviceTimeout`.
+Bias (tare) lives in software: `tare(n_samples)` averages gauges.
+
+Faults: a critical status bit (manual table 4.3: data unusable), a malformed frame, a CAN
+error frame or a bus failure raises `DeviceFault`; a missing answer `DeviceTimeout`.
+Non-critical status bits (watchdog reset, invalid configuration, CAN bus error) leave the
+data valid: they are logged once per new status word and kept in `status_warnings`.
+Frames that are not the awaited reply (another node's request on the sensor's IDs, a late
+reply to an earlier, timed-out request) are skipped; at most `_DRAIN_LIMIT` queued frames are
+dropped before each request, so a flood delays a read by a bounded amount, and `recover()`
+empties the receive queue before it checks the sensor.
 
 With `emulate: true` the driver starts an `AtiNetCanEmulator` on the same interface and
 channel in-process (only `virtual` and `socketcan`, e.g. a vcan interface), so a config runs
@@ -16,56 +28,47 @@ the whole loop through this driver with no sensor attached.
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable
 from typing import Literal
 
 import can
 import numpy as np
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field
 
 from vfd_drivers.ati_netcan import protocol as p
-from vfd_drivers.ati_netcan.canbus import FORBIDDEN_INTERFACES, open_bus, to_frame, to_message
 from vfd_drivers.ati_netcan.emulator import AtiNetCanEmulator
-from vfd_hal.device import ForceTorqueSensor, Params, State
+from vfd_hal.device import ForceTorqueSensor, State
+from vfd_hal.emulation import CanBusParams, drain_can, open_can_bus
 from vfd_hal.errors import DeviceFault, DeviceTimeout, LifecycleError
 from vfd_hal.types import Header, Wrench
 
+log = logging.getLogger(__name__)
+
 _DRAIN_LIMIT = 1024  # frames dropped at most before a request (stale replies)
+_RECOVER_DRAIN_S = 2.0  # time recover() may spend emptying the receive queue
+
+ForceUnit = Literal["lbf", "N", "klbf", "kN", "kgf", "gf"]
+TorqueUnit = Literal["lbf-in", "lbf-ft", "N-m", "N-mm", "kgf-cm", "kN-m"]
 
 
-class AtiNetCanParams(Params):
-    interface: str = Field("socketcan", description="python-can interface: socketcan, pcan, "
-                           "kvaser, virtual, ...")
-    channel: str = Field("can0", description="python-can channel, e.g. can0, PCAN_USBBUS1")
-    bitrate: int = Field(1_000_000, gt=0, description="bit/s; for socketcan set it with "
-                         "`ip link` (python-can ignores it there)")
-    base_id: int = Field(0, ge=0, le=p.MAX_BASE_ID, description="sensor base CAN ID (7 bits)")
-    timeout_s: float = Field(0.05, gt=0.0, le=5.0, description="answer timeout per request")
+class AtiNetCanParams(CanBusParams):
+    base_id: int = Field(0, ge=0, le=p.MAX_BASE_ID, description="sensor base CAN ID (7 bits; "
+                         "the board's default is 0x20)")
     calibration: int = Field(0, ge=0, le=15, description="active calibration index")
-    frame_id: str = "ft_sensor"
-    emulate: bool = Field(False, description="start an emulated sensor on the same bus")
+    force_unit: ForceUnit | None = Field(None, description="force unit of the calibration, "
+                                         "for firmware before 3.7 (newer firmware reports it)")
+    torque_unit: TorqueUnit | None = Field(None, description="torque unit of the calibration, "
+                                           "for firmware before 3.7")
+    frame_id: str = Field("ft_sensor", description="frame_id of the published wrenches")
     emulator_source: Literal["constant", "shared"] = Field(
         "constant", description="constant: serve emulator_wrench; shared: call "
         "context.shared[emulator_shared_key]() for each sample")
-    emulator_wrench: tuple[float, float, float, float, float, float] = (0.0,) * 6
-    emulator_shared_key: str = "ft.wrench_source"
-
-    @field_validator("interface")
-    @classmethod
-    def _interface_allowed(cls, v: str) -> str:
-        if v in FORBIDDEN_INTERFACES:
-            raise ValueError(f"interface {v!r} is not allowed: it is not loopback-only")
-        return v
-
-    @model_validator(mode="after")
-    def _emulate_needs_shared_bus(self) -> AtiNetCanParams:
-        if self.emulate and self.interface not in ("virtual", "socketcan"):
-            raise ValueError(
-                f"emulate: true needs interface virtual or socketcan (a vcan device), "
-                f"not {self.interface!r}: the emulator must open the same bus a second time"
-            )
-        return self
+    emulator_wrench: tuple[float, float, float, float, float, float] = Field(
+        (0.0,) * 6, description="the emulator's constant wrench (N, N·m)")
+    emulator_shared_key: str = Field("ft.wrench_source", description="context.shared key of "
+                                     "the emulator's wrench source")
 
 
 class AtiNetCanSensor(ForceTorqueSensor):
@@ -84,8 +87,13 @@ class AtiNetCanSensor(ForceTorqueSensor):
         self.calibration_matrix = np.zeros((6, 6))
         self.counts_per_force = 0
         self.counts_per_torque = 0
+        self.force_unit = ""
+        self.torque_unit = ""
+        self.unit_scale = np.ones(6)  # calibration units -> N, N·m
         self.bias = np.zeros(6)
         self.last_gauges = np.zeros(6)
+        self.last_status = 0
+        self.status_warnings: list[str] = []
 
     # -- public extras -------------------------------------------------------------------
     @property
@@ -118,7 +126,8 @@ class AtiNetCanSensor(ForceTorqueSensor):
         filters = [{"can_id": prm.base_id << p.OPCODE_BITS, "can_mask": mask,
                     "extended": False}]
         try:
-            self._bus = open_bus(prm.interface, prm.channel, prm.bitrate, filters)
+            self._bus = open_can_bus(prm.interface, prm.channel, bitrate=prm.bitrate,
+                                     filters=filters)
         except (can.CanError, OSError, ValueError, ImportError) as exc:
             raise DeviceFault(f"{self._where()}: cannot open the CAN bus: {exc}") from exc
         try:
@@ -130,9 +139,14 @@ class AtiNetCanSensor(ForceTorqueSensor):
             raise
 
     def _on_recover(self) -> None:
-        # The cause must be gone: one clean SG read (status 0) or we stay in FAULT.
-        if self._bus is None:
-            raise DeviceFault(f"{self._where()}: not connected")
+        # Empty the receive queue (a flood may have left thousands of stale frames), then
+        # the cause must be gone: one clean SG read (no critical status) or we stay in FAULT.
+        bus = self._require_bus()
+        dropped, empty = drain_can(bus, budget_s=_RECOVER_DRAIN_S)
+        if not empty:
+            raise DeviceFault(f"{self._where()}: the receive queue is still filling after "
+                              f"{dropped} stale frames were dropped in {_RECOVER_DRAIN_S:g} s: "
+                              f"the bus is flooded")
         self._read_gauges()
 
     def _on_close(self) -> None:
@@ -141,7 +155,7 @@ class AtiNetCanSensor(ForceTorqueSensor):
     def _read(self) -> Wrench:
         gauges = self._read_gauges()
         w = p.wrench_from_gauges(self.calibration_matrix, gauges, self.bias,
-                                 self.counts_per_force, self.counts_per_torque)
+                                 self.counts_per_force, self.counts_per_torque) * self.unit_scale
         self._seq += 1
         return Wrench(w[:3], w[3:], Header(self.context.now(), self._seq, self.params.frame_id))
 
@@ -149,58 +163,98 @@ class AtiNetCanSensor(ForceTorqueSensor):
     def _handshake(self) -> None:
         b = self.params.base_id
         want = self.params.calibration
-        (reply,) = self._transact(p.request_set_calibration(b, want), 1)
+        (reply,) = self._transact(p.request_set_calibration(b, want), [p.SET_ACTIVE_CALIBRATION])
         got = self._decode(p.decode_active_calibration, reply)
         if got != want:
             raise DeviceFault(f"{self._where()}: sensor refused calibration {want} "
                               f"(active calibration is {got})")
-        (reply,) = self._transact(p.request(b, p.READ_SERIAL_NUMBER), 1)
+        (reply,) = self._transact(p.request(b, p.READ_SERIAL_NUMBER), [p.READ_SERIAL_NUMBER])
         self.serial = self._decode(p.decode_serial, reply)
-        (reply,) = self._transact(p.request(b, p.READ_FIRMWARE_VERSION), 1)
+        (reply,) = self._transact(p.request(b, p.READ_FIRMWARE_VERSION),
+                                  [p.READ_FIRMWARE_VERSION])
         self.firmware = self._decode(p.decode_firmware, reply)
-        rows = [self._decode(p.decode_matrix_row, self._transact(p.request_matrix_row(b, r), 3))
+        row_ops = [p.READ_MATRIX_ROW_A, p.READ_MATRIX_ROW_B, p.READ_MATRIX_ROW_C]
+        rows = [self._decode(p.decode_matrix_row, self._transact(p.request_matrix_row(b, r),
+                                                                 row_ops))
                 for r in range(6)]
         matrix = np.vstack(rows)
         if not np.all(np.isfinite(matrix)) or abs(np.linalg.det(matrix)) == 0.0:
             raise DeviceFault(f"{self._where()}: calibration {want} matrix is not usable "
                               f"(non-finite or singular)")
-        (reply,) = self._transact(p.request(b, p.READ_COUNTS_PER_UNIT), 1)
-        cpf, cpt = self._decode(p.decode_counts, reply)
+        cpf, cpt, fcode, tcode = self._counts_and_units()
+        try:
+            scale = p.si_scale(fcode, tcode)
+        except p.ProtocolError as exc:
+            raise DeviceFault(f"{self._where()}: calibration {want}: {exc}; cannot convert "
+                              f"to N and N·m") from exc
         if cpf == 0 or cpt == 0:
             raise DeviceFault(f"{self._where()}: counts per unit are zero "
                               f"(force {cpf}, torque {cpt})")
         self.calibration_matrix, self.counts_per_force, self.counts_per_torque = matrix, cpf, cpt
+        self.force_unit, self.torque_unit = p.FORCE_UNITS[fcode][0], p.TORQUE_UNITS[tcode][0]
+        self.unit_scale = scale
+
+    def _counts_and_units(self) -> tuple[int, int, int, int]:
+        """Counts per force/torque and unit codes: from the sensor, or for older firmware the
+        manual's 1,000,000 and the configured units."""
+        prm, b = self.params, self.params.base_id
+        if self.firmware[:2] < p.FIRMWARE_WITH_UNITS:
+            if prm.force_unit is None or prm.torque_unit is None:
+                raise DeviceFault(
+                    f"{self._where()}: firmware {'.'.join(map(str, self.firmware))} cannot "
+                    f"report its units (needs 3.7 or later): set force_unit and torque_unit "
+                    f"from the sensor's calibration file")
+            return (p.LEGACY_COUNTS_PER_UNIT, p.LEGACY_COUNTS_PER_UNIT,
+                    p.FORCE_UNIT_CODES[prm.force_unit], p.TORQUE_UNIT_CODES[prm.torque_unit])
+        (reply,) = self._transact(p.request(b, p.READ_COUNTS_PER_UNIT), [p.READ_COUNTS_PER_UNIT])
+        cpf, cpt = self._decode(p.decode_counts, reply)
+        (reply,) = self._transact(p.request(b, p.READ_UNIT_CODES), [p.READ_UNIT_CODES])
+        fcode, tcode = self._decode(p.decode_units, reply)
+        for name, given, code, table in (("force_unit", prm.force_unit, fcode, p.FORCE_UNITS),
+                                         ("torque_unit", prm.torque_unit, tcode,
+                                          p.TORQUE_UNITS)):
+            if given is not None and table.get(code, ("?",))[0] != given:
+                raise DeviceFault(f"{self._where()}: {name} is set to {given!r} but the sensor "
+                                  f"reports unit code {code} "
+                                  f"({table.get(code, ('unknown',))[0]})")
+        return cpf, cpt, fcode, tcode
 
     def _read_gauges(self) -> np.ndarray:
-        frames = self._transact(p.request_sg(self.params.base_id), 2)
+        frames = self._transact(p.request_sg(self.params.base_id), [p.READ_SG_A, p.READ_SG_B])
         status, gauges = self._decode(p.decode_sg, *frames)
-        if status:
+        critical = p.critical_status(status)
+        if critical:
             raise DeviceFault(f"{self._where()}: sensor status {status:#06x}: "
                               + ", ".join(p.decode_status(status)))
+        if status != self.last_status:
+            self.status_warnings = p.decode_status(status)
+            if status:
+                log.warning("%s: sensor status %#06x (%s): data still valid", self._where(),
+                            status, ", ".join(self.status_warnings))
+        self.last_status = status
         self.last_gauges = gauges
         return gauges
 
-    def _transact(self, request: p.Frame, n_replies: int) -> list[p.Frame]:
-        """Send `request`, collect `n_replies` frames within `timeout_s`."""
-        bus = self._bus
-        if bus is None:
-            raise DeviceFault(f"{self._where()}: not connected")
+    def _transact(self, request: p.Frame, opcodes: list[int]) -> list[p.Frame]:
+        """Send `request`, collect one reply frame per opcode of `opcodes`, in that order,
+        within `timeout_s`. Frames that cannot belong to this reply are skipped."""
+        bus = self._require_bus()
         try:
-            for _ in range(_DRAIN_LIMIT):  # drop stale replies to an earlier, timed-out request
-                if bus.recv(timeout=0.0) is None:
-                    break
-            bus.send(to_message(request), timeout=self.params.timeout_s)
+            drain_can(bus, max_frames=_DRAIN_LIMIT)  # stale replies to an earlier request
+            bus.send(can.Message(arbitration_id=request.arbitration_id, data=request.data,
+                                 is_extended_id=False), timeout=self.params.timeout_s)
         except can.CanError as exc:
             raise DeviceFault(f"{self._where()}: CAN send failed: {exc}") from exc
         name = p.opcode_name(request.opcode)
         replies: list[p.Frame] = []
         deadline = time.monotonic() + self.params.timeout_s
-        while len(replies) < n_replies:
+        while len(replies) < len(opcodes):
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 raise DeviceTimeout(
                     f"{self._where()}: no answer to {name} within "
-                    f"{self.params.timeout_s * 1e3:.0f} ms ({len(replies)}/{n_replies} frames)")
+                    f"{self.params.timeout_s * 1e3:.0f} ms ({len(replies)}/{len(opcodes)} "
+                    f"frames)")
             try:
                 msg = bus.recv(timeout=remaining)
             except can.CanError as exc:
@@ -212,7 +266,14 @@ class AtiNetCanSensor(ForceTorqueSensor):
                                   f"(ID {msg.arbitration_id:#x}, data {bytes(msg.data).hex()})")
             if msg.is_extended_id or msg.arbitration_id >> p.OPCODE_BITS != self.params.base_id:
                 continue  # another node's traffic
-            replies.append(to_frame(msg))
+            frame = p.Frame(msg.arbitration_id, bytes(msg.data[: msg.dlc]))
+            if frame == request and len(request.data) != p.REPLY_DLC.get(request.opcode):
+                continue  # another master's identical request on the sensor's ID
+            if frame.opcode == opcodes[len(replies)]:
+                replies.append(frame)
+            elif frame.opcode == opcodes[0]:
+                replies = [frame]  # a new reply starts: the frames before were stale
+            # else: a frame of another reply (late, to an earlier request): skip it
         return replies
 
     def _decode(self, fn: Callable, *frames: p.Frame):
@@ -222,6 +283,11 @@ class AtiNetCanSensor(ForceTorqueSensor):
             raise DeviceFault(f"{self._where()}: malformed frame: {exc}") from exc
 
     # -- helpers -------------------------------------------------------------------------
+    def _require_bus(self) -> can.BusABC:
+        if self._bus is None:
+            raise DeviceFault(f"{self._where()}: not connected")
+        return self._bus
+
     def _start_emulator(self) -> AtiNetCanEmulator:
         prm = self.params
         source = None

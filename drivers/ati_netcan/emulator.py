@@ -1,9 +1,17 @@
 """An ATI Net CAN OEM node on a python-can bus, for hardware-in-the-loop tests.
 
-It answers the requests listed in `drivers.ati_netcan.protocol` with the same frames a
-sensor sends, from a background thread. The wrench it serves becomes strain gauges through
-the inverse of its calibration, gauges = C⁻¹·(wrench·counts) + offset, rounded to int16 as
-on the wire, so a driver applying C recovers the wrench to within the rounding.
+It answers the requests listed in `vfd_drivers.ati_netcan.protocol` with the frames a
+sensor sends, from a background thread (`vfd_hal.emulation.CanEmulator`). The wrench it
+serves (N, N·m) is expressed in its calibration's units (`force_unit`, `torque_unit`: the
+manual's unit codes), then becomes strain gauges through the inverse of its calibration,
+gauges = C⁻¹·(wrench·counts) + offset, rounded to int16 as on the wire.
+
+Defaults: a metric calibration in N and N·mm (unit codes 2 and 4) with 1,000,000 counts per
+N and 1,000 counts per N·mm — the resolution of the 1,000,000 counts per N and per N·m of a
+real Mini45 calibration (manual 9610-05-1030 §10.3), with the torque in N·mm so that the two
+counts differ and a driver that mixes them up, or ignores the units, is wrong by 1000×.
+Firmware 3.8.1: counts per unit and unit codes are answered from 3.7 on; an emulator given
+an older firmware does not answer them (as the manual says).
 
 Fault injection: `silence()` (stop answering until `resume()`), `set_status(bits)` (status
 word in SG replies), `malform_next(n)` (the next n reply frames lose their last byte, i.e.
@@ -12,26 +20,26 @@ a wrong DLC) and `bus_error_next(n)` (the next n replies are CAN error frames).
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Callable, Sequence
 
 import can
 import numpy as np
 
 from vfd_drivers.ati_netcan import protocol as p
-from vfd_drivers.ati_netcan.canbus import open_bus, to_message
+from vfd_hal.emulation import CanEmulator
 
 WrenchSource = Callable[[], Sequence[float] | np.ndarray]
 
 GAUGE_MIN, GAUGE_MAX = -32768, 32767
 
 
-def default_calibration(counts_per_force: int = 1_000_000, counts_per_torque: int = 1_000_000,
-                        force_range: float = 580.0, torque_range: float = 20.0,
+def default_calibration(counts_per_force: int = 1_000_000, counts_per_torque: int = 1_000,
+                        force_range: float = 580.0, torque_range: float = 20_000.0,
                         seed: int = 7) -> np.ndarray:
     """A plausible, well-conditioned 6×6 calibration (as float32 values, like on the wire).
 
-    Full-scale gauges (about ±32000 counts) map to ±`force_range` N and ±`torque_range` N·m;
+    Full-scale gauges (about ±32000 counts) map to ±`force_range` and ±`torque_range` in the
+    calibration's units (defaults: 580 N and 20,000 N·mm, a Mini45 SI-580-20's ranges);
     off-diagonal coupling of a few percent mimics a real matrix.
     """
     rng = np.random.default_rng(seed)
@@ -41,7 +49,7 @@ def default_calibration(counts_per_force: int = 1_000_000, counts_per_torque: in
     return matrix.astype(np.float32).astype(np.float64)
 
 
-class AtiNetCanEmulator:
+class AtiNetCanEmulator(CanEmulator):
     """Serves one Net CAN OEM sensor at `base_id` on `bus_or_channel`.
 
     `bus_or_channel` is an open python-can bus (not closed by the emulator) or a channel
@@ -50,24 +58,27 @@ class AtiNetCanEmulator:
     serves `set_wrench(...)`'s value (zero at start).
     """
 
+    thread_name = "ati-netcan-emulator"
+
     def __init__(self, bus_or_channel: can.BusABC | str, base_id: int = 0,
                  calibration: np.ndarray | None = None, counts_per_force: int = 1_000_000,
-                 counts_per_torque: int = 1_000_000, serial: str = "FT27182",
+                 counts_per_torque: int = 1_000, serial: str = "FT27182",
                  wrench_source: WrenchSource | None = None, *, interface: str = "virtual",
-                 firmware: tuple[int, int, int] = (1, 0, 42), n_calibrations: int = 1,
-                 gauge_offset: Sequence[float] | None = None) -> None:
+                 firmware: tuple[int, int, int] = (3, 8, 1), n_calibrations: int = 1,
+                 gauge_offset: Sequence[float] | None = None, force_unit: int = 2,
+                 torque_unit: int = 4) -> None:
         p.can_id(base_id, 0)  # validates base_id
-        if isinstance(bus_or_channel, str):
-            self._bus = open_bus(interface, bus_or_channel)
-            self._owns_bus = True
-        else:
-            self._bus = bus_or_channel
-            self._owns_bus = False
+        self.unit_scale = p.si_scale(force_unit, torque_unit)  # validates the codes
+        super().__init__(bus_or_channel, interface=interface)
         self.base_id = base_id
+        self.force_unit, self.torque_unit = force_unit, torque_unit
         self.counts_per_force = int(counts_per_force)
         self.counts_per_torque = int(counts_per_torque)
-        matrix = (default_calibration(self.counts_per_force, self.counts_per_torque)
-                  if calibration is None else np.asarray(calibration, dtype=np.float64))
+        if calibration is None:
+            matrix = default_calibration(self.counts_per_force, self.counts_per_torque,
+                                         580.0 / self.unit_scale[0], 20.0 / self.unit_scale[3])
+        else:
+            matrix = np.asarray(calibration, dtype=np.float64)
         if matrix.shape != (6, 6):
             raise ValueError(f"calibration must be 6×6, got shape {matrix.shape}")
         # What the wire carries is float32; the inverse must match it exactly.
@@ -82,42 +93,9 @@ class AtiNetCanEmulator:
         self.requests_served = 0
         self._wrench = np.zeros(6)
         self._status = 0
-        self._silent = False
-        self._malform = 0
         self._bus_errors = 0
-        self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
 
     # -- control -------------------------------------------------------------------------
-    def start(self) -> AtiNetCanEmulator:
-        if self._thread is None:
-            self._stop.clear()
-            self._thread = threading.Thread(target=self._run, name="ati-netcan-emulator",
-                                            daemon=True)
-            self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        """Stop the thread (joined) and close the bus if the emulator opened it."""
-        if self._thread is not None:
-            self._stop.set()
-            self._thread.join(timeout=2.0)
-            self._thread = None
-        if self._owns_bus:
-            self._bus.shutdown()
-            self._owns_bus = False
-
-    @property
-    def running(self) -> bool:
-        return self._thread is not None and self._thread.is_alive()
-
-    def __enter__(self) -> AtiNetCanEmulator:
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
-
     def set_wrench(self, wrench: Sequence[float]) -> None:
         w = np.asarray(wrench, dtype=np.float64)
         if w.shape != (6,):
@@ -125,51 +103,31 @@ class AtiNetCanEmulator:
         with self._lock:
             self._wrench = w
 
-    def silence(self) -> None:
-        with self._lock:
-            self._silent = True
-
-    def resume(self) -> None:
-        with self._lock:
-            self._silent = False
-
     def set_status(self, bits: int) -> None:
         with self._lock:
             self._status = bits & 0xFFFF
-
-    def malform_next(self, n: int = 1) -> None:
-        with self._lock:
-            self._malform += n
 
     def bus_error_next(self, n: int = 1) -> None:
         with self._lock:
             self._bus_errors += n
 
     def gauges_for(self, wrench: Sequence[float]) -> np.ndarray:
-        """The int16 gauges this emulator sends for `wrench`."""
-        g = p.gauges_from_wrench(self.calibration, np.asarray(wrench, dtype=np.float64),
-                                 self.gauge_offset, self.counts_per_force,
-                                 self.counts_per_torque)
+        """The int16 gauges this emulator sends for `wrench` (N, N·m)."""
+        in_units = np.asarray(wrench, dtype=np.float64) / self.unit_scale
+        g = p.gauges_from_wrench(self.calibration, in_units, self.gauge_offset,
+                                 self.counts_per_force, self.counts_per_torque)
         return np.clip(np.rint(g), GAUGE_MIN, GAUGE_MAX)
 
     # -- thread --------------------------------------------------------------------------
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                msg = self._bus.recv(timeout=0.02)
-            except can.CanError:
-                continue
-            if msg is None or msg.is_error_frame or msg.is_extended_id or msg.is_remote_frame:
-                continue
-            if msg.arbitration_id >> p.OPCODE_BITS != self.base_id:
-                continue
-            with self._lock:
-                if self._silent:
-                    continue
-            replies = self._answer(msg.arbitration_id & 0xF, bytes(msg.data[: msg.dlc]))
-            if replies:
-                self.requests_served += 1
-                self._send(replies)
+    def _handle(self, msg: can.Message | None) -> None:
+        if msg is None or msg.is_error_frame or msg.is_extended_id or msg.is_remote_frame:
+            return
+        if msg.arbitration_id >> p.OPCODE_BITS != self.base_id or self.silent:
+            return
+        replies = self._answer(msg.arbitration_id & 0xF, bytes(msg.data[: msg.dlc]))
+        if replies:
+            self.requests_served += 1
+            self._send(replies)
 
     def _answer(self, opcode: int, data: bytes) -> list[p.Frame]:
         b = self.base_id
@@ -191,8 +149,11 @@ class AtiNetCanEmulator:
             if data[0] < self.n_calibrations:
                 self.active_calibration = data[0]
             return [p.encode_active_calibration(b, self.active_calibration)]
-        if opcode == p.READ_COUNTS_PER_UNIT and not data:
-            return [p.encode_counts(b, self.counts_per_force, self.counts_per_torque)]
+        if self.firmware[:2] >= p.FIRMWARE_WITH_UNITS:
+            if opcode == p.READ_COUNTS_PER_UNIT and not data:
+                return [p.encode_counts(b, self.counts_per_force, self.counts_per_torque)]
+            if opcode == p.READ_UNIT_CODES and not data:
+                return [p.encode_units(b, self.force_unit, self.torque_unit)]
         if opcode == p.READ_FIRMWARE_VERSION and not data:
             return [p.encode_firmware(b, *self.firmware)]
         return []
@@ -201,19 +162,13 @@ class AtiNetCanEmulator:
         for frame in frames:
             with self._lock:
                 bus_error = self._bus_errors > 0
-                malform = not bus_error and self._malform > 0
                 if bus_error:
                     self._bus_errors -= 1
-                elif malform:
-                    self._malform -= 1
             if bus_error:
-                msg = can.Message(arbitration_id=frame.arbitration_id, is_error_frame=True,
-                                  is_extended_id=False, data=b"\x00" * 8)
-            elif malform:
-                msg = to_message(p.Frame(frame.arbitration_id, frame.data[:-1]))
+                ok = self.send_frame(frame.arbitration_id, b"\x00" * 8, error_frame=True)
+            elif self._take_malform():
+                ok = self.send_frame(frame.arbitration_id, frame.data[:-1])
             else:
-                msg = to_message(frame)
-            try:
-                self._bus.send(msg, timeout=0.1)
-            except can.CanError:
+                ok = self.send_frame(frame.arbitration_id, frame.data)
+            if not ok:
                 return

@@ -1,11 +1,19 @@
 """ATI Net CAN OEM wire protocol: frame encoding and decoding (pure, no I/O).
 
-Sources (public driver code; the ATI Net CAN OEM manual itself was not retrievable here):
+Sources:
 
+* ATI Industrial Automation, "Manual, F/T CAN Bus and Serial Bus Network Interface for OEM",
+  document 9610-05-1030 (rev. 04, 2019; a public copy is in mairacanal/modern-cpp-study-group,
+  challenge-1-force-sensor-read/ati-netcanoem.pdf): §7.2 table 4.2 (opcodes, payloads, unit
+  codes), §7.3 table 4.3 (status bits and which are critical), §10 (start-up steps, the
+  wrench formula, counts per unit only from firmware 3.7 on, 1000000 before).
 * ToyotaResearchInstitute/tri_hardware_drivers, ati_netcanoem_ft_driver
   (include/ati_netcanoem_ft_driver/ati_netcanoem_ft_driver.hpp and
-  src/ati_netcanoem_ft_driver/ati_netcanoem_ft_driver.cpp): opcodes, ID layout, reply
-  frames, payload types, status bits, the wrench formula.
+  src/ati_netcanoem_ft_driver/ati_netcanoem_ft_driver.cpp): the same opcodes, ID layout,
+  reply frames and payload types, as a working driver.
+* A candump of a real NETCANOEM (base ID 0x7F) in the same repository as the manual
+  (sensor-log.txt): counts per unit `00 0F 42 40 00 0F 42 40`, unit codes `02 03`, SG status
+  0x4000; the tests use some of its frames as byte vectors.
 
 What these sources show:
 
@@ -19,10 +27,15 @@ What these sources show:
 * Read serial number (0x5) -> one frame, 8 ASCII bytes.
 * Set active calibration (0x6, payload = index 0..15) -> one frame, DLC 1: the index.
 * Read counts per unit (0x7) -> one frame, DLC 8: uint32 counts/force, uint32 counts/torque.
-* Read unit codes (0x8) -> DLC 2; read firmware version (0xF) -> DLC 4: uint8 major,
-  uint8 minor, uint16 build.
-* Wrench = C·(SG − bias), forces divided by counts per force, torques by counts per torque.
-* Status word bits: see ``STATUS_BITS``.
+* Read unit codes (0x8) -> DLC 2: force unit code, torque unit code (``FORCE_UNITS``,
+  ``TORQUE_UNITS``). 0x7 and 0x8 exist from firmware 3.7 on.
+* Read firmware version (0xF) -> DLC 4: uint8 major, uint8 minor, uint16 build.
+* Reset (0xC) has no reply.
+* Wrench = C·(SG − bias), forces divided by counts per force, torques by counts per torque,
+  in the calibration's units.
+* Status word bits: see ``STATUS_BITS``; ``CRITICAL_STATUS_BITS`` are those the manual marks
+  "Critical" (stop operation) plus bit 15 ("any error"). The others (watchdog reset,
+  invalid configuration, CAN bus error, reserved) leave the data valid.
 """
 
 from __future__ import annotations
@@ -82,6 +95,35 @@ STATUS_BITS: dict[int, str] = {
     14: "CAN_BUS_ERROR",
     15: "ANY_ERROR",
 }
+
+# Data length of each reply frame (manual table 4.2). Only "set active calibration" has a
+# request of the same shape as its reply.
+REPLY_DLC: dict[int, int] = {
+    READ_SG_A: 8, READ_SG_B: 6, READ_MATRIX_ROW_A: 8, READ_MATRIX_ROW_B: 8,
+    READ_MATRIX_ROW_C: 8, READ_SERIAL_NUMBER: 8, SET_ACTIVE_CALIBRATION: 1,
+    READ_COUNTS_PER_UNIT: 8, READ_UNIT_CODES: 2, READ_ADC_VOLTAGES: 2, READ_FIRMWARE_VERSION: 4,
+}
+
+CRITICAL_STATUS_BITS = frozenset({1, 2, 3, 4, 5, 6, 7, 11, 12, 15})
+
+FIRMWARE_WITH_UNITS = (3, 7)  # counts per unit and unit codes exist from firmware 3.7 on
+LEGACY_COUNTS_PER_UNIT = 1_000_000  # what older firmware uses for both (manual §10.1)
+
+# Unit codes of opcode 0x8 (manual table 4.2) and their value in SI units (N, N·m).
+# 1 lbf = 4.4482216152605 N (exact by definition); 1 in = 0.0254 m, 1 ft = 0.3048 m;
+# 1 kgf = 9.80665 N (standard gravity).
+LBF_N = 4.4482216152605
+KGF_N = 9.80665
+FORCE_UNITS: dict[int, tuple[str, float]] = {
+    1: ("lbf", LBF_N), 2: ("N", 1.0), 3: ("klbf", 1000.0 * LBF_N), 4: ("kN", 1000.0),
+    5: ("kgf", KGF_N), 6: ("gf", KGF_N / 1000.0),
+}
+TORQUE_UNITS: dict[int, tuple[str, float]] = {
+    1: ("lbf-in", LBF_N * 0.0254), 2: ("lbf-ft", LBF_N * 0.3048), 3: ("N-m", 1.0),
+    4: ("N-mm", 1e-3), 5: ("kgf-cm", KGF_N / 100.0), 6: ("kN-m", 1000.0),
+}
+FORCE_UNIT_CODES = {name: code for code, (name, _) in FORCE_UNITS.items()}
+TORQUE_UNIT_CODES = {name: code for code, (name, _) in TORQUE_UNITS.items()}
 
 # Gauge order on the wire: frame A carries SG0, SG2, SG4; frame B carries SG1, SG3, SG5.
 _SG_A_INDICES = (0, 2, 4)
@@ -201,6 +243,31 @@ def decode_counts(frame: Frame) -> tuple[int, int]:
     return struct.unpack(">II", frame.data)
 
 
+def decode_units(frame: Frame) -> tuple[int, int]:
+    """(force unit code, torque unit code); see `si_scale` for the codes."""
+    _expect(frame, READ_UNIT_CODES, 2)
+    return frame.data[0], frame.data[1]
+
+
+def si_scale(force_code: int, torque_code: int) -> np.ndarray:
+    """Factors (6) that turn a wrench in the calibration's units into N and N·m.
+
+    Raises ProtocolError for a code the manual does not define.
+    """
+    if force_code not in FORCE_UNITS:
+        raise ProtocolError(f"force unit code {force_code} is not one of the manual's "
+                            f"{', '.join(f'{c} ({n})' for c, (n, _) in FORCE_UNITS.items())}")
+    if torque_code not in TORQUE_UNITS:
+        raise ProtocolError(f"torque unit code {torque_code} is not one of the manual's "
+                            f"{', '.join(f'{c} ({n})' for c, (n, _) in TORQUE_UNITS.items())}")
+    return np.array([FORCE_UNITS[force_code][1]] * 3 + [TORQUE_UNITS[torque_code][1]] * 3)
+
+
+def critical_status(status: int) -> int:
+    """The bits of `status` that make the strain-gauge data unusable (manual table 4.3)."""
+    return sum(1 << b for b in CRITICAL_STATUS_BITS if status >> b & 1)
+
+
 def decode_firmware(frame: Frame) -> tuple[int, int, int]:
     """(major, minor, build)."""
     _expect(frame, READ_FIRMWARE_VERSION, 4)
@@ -234,6 +301,10 @@ def encode_active_calibration(base_id: int, index: int) -> Frame:
 def encode_counts(base_id: int, counts_per_force: int, counts_per_torque: int) -> Frame:
     return Frame(can_id(base_id, READ_COUNTS_PER_UNIT),
                  struct.pack(">II", counts_per_force, counts_per_torque))
+
+
+def encode_units(base_id: int, force_code: int, torque_code: int) -> Frame:
+    return Frame(can_id(base_id, READ_UNIT_CODES), bytes([force_code, torque_code]))
 
 
 def encode_firmware(base_id: int, major: int, minor: int, build: int) -> Frame:

@@ -1,0 +1,241 @@
+"""Shared pieces for device emulators and CAN backends; third-party plugins may use them too.
+
+* `ThreadedEmulator`: an emulator served by one background thread. It owns start/stop
+  (joined, idempotent), the context-manager protocol, `running`, the fault switches every
+  emulator offers (`silence()` / `resume()`, `malform_next(n)`) and a loop that survives
+  its own handler: an exception while serving one request is counted (`errors`,
+  `last_error`) and the emulator keeps serving, as a device's firmware does with a frame it
+  cannot parse. Subclasses implement `_step()`, which waits for at most a few tens of ms.
+* `CanEmulator`: a `ThreadedEmulator` on a python-can bus; subclasses implement `_handle`.
+* `CanBusParams`: the params every CAN backend shares (interface, channel, bitrate,
+  answer timeout, `emulate`) and their validation (no `udp_multicast`; an in-process
+  emulator needs a bus it can open twice: `virtual` or `socketcan`, e.g. vcan).
+* `open_can_bus`, `drain_can`: open a bus the same way everywhere; drop queued frames with
+  a frame and time budget (a flooded bus cannot hold a caller forever).
+
+python-can is imported only inside these functions, so importing vfd_hal stays free of
+hardware libraries.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import TYPE_CHECKING, Any
+
+from pydantic import Field, field_validator, model_validator
+
+from vfd_hal.device import Params
+
+if TYPE_CHECKING:
+    import can
+
+# udp_multicast leaves the loopback interface: vfd-hal never uses it.
+FORBIDDEN_CAN_INTERFACES = frozenset({"udp_multicast"})
+EMULATOR_CAN_INTERFACES = ("virtual", "socketcan")
+
+
+class ThreadedEmulator:
+    """Base of an emulator served by one daemon thread (see the module docstring)."""
+
+    thread_name = "emulator"
+    join_timeout_s = 2.0
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._silent = False
+        self._malform = 0
+        self.errors = 0  # requests whose handling raised (the emulator kept serving)
+        self.last_error: BaseException | None = None
+
+    # -- lifecycle -------------------------------------------------------------------------
+    def start(self):
+        """Start serving (no-op when running); returns self."""
+        if self._thread is None:
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._loop, name=self.thread_name,
+                                            daemon=True)
+            self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop the thread (joined) and release what the emulator opened. Idempotent."""
+        if self._thread is not None:
+            self._stop.set()
+            if self._thread is not threading.current_thread():
+                self._thread.join(timeout=self.join_timeout_s)
+            self._thread = None
+        self._close()
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    # -- fault switches --------------------------------------------------------------------
+    def silence(self) -> None:
+        """Stop answering until `resume()`."""
+        with self._lock:
+            self._silent = True
+
+    def resume(self) -> None:
+        with self._lock:
+            self._silent = False
+
+    @property
+    def silent(self) -> bool:
+        with self._lock:
+            return self._silent
+
+    def malform_next(self, n: int = 1) -> None:
+        """Corrupt the next `n` replies (how, each emulator says)."""
+        with self._lock:
+            self._malform += n
+
+    def _take_malform(self) -> bool:
+        """Whether the reply being sent now is to be corrupted (consumes one)."""
+        with self._lock:
+            if self._malform > 0:
+                self._malform -= 1
+                return True
+            return False
+
+    # -- for subclasses --------------------------------------------------------------------
+    def _step(self) -> None:
+        """Serve at most one request; wait for at most a few tens of milliseconds."""
+        raise NotImplementedError
+
+    def _close(self) -> None:
+        """Release sockets or buses the emulator opened (after the thread stopped)."""
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self._step()
+            except Exception as exc:  # noqa: BLE001 - one bad request must not end the device
+                if self._stop.is_set():
+                    return
+                self.errors += 1
+                self.last_error = exc
+                time.sleep(0.001)  # a persistent failure must not spin a core
+
+
+class CanEmulator(ThreadedEmulator):
+    """A `ThreadedEmulator` on a python-can bus.
+
+    `bus_or_channel` is an open bus (left open by `stop()`) or a channel name opened with
+    `interface`. `_step` waits up to `_poll_timeout()` for one frame and hands it (or None)
+    to `_handle`.
+    """
+
+    def __init__(self, bus_or_channel: can.BusABC | str, *, interface: str = "virtual") -> None:
+        super().__init__()
+        if isinstance(bus_or_channel, str):
+            self.bus = open_can_bus(interface, bus_or_channel)
+            self._owns_bus = True
+        else:
+            self.bus, self._owns_bus = bus_or_channel, False
+
+    def _poll_timeout(self) -> float:
+        return 0.02
+
+    def _step(self) -> None:
+        import can
+
+        try:
+            msg = self.bus.recv(timeout=self._poll_timeout())
+        except can.CanError:
+            msg = None
+        self._handle(msg)
+
+    def _handle(self, msg: can.Message | None) -> None:
+        raise NotImplementedError
+
+    def send_frame(self, arbitration_id: int, data: bytes, *, error_frame: bool = False) -> bool:
+        """Send one classic frame; False when the bus refused it."""
+        import can
+
+        msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False,
+                          is_error_frame=error_frame)
+        try:
+            self.bus.send(msg, timeout=0.1)
+        except can.CanError:
+            return False
+        return True
+
+    def _close(self) -> None:
+        if self._owns_bus:
+            self.bus.shutdown()
+            self._owns_bus = False
+
+
+class CanBusParams(Params):
+    """Params shared by CAN backends; subclasses add their own and may change defaults."""
+
+    interface: str = Field("socketcan", description="python-can interface: socketcan, pcan, "
+                           "kvaser, virtual, ...")
+    channel: str = Field("can0", description="python-can channel, e.g. can0, PCAN_USBBUS1")
+    bitrate: int = Field(1_000_000, gt=0, description="bit/s; for socketcan set it with "
+                         "`ip link` (python-can ignores it there)")
+    timeout_s: float = Field(0.05, gt=0.0, le=5.0, description="answer timeout per request, s")
+    emulate: bool = Field(False, description="start the device's emulator in-process on the "
+                          "same bus (interface virtual or socketcan)")
+
+    @field_validator("interface")
+    @classmethod
+    def _interface_allowed(cls, v: str) -> str:
+        if v in FORBIDDEN_CAN_INTERFACES:
+            raise ValueError(f"interface {v!r} is not allowed: it is not loopback-only")
+        return v
+
+    @model_validator(mode="after")
+    def _emulate_needs_shared_bus(self):
+        if self.emulate and self.interface not in EMULATOR_CAN_INTERFACES:
+            raise ValueError(
+                f"emulate: true needs interface virtual or socketcan (a vcan device), not "
+                f"{self.interface!r}: the emulator must open the same bus a second time")
+        return self
+
+
+def open_can_bus(interface: str, channel: str, *, bitrate: int | None = None,
+                 filters: list[dict[str, Any]] | None = None) -> can.BusABC:
+    """Open a python-can bus that never receives its own frames.
+
+    Raises ValueError for a forbidden interface, can.CanError / OSError when it cannot open.
+    On `virtual`, a driver and an emulator in one process see only each other's frames.
+    """
+    import can
+
+    if interface in FORBIDDEN_CAN_INTERFACES:
+        raise ValueError(f"CAN interface {interface!r} is not allowed (it is not loopback-only)")
+    kwargs: dict[str, Any] = {"receive_own_messages": False}
+    if bitrate is not None:
+        kwargs["bitrate"] = bitrate
+    if filters is not None:
+        kwargs["can_filters"] = filters
+    return can.Bus(interface=interface, channel=channel, **kwargs)
+
+
+def drain_can(bus: can.BusABC, *, max_frames: int | None = None,
+              budget_s: float | None = None) -> tuple[int, bool]:
+    """Drop queued frames; returns (frames dropped, queue found empty).
+
+    Stops at an empty queue, after `max_frames`, or after `budget_s` seconds, whichever
+    comes first, so a flood cannot hold the caller.
+    """
+    end = None if budget_s is None else time.monotonic() + budget_s
+    n = 0
+    while max_frames is None or n < max_frames:
+        if end is not None and time.monotonic() > end:
+            return n, False
+        if bus.recv(timeout=0.0) is None:
+            return n, True
+        n += 1
+    return n, False
