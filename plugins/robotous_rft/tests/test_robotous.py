@@ -26,7 +26,7 @@ from vfd_hal.device import State
 from vfd_hal.errors import BackendError, DeviceFault, DeviceTimeout
 
 _counter = itertools.count()
-T_OK = 1.0  # generous answer timeout where success is expected (shared, loaded CI cores)
+T_OK = 2.0  # answer timeout where success is expected: holds on a loaded 2-core machine
 F_RES, T_RES = 0.5 / p.FORCE_DIVIDER, 0.5 / p.TORQUE_DIVIDER  # rounding bound per axis
 
 # Fx 1 N, Fy -2 N, Fz 10 N, Tx 0.5 N·m, Ty -0.1 N·m, Tz 0, no overload, answer to 0x0B.
@@ -72,6 +72,17 @@ def test_decode_ft_vector():
     assert p.split_response(field) == (FRAME_1, FRAME_2)
 
 
+def test_decode_with_other_dividers_and_text_vector():
+    # the same frames with a model whose dividers are 100 counts/N and 1000 counts/N·m
+    sample = p.decode_ft(p.join_response(FRAME_1, FRAME_2), 100.0, 1000.0)
+    np.testing.assert_array_equal(sample.force, [0.5, -1.0, 5.0])
+    np.testing.assert_array_equal(sample.torque, [1.0, -0.2, 0.0])
+    # product name response: code 0x01, then 15 ASCII bytes "RFT60-HA01" zero-padded
+    field = bytes.fromhex("01 52 46 54 36 30 2D 48" "41 30 31 00 00 00 00 00")
+    assert p.decode_text(field, p.CMD_GET_PRODUCT_NAME) == "RFT60-HA01"
+    assert p.encode_text(p.CMD_GET_PRODUCT_NAME, "RFT60-HA01") == field
+
+
 def test_overload_bits_and_saturation():
     field = p.encode_ft(p.CMD_FT_ONCE, [0, 0, 0], [0, 0, 0], overload=0x28)
     assert p.decode_ft(field).overloaded_axes() == ["Fx", "Fz"]
@@ -111,7 +122,6 @@ def test_open_device_reads_emulated_wrench(channel):
     with vfd_hal.open_device("ft", "robotous-rft", interface="virtual", channel=channel,
                              emulate=True, timeout_s=T_OK, emulator_wrench=wrench) as ft:
         assert ft.state is State.ACTIVE
-        assert (ft.product_name, ft.serial) == ("RFT40-SA01", "RFT-EMU-0001")
         assert wait_until(lambda: ft.emulator.streaming)
         w = ft.read()
         assert np.all(np.abs(w.force - wrench[:3]) <= F_RES)
@@ -126,25 +136,65 @@ def test_open_device_reads_emulated_wrench(channel):
     assert not emulator.running
 
 
-def test_custom_ids_with_external_emulator(channel):
+def test_custom_ids_and_identity_with_external_emulator(channel):
     values = iter(np.arange(1.0, 100.0))
     with RftEmulator(channel, command_id=0x70, response_ids=(0x71, 0x72),
-                     wrench_source=lambda: [0.0, 0.0, next(values), 0.0, 0.0, 0.0]):
+                     wrench_source=lambda: [0.0, 0.0, next(values), 0.0, 0.0, 0.0],
+                     product="RFT60-HA01", serial="SN00427", firmware="REV2.0"):
         ft = vfd_hal.open_device("ft", "robotous-rft", interface="virtual", channel=channel,
-                                 command_id=0x70, response_ids=(0x71, 0x72))
+                                 command_id=0x70, response_ids=(0x71, 0x72), timeout_s=T_OK)
         ft.configure()
+        identity = (ft.product_name, ft.serial, ft.firmware)
         fz = [ft.read().force[2] for _ in range(3)]
         ft.close()
+    assert identity == ("RFT60-HA01", "SN00427", "REV2.0")
     assert fz == [1.0, 2.0, 3.0]
+
+
+def test_a_reader_slower_than_the_stream_gets_the_current_sample(channel):
+    # 200 Hz stream (the sensor's default) read at about 50 Hz for 1 s. Sample k carries
+    # Fz = k N. Every response the emulator had finished sending before a read began is in
+    # the driver's queue, so the read must return one at least that new: no timing bound.
+    count = itertools.count(1)
+    with RftEmulator(channel, rate_hz=200.0,
+                     wrench_source=lambda: [0.0, 0.0, float(next(count)), 0.0, 0.0, 0.0]) as emu:
+        with vfd_hal.open_device("ft", "robotous-rft", interface="virtual", channel=channel,
+                                 timeout_s=T_OK) as ft:
+            lags = []
+            end = time.monotonic() + 1.0
+            while time.monotonic() < end:
+                sent_before = emu.samples_sent
+                k = round(ft.read().force[2])
+                lags.append(sent_before - k)
+                time.sleep(0.02)
+    assert len(lags) >= 10
+    assert max(lags) <= 0, f"reads lagged the stream by up to {max(lags)} samples"
+
+
+def test_samples_are_stamped_at_arrival(channel):
+    with vfd_hal.open_device("ft", "robotous-rft", interface="virtual", channel=channel,
+                             emulate=True, timeout_s=T_OK) as ft:
+        emu = ft.emulator
+        assert wait_until(lambda: emu.samples_sent > 3)
+        emu.silence()
+        last = -1
+        while emu.samples_sent != last:  # until the stream has really stopped
+            last = emu.samples_sent
+            time.sleep(0.05)
+        quiet_since = time.monotonic()
+        time.sleep(0.2)
+        w = ft.read()  # newest sample is < timeout_s old: served, with its arrival time
+        assert w.header.stamp <= quiet_since
+        assert time.monotonic() - w.header.stamp >= 0.2
 
 
 def test_silence_times_out_and_recovers(channel):
     with vfd_hal.open_device("ft", "robotous-rft", interface="virtual", channel=channel,
-                             emulate=True, timeout_s=0.1) as ft:
+                             emulate=True, timeout_s=1.0) as ft:
         ft.read()
         ft.emulator.silence()
-        with pytest.raises(DeviceTimeout, match="no F/T data streamed for 100 ms"):
-            read_for(ft, 2.0)  # the cached sample is served until it is older than 100 ms
+        with pytest.raises(DeviceTimeout, match="no F/T data streamed for 1000 ms"):
+            read_for(ft, 6.0)  # the cached sample is served until it is older than 1 s
         assert ft.state is State.FAULT
         ft.emulator.resume()
         ft.recover()
@@ -175,7 +225,7 @@ def test_malformed_frame_faults(channel):
 
 def test_no_sensor_times_out(channel):
     ft = vfd_hal.open_device("ft", "robotous-rft", interface="virtual", channel=channel,
-                             timeout_s=0.02)
+                             timeout_s=0.2)
     with pytest.raises(DeviceTimeout, match="no response to command 0x01"):
         ft.configure()
     ft.close()

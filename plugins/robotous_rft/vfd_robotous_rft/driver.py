@@ -2,10 +2,16 @@
 
 It reaches vfd-hal only through its entry point (`vfd_hal.backends`: `ft.robotous-rft`).
 While INACTIVE, `read()` asks for one sample (command 0x0A); `activate()` starts the
-sensor's continuous output (0x0B) and `read()` then returns the newest streamed sample,
-waiting at most `timeout_s` when none is newer than `timeout_s`; `deactivate()` and
-`close()` stop the output (0x0C). Overload bits, malformed frames and bus failures raise
-`DeviceFault`, a silent sensor `DeviceTimeout`. Protocol sources: `vfd_robotous_rft.protocol`.
+sensor's continuous output (0x0B, 200 Hz by default) and each `read()` then takes every
+complete two-frame response that has arrived (at most `_DRAIN_LIMIT` frames per read, so a
+flood cannot hold it) and returns the newest, however slowly the caller reads. A sample is
+stamped with its arrival time (the CAN frame's receive timestamp, mapped onto the device
+clock), and the staleness check uses that arrival time: when the newest sample is older
+than `timeout_s`, `read()` waits at most `timeout_s` for a new one, then raises
+`DeviceTimeout`. `deactivate()` and `close()` stop the output (0x0C). Overload bits,
+malformed frames and bus failures raise `DeviceFault`. Protocol sources:
+`vfd_robotous_rft.protocol`. Params and the bus come from vfd-hal's shared CAN helpers
+(`vfd_hal.emulation`), which any plugin may use.
 """
 
 from __future__ import annotations
@@ -15,35 +21,30 @@ import time
 import can
 from pydantic import Field, field_validator, model_validator
 
-from vfd_hal.device import ForceTorqueSensor, Params
+from vfd_hal.device import ForceTorqueSensor
+from vfd_hal.emulation import CanBusParams, drain_can, open_can_bus
 from vfd_hal.errors import DeviceFault, DeviceTimeout
 from vfd_hal.types import Header, Wrench
 from vfd_robotous_rft import protocol as p
 from vfd_robotous_rft.emulator import RftEmulator
 
-_DRAIN_LIMIT = 4096
+_DRAIN_LIMIT = 4096  # frames taken at most per read (a flood cannot hold a read)
+_PARTIAL = ("partial",)  # _recv_field: a frame arrived but completes no response yet
 
 
-class RobotousRftParams(Params):
-    interface: str = Field("socketcan", description="python-can interface")
-    channel: str = Field("can0", description="python-can channel")
+class RobotousRftParams(CanBusParams):
     bitrate: int = Field(1_000_000, gt=0, description="the RFT's CAN rate is fixed at 1 Mbit/s")
-    command_id: int = Field(p.DEFAULT_COMMAND_ID, ge=0, le=0x7FF)
-    response_ids: tuple[int, int] = p.DEFAULT_RESPONSE_IDS
-    timeout_s: float = Field(0.05, gt=0.0, le=5.0)
+    command_id: int = Field(p.DEFAULT_COMMAND_ID, ge=0, le=0x7FF,
+                            description="the sensor's receive (command) CAN ID")
+    response_ids: tuple[int, int] = Field(p.DEFAULT_RESPONSE_IDS, description="the sensor's "
+                                          "two transmit CAN IDs (first, second frame)")
     force_divider: float = Field(p.FORCE_DIVIDER, gt=0.0, description="counts per N")
     torque_divider: float = Field(p.TORQUE_DIVIDER, gt=0.0, description="counts per N·m")
-    frame_id: str = "ft_sensor"
-    emulate: bool = False
-    emulator_wrench: tuple[float, float, float, float, float, float] = (0.0,) * 6
-    emulator_rate_hz: float = Field(200.0, gt=0.0, le=1000.0)
-
-    @field_validator("interface")
-    @classmethod
-    def _no_multicast(cls, v: str) -> str:
-        if v == "udp_multicast":
-            raise ValueError("interface 'udp_multicast' is not allowed: it is not loopback-only")
-        return v
+    frame_id: str = Field("ft_sensor", description="frame_id of the published wrenches")
+    emulator_wrench: tuple[float, float, float, float, float, float] = Field(
+        (0.0,) * 6, description="the emulator's constant wrench (N, N·m)")
+    emulator_rate_hz: float = Field(200.0, gt=0.0, le=1000.0,
+                                    description="the emulator's streaming rate")
 
     @field_validator("response_ids")
     @classmethod
@@ -53,12 +54,9 @@ class RobotousRftParams(Params):
         return v
 
     @model_validator(mode="after")
-    def _check(self) -> RobotousRftParams:
+    def _check_ids(self) -> RobotousRftParams:
         if self.command_id in self.response_ids:
             raise ValueError(f"command_id {self.command_id:#x} must differ from response_ids")
-        if self.emulate and self.interface not in ("virtual", "socketcan"):
-            raise ValueError(f"emulate: true needs interface virtual or socketcan, not "
-                             f"{self.interface!r}")
         return self
 
 
@@ -75,7 +73,7 @@ class RobotousRft(ForceTorqueSensor):
         self._streaming = False
         self._pending_first: bytes | None = None
         self._latest: p.FtSample | None = None
-        self._latest_t = 0.0
+        self._latest_wall = 0.0  # arrival of the newest sample (CAN timestamp, time.time())
         self._seq = 0
         self.product_name = ""
         self.serial = ""
@@ -90,9 +88,8 @@ class RobotousRft(ForceTorqueSensor):
         prm = self.params
         filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in prm.response_ids]
         try:
-            self._bus = can.Bus(interface=prm.interface, channel=prm.channel,
-                                bitrate=prm.bitrate, receive_own_messages=False,
-                                can_filters=filters)
+            self._bus = open_can_bus(prm.interface, prm.channel, bitrate=prm.bitrate,
+                                     filters=filters)
         except (can.CanError, OSError, ValueError, ImportError) as exc:
             raise DeviceFault(f"{self._where()}: cannot open the CAN bus: {exc}") from exc
         try:
@@ -121,7 +118,7 @@ class RobotousRft(ForceTorqueSensor):
         self._latest = None
         self._send(p.CMD_FT_CONT)
         self._streaming = True
-        self._latest_t = time.monotonic()  # the stream gets timeout_s to deliver a sample
+        self._latest_wall = time.time()  # the stream gets timeout_s to deliver a sample
 
     def _on_deactivate(self) -> None:
         self._stop_stream()
@@ -148,16 +145,18 @@ class RobotousRft(ForceTorqueSensor):
                               + ", ".join(sample.overloaded_axes())
                               + f" (status {sample.overload:#04x})")
         self._seq += 1
+        age = max(0.0, time.time() - self._latest_wall)  # stamp at arrival, in device time
         return Wrench(sample.force, sample.torque,
-                      Header(self.context.now(), self._seq, self.params.frame_id))
+                      Header(self.context.now() - age, self._seq, self.params.frame_id))
 
     # -- protocol steps ------------------------------------------------------------------
     def _one_shot(self) -> p.FtSample:
-        return self._decode(self._request(p.CMD_FT_ONCE))
+        field = self._request(p.CMD_FT_ONCE)
+        return self._decode(field)
 
     def _next_streamed(self) -> p.FtSample:
         self._collect(block_until=None)
-        if self._latest is None or time.monotonic() - self._latest_t > self.params.timeout_s:
+        if self._latest is None or time.time() - self._latest_wall > self.params.timeout_s:
             had = self._latest
             self._collect(block_until=time.monotonic() + self.params.timeout_s)
             if self._latest is had:
@@ -167,26 +166,25 @@ class RobotousRft(ForceTorqueSensor):
         return self._latest
 
     def _collect(self, block_until: float | None) -> None:
-        """Take streamed frames: all waiting ones, or until one new sample / the deadline."""
+        """Take every streamed response already queued and keep the newest; with
+        `block_until`, also wait until one new response arrives or the deadline passes."""
         bus = self._require_bus()
         got_new = False
         for _ in range(_DRAIN_LIMIT):
-            if block_until is None:
-                timeout = 0.0
-            else:
-                if got_new:
-                    return
-                timeout = block_until - time.monotonic()
-                if timeout <= 0:
-                    return
-            field = self._recv_field(bus, timeout)
-            if field is None:
-                if block_until is None:
-                    return
+            timeout = 0.0
+            if block_until is not None and not got_new:
+                timeout = max(0.0, block_until - time.monotonic())
+            received = self._recv_field(bus, timeout)
+            if received is _PARTIAL:
                 continue
+            if received is None:
+                if timeout == 0.0:
+                    return  # queue empty (and, when blocking, the deadline passed)
+                continue
+            field, arrived = received
             if field[0] in (p.CMD_FT_CONT, p.CMD_FT_ONCE):
                 self._latest = self._decode(field)
-                self._latest_t = time.monotonic()
+                self._latest_wall = arrived
                 got_new = True
 
     def _request(self, code: int) -> bytes:
@@ -196,14 +194,17 @@ class RobotousRft(ForceTorqueSensor):
         self._send(code)
         deadline = time.monotonic() + self.params.timeout_s
         while (remaining := deadline - time.monotonic()) > 0:
-            field = self._recv_field(bus, remaining)
-            if field is not None and field[0] == code:
-                return field
+            received = self._recv_field(bus, remaining)
+            if received is not None and received is not _PARTIAL and received[0][0] == code:
+                self._latest_wall = received[1]
+                return received[0]
         raise DeviceTimeout(f"{self._where()}: no response to command {code:#04x} within "
                             f"{self.params.timeout_s * 1e3:.0f} ms")
 
-    def _recv_field(self, bus: can.BusABC, timeout: float) -> bytes | None:
-        """One frame; returns a complete 16-byte field when it completes a pair."""
+    def _recv_field(self, bus: can.BusABC, timeout: float):
+        """One frame: None when none came, `_PARTIAL` when it completes no response, else
+        the 16-byte field and its arrival time (the second frame's receive timestamp, on
+        the time.time() scale)."""
         try:
             msg = bus.recv(timeout=timeout)
         except can.CanError as exc:
@@ -221,12 +222,12 @@ class RobotousRft(ForceTorqueSensor):
             elif msg.arbitration_id == second_id and self._pending_first is not None:
                 field = p.join_response(self._pending_first, data)
                 self._pending_first = None
-                return field
+                return field, (msg.timestamp or time.time())
         except p.ProtocolError as exc:
             self._pending_first = None
             raise DeviceFault(f"{self._where()}: malformed frame on ID "
                               f"{msg.arbitration_id:#x}: {exc}") from exc
-        return None
+        return _PARTIAL
 
     def _decode(self, field: bytes) -> p.FtSample:
         try:
@@ -247,11 +248,8 @@ class RobotousRft(ForceTorqueSensor):
         self._send(p.CMD_FT_CONT_STOP)
 
     def _drain(self) -> None:
-        bus = self._require_bus()
         self._pending_first = None
-        for _ in range(_DRAIN_LIMIT):
-            if bus.recv(timeout=0.0) is None:
-                return
+        drain_can(self._require_bus(), max_frames=_DRAIN_LIMIT)
 
     def _require_bus(self) -> can.BusABC:
         if self._bus is None:
