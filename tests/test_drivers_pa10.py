@@ -1,7 +1,21 @@
-"""PA-10 ARCNET protocol, controller emulator and the `pa10` driver against the emulator."""
+"""PA-10 ARCNET protocol, controller emulator and the `pa10` driver against the emulator.
+
+Byte vectors are written out by hand from mhipa10arc's message.cpp / response.h / mhidefs.h
+(naderman/orca-robotics, src/hydrodrivers/hydromhipa10arcnet/) and the framing of Linux's
+ARCNET raw mode (torvalds/linux drivers/net/arcnet/arc-rawmode.c, arcnet.c): a packet socket
+carries the 4-byte hard header (source, destination, offset[0] = 256 − payload length,
+offset[1]) and the payload (sequence, type, data). Sizes: S/T/E 6 bytes, A 8, C 50, a 'C'
+reply 78.
+
+Timing: the controller-watchdog test drives the emulator from a `ManualClock`, so it does
+not depend on how fast this machine runs; the other emulator tests use a 0.5 s watchdog.
+"""
 
 from __future__ import annotations
 
+import random
+import socket
+import threading
 import time
 
 import numpy as np
@@ -9,65 +23,75 @@ import pytest
 
 from vfd_drivers.pa10 import protocol as P
 from vfd_drivers.pa10.emulator import ControllerModel, PA10Emulator
+from vfd_drivers.pa10.link import DRAIN_MAX, ArcnetLink
 from vfd_drivers.pa10.model import PA10, READY_Q
 from vfd_hal import open_device
 from vfd_hal.device import State
+from vfd_hal.emulation import ManualClock
 from vfd_hal.errors import BackendError, DeviceFault, DeviceTimeout
 from vfd_hal.types import Header, Twist
 
 
-def wait_for(cond, timeout=3.0, step=0.005):
+def wait_for(cond, timeout=5.0, step=0.005):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if cond():
             return True
         time.sleep(step)
-    return False
+    return cond()
 
 
-# -- byte vectors derived from mhipa10arc message.cpp / mhidefs.h (see protocol.py) -----------
-def test_start_packet_bytes():
-    pkt = P.encode(P.START, 0)
-    assert len(pkt) == 256
-    assert pkt[:6] == bytes([0xFF, 0xFE, 254, 0xB7, 0x00, ord("S")])
-    assert pkt[6:] == bytes(250)
-    assert P.encode(P.STOP, 5)[:6] == bytes([0xFF, 0xFE, 254, 0xB7, 5, ord("E")])
-    assert P.encode(P.BRAKE_RELEASE, 1)[5:6] == b"T"
+# -- byte vectors --------------------------------------------------------------------------
+def test_start_stop_brake_release_frames_are_six_bytes():
+    assert P.encode(P.START, 0) == bytes.fromhex("FF FE FE B7 00 53")
+    assert P.encode(P.STOP, 5) == bytes.fromhex("FF FE FE B7 05 45")
+    assert P.encode(P.BRAKE_RELEASE, 1) == bytes.fromhex("FF FE FE B7 01 54")
 
 
-def test_motion_command_bytes():
+def test_alarm_clear_frame_is_eight_bytes():
+    assert P.alarm_clear(0x41, 3) == bytes.fromhex("FF FE FC B7 41 41 0003")
+    assert P.decode_alarm_clear(P.decode(P.alarm_clear(0x41, 3))) == 3
+    with pytest.raises(ValueError):
+        P.alarm_clear(0, 8)
+
+
+def test_motion_command_frame_is_fifty_bytes_with_the_speed_in_both_fields():
     qdot = [0.1, -0.1, 0, 0, 0, 0, 6.5536]  # 500, -500 counts; the last saturates to 32767
     pkt = P.motion_command(0x12, qdot)
-    assert pkt[:6] == bytes([0xFF, 0xFE, 210, 0xB7, 0x12, ord("C")])
-    assert pkt[6:12] == bytes([0x00, 0x02, 0x00, 0x00, 0x01, 0xF4])  # power on, trq 0, spd 500
-    assert pkt[12:18] == bytes([0x00, 0x02, 0x00, 0x00, 0xFE, 0x0C])  # -500
-    assert pkt[42:48] == bytes([0x00, 0x02, 0x00, 0x00, 0x7F, 0xFF])
-    assert pkt[48:50] == bytes(2) and pkt[50:] == bytes(206)
+    expected = bytes.fromhex(
+        "FF FE D2 B7 12 43"            # hard header (offset 256 − 46 = 210), seq, 'C'
+        "0002 01F4 01F4"               # S1: power on; torque field = speed field = 500
+        "0002 FE0C FE0C"               # S2: −500
+        "0002 0000 0000" "0002 0000 0000" "0002 0000 0000" "0002 0000 0000"
+        "0002 7FFF 7FFF"               # W2: saturated
+        "0000")                        # comm-CPU flags
+    assert pkt == expected and len(pkt) == 50
     braked = P.motion_command(0, np.zeros(7), brake=True)
     assert braked[6:8] == bytes([0x00, 0x03])
     axes, comm = P.decode_motion_command(P.decode(pkt))
     assert [a.speed for a in axes][:2] == [500, -500] and comm == 0
 
 
-def test_alarm_clear_bytes():
-    pkt = P.alarm_clear(0x41, 3)
-    assert pkt[:8] == bytes([0xFF, 0xFE, 252, 0xB7, 0x41, ord("A"), 0x00, 0x03])
-    assert P.decode_alarm_clear(P.decode(pkt)) == 3
-    with pytest.raises(ValueError):
-        P.alarm_clear(0, 8)
+# A 'C' reply as a packet socket hands it over: 78 bytes, offset[1] anything (here 0x5A).
+REPLY_C = bytes.fromhex(
+    "FE FF B6 5A 07 43"                # controller → host, offset 256 − 74 = 182, seq 7
+    "0000 00032000 1388 1000"          # S1: 204800 counts = 90°, 1 rad/s, rated torque
+    + "0000 FFFF0000 FFFF 0000" * 6    # others: −65536 counts = −28.8°, −2e-4 rad/s
+    + "0004")                          # comm CPU: 100 V on
 
 
 def test_reply_decoding_and_scaling():
-    axes = [P.AxisState(0, 204800, 5000, 4096)] + [P.AxisState(0, -819200, -1, 0)] * 6
-    raw = P.encode_reply(P.COMMAND, 7, axes, 0x0004)
-    assert raw[:6] == bytes([0xFE, 0xFF, 182, 0xB7, 7, ord("C")])
-    assert raw[6:16] == bytes([0, 0, 0x00, 0x03, 0x20, 0x00, 0x13, 0x88, 0x10, 0x00])
-    r = P.decode_reply(raw)
-    assert r.angles()[0] == pytest.approx(np.pi / 2)  # 204800 × 360/819200 ° = 90°
-    assert r.angles()[1] == pytest.approx(-2 * np.pi)
+    assert len(REPLY_C) == 78
+    r = P.decode_reply(REPLY_C)
+    assert r.seq == 7 and r.type == P.COMMAND
+    assert r.angles()[0] == pytest.approx(np.pi / 2)
+    assert r.angles()[1] == pytest.approx(np.deg2rad(-28.8))
     assert r.speeds()[0] == pytest.approx(1.0) and r.speeds()[1] == pytest.approx(-2e-4)
     assert r.motor_torques()[0] == pytest.approx(4.64)
-    assert r.alarms() == []
+    assert r.alarms() == [] and r.comm_status == 0x0004
+    # the emulator's encoder gives the same bytes (offset[1] apart)
+    axes = [P.AxisState(0, 204800, 5000, 4096)] + [P.AxisState(0, -65536, -1, 0)] * 6
+    assert P.encode_reply(P.COMMAND, 7, axes, 0x0004, offset1=0x5A) == REPLY_C
 
 
 def test_alarm_text_names_axis_and_code():
@@ -79,6 +103,13 @@ def test_alarm_text_names_axis_and_code():
     assert "0x0050" in text and "timed out" in text
 
 
+def test_implausible_angles_are_named():
+    r = P.decode_reply(REPLY_C[:8] + bytes.fromhex("7FFFFFFF") + REPLY_C[12:])
+    bad = r.implausible_angles(PA10.lower, PA10.upper, 0.1)
+    assert len(bad) == 1 and bad[0].startswith("S1 (axis 1) at 943718.4°")
+    assert P.decode_reply(REPLY_C).implausible_angles(PA10.lower, PA10.upper, 0.1) == []
+
+
 def test_sequence_wraps_at_0x7f():
     s = P.Sequencer()
     seqs = [s.next() for _ in range(130)]
@@ -86,23 +117,39 @@ def test_sequence_wraps_at_0x7f():
 
 
 @pytest.mark.parametrize("raw, msg", [
-    (b"\xfe\xff" + bytes(98), "100 bytes"),
-    (bytes([0xFE, 0xFF, 182, 0xB6, 0, ord("C")]) + bytes(250), "byte 3"),
-    (bytes([0xFE, 0xFF, 182, 0xB7, 0x80, ord("C")]) + bytes(250), "sequence"),
-    (bytes([0xFE, 0xFF, 182, 0xB7, 0, ord("Z")]) + bytes(250), "unknown type"),
-    (bytes([0xFE, 0xFF, 240, 0xB7, 0, ord("C")]) + bytes(250), "motion reply"),
-    (bytes([0x01, 0xFF, 182, 0xB7, 0, ord("C")]) + bytes(250), "reply from 0x01"),
+    (bytes.fromhex("FE FF B6 00 07"), "shorter than its 6-byte header"),
+    (REPLY_C[:40], "announces 74 payload bytes, it has 36"),
+    (bytes.fromhex("FE FF FE 00 07 43"), "motion reply with 0 bytes"),
+    (b"\x01" + REPLY_C[1:], "reply from 0x01"),
+    (REPLY_C[:1] + b"\x10" + REPLY_C[2:], "to 0x10"),
 ])
-def test_malformed_packets_raise_protocol_errors(raw, msg):
+def test_malformed_frames_raise_protocol_errors(raw, msg):
     with pytest.raises(P.ProtocolError, match=msg):
         P.decode_reply(raw)
 
 
-# -- controller model in controller time ---------------------------------------------------------
+def test_arcnet_link_keeps_only_the_controllers_frames():
+    ours, card = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+    link = ArcnetLink("arc-test", sock=ours)
+    try:
+        link.send(P.encode(P.START, 3))
+        assert card.recv(4096) == bytes.fromhex("FF FE FE B7 03 53")
+        card.send(b"\x10" + REPLY_C[1:])  # another node
+        card.send(REPLY_C[:1] + b"\x20" + REPLY_C[2:])  # to another node
+        assert link.recv(0.05) is None
+        card.send(REPLY_C)
+        assert link.recv(0.05) == REPLY_C
+    finally:
+        link.close()
+        card.close()
+
+
+# -- controller model in controller time ---------------------------------------------------
 def started_model(**kw) -> ControllerModel:
     m = ControllerModel(READY_Q.copy(), **kw)
-    m.handle(P.encode(P.START, 0), 0.0)
-    m.handle(P.encode(P.BRAKE_RELEASE, 1), 0.0)
+    for axis in range(1, 8):
+        m.handle(P.alarm_clear(axis - 1, axis), 0.0)
+    m.handle(P.encode(P.START, 7), 0.0)
     return m
 
 
@@ -115,6 +162,18 @@ def test_model_integrates_speed_commands():
         t += 0.002
     m.advance(t)
     assert np.allclose(m.q - READY_Q, qd * 0.1, atol=2e-4 * 0.1 + 1e-9)
+
+
+def test_model_holds_with_the_brake_bit_and_in_torque_mode():
+    m = started_model()
+    m.handle(P.motion_command(1, np.full(7, 0.2), brake=True), 0.0)
+    m.handle(P.motion_command(2, np.full(7, 0.2), brake=True), 0.002)
+    torque_mode = bytearray(P.motion_command(3, np.full(7, 0.2)))
+    for i in range(7):
+        torque_mode[6 + 6 * i + 1] |= P.CMD_TORQUE_MODE
+    m.handle(bytes(torque_mode), 0.004)
+    m.advance(0.006)
+    assert np.allclose(m.q, READY_Q)
 
 
 def test_model_watchdog_brakes_within_10_ms():
@@ -135,7 +194,6 @@ def test_model_joint_limit_raises_alarm_and_stops():
     q0[0] = PA10.upper[0] - 0.001
     m = ControllerModel(q0)
     m.handle(P.encode(P.START, 0), 0.0)
-    m.handle(P.encode(P.BRAKE_RELEASE, 1), 0.0)
     m.handle(P.motion_command(2, [0.5, 0, 0, 0, 0, 0, 0]), 0.0)
     m.handle(P.motion_command(3, [0.5, 0, 0, 0, 0, 0, 0]), 0.004)
     assert m.q[0] == pytest.approx(PA10.upper[0])
@@ -145,12 +203,19 @@ def test_model_joint_limit_raises_alarm_and_stops():
     assert not m.alarm and not m.control  # waits for 'S' again
 
 
-def test_model_ignores_motion_before_brake_release():
-    m = ControllerModel(READY_Q.copy())
-    m.handle(P.encode(P.START, 0), 0.0)
-    m.handle(P.motion_command(1, np.full(7, 0.2)), 0.0)
-    m.handle(P.motion_command(2, np.full(7, 0.2)), 0.002)
-    assert np.allclose(m.q, READY_Q)
+def test_model_survives_any_frame():
+    m = started_model()
+    rng = random.Random(10)
+    junk = [b"", b"\xff", bytes.fromhex("FF FE FE B7 00 41"),  # 'A' without its axis
+            bytes.fromhex("FF FE FC B7 00 41 0009"),  # axis 9
+            P.motion_command(0, np.zeros(7))[:30], bytes.fromhex("FF FE FE B7 80 53"),
+            bytes.fromhex("FF FE FE B7 00 5A"), bytes.fromhex("FF 10 FE B7 00 53")]
+    junk += [bytes(rng.randrange(256) for _ in range(rng.randrange(1, 300)))
+             for _ in range(500)]
+    for raw in junk:
+        assert m.handle(raw, 0.0) is None
+    assert m.rejected == len(junk) and m.control
+    assert m.handle(P.motion_command(1, np.zeros(7)), 0.0) is not None
 
 
 # -- driver against the emulator ---------------------------------------------------------------
@@ -166,7 +231,19 @@ def make_arm(url, **kw):
     return open_device("arm", "pa10", **params)
 
 
-def test_driver_moves_consistently_with_the_jacobian(emulator):
+def test_start_up_and_shut_down_sequences(emulator):
+    arm = make_arm(emulator.url)
+    arm.configure()
+    arm.activate()
+    assert wait_for(lambda: len(emulator.model.history) > 12)
+    arm.close()
+    h = list(emulator.model.history)
+    assert h[:8] == [P.ALARM_CLEAR] * 7 + [P.START]  # mhipa10arc: clearAlarms, then 'S'
+    assert P.BRAKE_RELEASE not in h  # brakes are released by the 'C' brake bit
+    assert set(h[8:-1]) == {P.COMMAND} and h[-1] == P.STOP
+
+
+def test_driver_moves_as_commanded(emulator):
     arm = make_arm(emulator.url)
     arm.configure()
     try:
@@ -174,18 +251,17 @@ def test_driver_moves_consistently_with_the_jacobian(emulator):
         assert np.allclose(s0.joints.position, READY_Q, atol=1e-5)
         assert np.allclose(s0.tool_pose.position, [0.6, 0, 0], atol=1e-5)
         arm.activate()
-        twist = np.array([0.02, -0.01, 0.0, 0.0, 0.0, 0.0])
-        arm.write(Twist(twist[:3], twist[3:]))
+        v = np.array([0.02, -0.01, 0.0])
+        arm.write(Twist(v, [0.0, 0.0, 0.0]))
         assert wait_for(lambda: np.linalg.norm(arm.read().joints.position - READY_Q) > 2e-3)
         s1 = arm.read()
-        dq = s1.joints.position - READY_Q
-        # the joint motion is the model's answer to the twist (same direction)
-        qd = PA10.twist_to_joint_velocity(READY_Q, twist)
-        cos = dq @ qd / (np.linalg.norm(dq) * np.linalg.norm(qd))
-        assert cos > 0.99
+        # independent check: the tool-tip velocity of the reported joint speeds, by central
+        # differences of the forward kinematics, is the commanded twist
+        q, qd, h = s1.joints.position, s1.joints.velocity, 1e-4
+        tip = (PA10.fk(q + h * qd)[:3, 3] - PA10.fk(q - h * qd)[:3, 3]) / (2 * h)
+        assert np.allclose(tip, v, atol=5e-4)
         dp = s1.tool_pose.position - s0.tool_pose.position
-        assert dp @ twist[:3] / (np.linalg.norm(dp) * np.linalg.norm(twist[:3])) > 0.99
-        assert np.allclose(s1.joints.velocity, qd, atol=1e-3)
+        assert dp @ v / (np.linalg.norm(dp) * np.linalg.norm(v)) > 0.99
         arm.stop()
         assert wait_for(lambda: np.all(arm.read().joints.velocity == 0))
         arm.deactivate()
@@ -200,36 +276,44 @@ def test_driver_watchdog_zeroes_stale_commands(emulator):
     arm = make_arm(emulator.url, command_timeout_s=0.05)
     with arm:
         arm.write(Twist([0.02, 0, 0], [0, 0, 0]))
-        assert wait_for(lambda: np.any(arm.read().joints.velocity != 0), timeout=3.0)
-        assert wait_for(lambda: np.all(arm.read().joints.velocity == 0), timeout=3.0)
+        assert wait_for(lambda: np.any(arm.read().joints.velocity != 0))
+        assert wait_for(lambda: np.all(arm.read().joints.velocity == 0))
         assert arm.state is State.ACTIVE
 
 
 def test_controller_watchdog_brakes_when_the_sender_stops():
-    with PA10Emulator(watchdog_s=0.010) as emu:
+    clock = ManualClock()
+    with PA10Emulator(watchdog_s=0.010, clock=clock) as emu:
         arm = make_arm(emu.url)
         arm.configure()
         try:
             arm.activate()
+            assert wait_for(lambda: emu.model.packets > 20)
+            with emu.lock:  # controller time stands still: no watchdog whatever the load
+                assert not emu.model.alarm and emu.model.control
             arm._stop_sender()  # the upper controller goes quiet
-            assert wait_for(lambda: emu.model.alarm, timeout=2.0)
+            clock.advance(0.008)
+            assert wait_for(lambda: emu.model.time >= 0.008)
+            assert not emu.model.alarm
+            clock.advance(0.004)
+            assert wait_for(lambda: emu.model.alarm)
             with emu.lock:
                 m = emu.model
                 assert m.braked_at - m.last_command_t <= 0.010 + m.cycle_s + 1e-9
-                assert np.all(m.qdot == 0)
+                assert np.all(m.qdot == 0) and not m.control
         finally:
             arm.close()
 
 
 def test_emulator_silence_faults_with_timeout(emulator):
-    arm = make_arm(emulator.url, timeout_s=0.1)
+    arm = make_arm(emulator.url)
     with arm:
-        emulator.silence = True
-        assert wait_for(lambda: arm._error is not None, timeout=3.0)
+        emulator.silence()
+        assert wait_for(lambda: arm._error is not None)
         with pytest.raises(DeviceTimeout, match="no reply"):
             arm.read()
         assert arm.state is State.FAULT
-        emulator.silence = False
+        emulator.resume()
         arm.recover()
         assert arm.state is State.INACTIVE
         arm.activate()
@@ -244,7 +328,7 @@ def test_joint_limit_alarm_faults_and_recovers():
         with arm:
             arm._cmd = np.array([0, 0, 0, 0, 0, 0, 0.5])  # bypass the driver's own limit guard
             arm._cmd_t = time.monotonic()
-            assert wait_for(lambda: arm._error is not None, timeout=3.0)
+            assert wait_for(lambda: arm._error is not None)
             with pytest.raises(DeviceFault, match="W2 \\(axis 7\\).*position limit"):
                 arm.write(Twist.zero())
             assert arm.state is State.FAULT
@@ -252,12 +336,12 @@ def test_joint_limit_alarm_faults_and_recovers():
             assert not emu.model.alarm and arm.state is State.INACTIVE
 
 
-def test_malformed_reply_faults(emulator):
+def test_truncated_reply_faults(emulator):
     arm = make_arm(emulator.url)
     with arm:
-        emulator.malformed = True
-        assert wait_for(lambda: arm._error is not None, timeout=3.0)
-        with pytest.raises(DeviceFault, match="100 bytes"):
+        emulator.malform_next(1000)
+        assert wait_for(lambda: arm._error is not None)
+        with pytest.raises(DeviceFault, match="announces 74 payload bytes, it has 36"):
             arm.read()
 
 
@@ -265,9 +349,84 @@ def test_injected_alarm_faults(emulator):
     arm = make_arm(emulator.url)
     with arm:
         emulator.inject_alarm(2, 0x00E0)
-        assert wait_for(lambda: arm._error is not None, timeout=3.0)
+        assert wait_for(lambda: arm._error is not None)
         with pytest.raises(DeviceFault, match="S2 \\(axis 2\\) alarm 0x00E0"):
             arm.read()
+
+
+class ScriptedController(threading.Thread):
+    """A UDP 'controller' answering every frame with the same hand-written 78-byte reply,
+    its sequence number and type replaced by the command's."""
+
+    def __init__(self, reply: bytes) -> None:
+        super().__init__(daemon=True)
+        self.reply = reply
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.05)
+        self.url = f"udp://127.0.0.1:{self.sock.getsockname()[1]}"
+        self.done = threading.Event()
+
+    def run(self) -> None:
+        while not self.done.is_set():
+            try:
+                raw, addr = self.sock.recvfrom(4096)
+            except TimeoutError:
+                continue
+            self.sock.sendto(self.reply[:4] + raw[4:6] + self.reply[6:], addr)
+
+    def stop(self) -> None:
+        self.done.set()
+        self.join()
+        self.sock.close()
+
+
+def test_reply_with_impossible_angles_faults():
+    max_angles = REPLY_C[:6] + bytes.fromhex("0000 7FFFFFFF 0000 0000") * 7 + REPLY_C[-2:]
+    ctl = ScriptedController(max_angles)
+    ctl.start()
+    try:
+        arm = make_arm(ctl.url)
+        with pytest.raises(DeviceFault, match="implausible joint angles: S1 \\(axis 1\\)"):
+            arm.configure()
+        assert arm.state is State.FAULT
+        arm.close()
+    finally:
+        ctl.stop()
+
+
+def test_emulator_survives_junk_and_serves_afterwards(emulator):
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rng = random.Random(3)
+    junk = [bytes.fromhex("FF FE FE B7 00 41"), b"", b"\x00" * 3,
+            bytes.fromhex("FF FE FC B7 00 41 00FF")]
+    junk += [bytes(rng.randrange(256) for _ in range(rng.randrange(1, 200))) for _ in range(200)]
+    for raw in junk:
+        tx.sendto(raw, emulator.address)
+    tx.close()
+    assert wait_for(lambda: emulator.model.rejected >= len(junk))
+    assert emulator.running and emulator.errors == 0
+    with make_arm(emulator.url) as arm:
+        assert np.allclose(arm.read().joints.position, READY_Q, atol=1e-5)
+
+
+def test_link_takes_only_the_controllers_datagrams_and_drains_a_bounded_number(emulator):
+    arm = make_arm(emulator.url)
+    with arm:
+        link = arm._link
+        stranger = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        for _ in range(2000):  # a flood from another port: the connected socket refuses it
+            stranger.sendto(REPLY_C, link.local)
+        stranger.close()
+        arm._stop_sender()
+        # 100 stale frames from the controller's own address: one drain drops DRAIN_MAX
+        for _ in range(100):
+            emulator.sock.sendto(REPLY_C, link.local)
+        assert link.drain() == DRAIN_MAX
+        n = DRAIN_MAX
+        while (k := link.drain()) > 0:
+            n += k
+        assert 100 <= n <= 101  # none of the stranger's 2000 datagrams was queued
 
 
 def test_emulate_param_runs_in_process_and_bad_params_fail():
@@ -283,3 +442,5 @@ def test_emulate_param_runs_in_process_and_bad_params_fail():
         remote.configure()
     with pytest.raises(BackendError, match="qdot_limits"):
         open_device("arm", "pa10", qdot_limits=[1.0] * 6)
+    with pytest.raises(BackendError, match="angle_margin_rad"):
+        open_device("arm", "pa10", angle_margin_rad=0.0)

@@ -10,6 +10,8 @@
 * `CanBusParams`: the params every CAN backend shares (interface, channel, bitrate,
   answer timeout, `emulate`) and their validation (no `udp_multicast`; an in-process
   emulator needs a bus it can open twice: `virtual` or `socketcan`, e.g. vcan).
+* `ManualClock`: a clock that moves only when told, to drive an emulator's timing logic
+  (watchdogs, integration) deterministically in tests.
 * `open_can_bus`, `drain_can`: open a bus the same way everywhere; drop queued frames with
   a frame and time budget (a flooded bus cannot hold a caller forever).
 
@@ -33,6 +35,31 @@ if TYPE_CHECKING:
 # udp_multicast leaves the loopback interface: vfd-hal never uses it.
 FORBIDDEN_CAN_INTERFACES = frozenset({"udp_multicast"})
 EMULATOR_CAN_INTERFACES = ("virtual", "socketcan")
+
+
+class ManualClock:
+    """Time in seconds that changes only through `advance()` / `set()`; call it to read."""
+
+    def __init__(self, start: float = 0.0) -> None:
+        self._t = float(start)
+        self._lock = threading.Lock()
+
+    def __call__(self) -> float:
+        with self._lock:
+            return self._t
+
+    def advance(self, dt: float) -> float:
+        if dt < 0:
+            raise ValueError(f"a clock does not go back (dt = {dt})")
+        with self._lock:
+            self._t += dt
+            return self._t
+
+    def set(self, t: float) -> None:
+        with self._lock:
+            if t < self._t:
+                raise ValueError(f"a clock does not go back ({t} < {self._t})")
+            self._t = float(t)
 
 
 class ThreadedEmulator:

@@ -1,20 +1,33 @@
 """`pa10` arm backend: the PA-10 servo controller over ARCNET (or UDP), velocity control.
 
-Lifecycle:
+Frames, their sources (mhipa10arc in naderman/orca-robotics; Linux arc-rawmode.c) and the
+scaling are in `vfd_drivers.pa10.protocol`; the links in `vfd_drivers.pa10.link`.
+
+Lifecycle (the start-up and shut-down sequences of mhipa10arc's driver.cpp):
 * configure: open the link (and, with `emulate: true`, start the emulator in-process on a
-  free loopback port), send 'S' (start control), then start the sender thread. The thread
-  sends a 'C' packet every `cycle_s` (2 ms), because the controller stops and brakes after
-  10 ms without one. Until activation those packets hold: brakes on, speed zero.
-* activate: 'T' (brake release), setpoint reset to zero speed at the current angles.
+  free loopback port), clear every axis' alarm ('A' for axes 1…7), start control ('S'), then
+  start the sender thread. The thread sends a 'C' packet every `cycle_s` (2 ms), because the
+  controller stops and brakes after 10 ms without one. Until activation those packets hold:
+  servo power on, brake bit set, speed zero.
+* activate: setpoint reset to zero speed at the current angles; the next 'C' packets clear
+  the brake bit. No 'T' (brake release) is ever sent: mhipa10arc releases the brakes through
+  the command's brake bit and never uses 'T'.
 * write(Twist): a tool-tip twist in the base frame becomes joint speeds through the one
   PA-10 model (vfd_drivers.pa10.model: damped least squares, joint-limit and speed-limit
   handling). The sender repeats the latest speeds. If no write comes for
   `command_timeout_s`, it sends zero speed: the driver's own command watchdog.
 * read(): ArmState from the latest reply: angles, speeds, torques and the tool pose (FK).
 * safe stop: zero speed and brakes on. On a fault or close, also 'E' (stop control).
-* faults: an alarm in a reply, no valid reply for `timeout_s`, a malformed packet. The sender
-  thread zeroes the command at once and the next read()/write() raises the DeviceFault.
-* recover: 'A' (alarm clear) for every axis, then 'S' and the holding sender again.
+* faults: an alarm in a reply, no valid reply for `timeout_s`, a malformed frame, a reply
+  whose joint angles lie beyond the joint limits by more than `angle_margin_rad` (the
+  controller stops every axis at its limit: such a reply is corrupt, never a pose). The
+  sender thread zeroes the command at once and the next read()/write() raises the fault.
+* recover: 'A' for every axis, then 'S' and the holding sender again.
+
+Replies are matched by sequence number (as mhipa10arc does); older replies are skipped. Each
+cycle drops at most `link.DRAIN_MAX` stale frames and waits at most one cycle for its reply,
+so datagrams from elsewhere (refused by the connected UDP socket anyway) or a flood cannot
+stretch the command period without bound.
 
 Efforts are the motor-side torques that the controller reports (counts/4096 × rated motor
 torque). The gear ratios are not in the public sources, so the driver does not convert them
@@ -51,6 +64,11 @@ class PA10Params(Params):
                                      description="joint speed limits, rad/s (7)")
     damping: float = Field(1e-3, ge=0, description="DLS damping factor")
     limit_margin: float = Field(0.1, gt=0, description="slow-down zone before a limit, rad")
+    angle_margin_rad: float = Field(0.1, gt=0, le=1.0, description="a reported angle beyond "
+                                    "a joint limit by more than this is a corrupt reply")
+    controller_id: int = Field(P.CONTROLLER_ID, ge=1, le=255,
+                               description="ARCNET node ID of the controller")
+    host_id: int = Field(P.HOST_ID, ge=1, le=255, description="ARCNET node ID of this host")
     emulate: bool = Field(False, description="start the PA-10 emulator in-process")
     emulate_q0: list[float] | None = Field(None, description="emulator start angles (rad)")
     emulate_watchdog_s: float = Field(0.010, gt=0, description="emulator watchdog")
@@ -98,9 +116,10 @@ class PA10Arm(Arm):
 
     # -- link exchange --------------------------------------------------------------------
     def _exchange(self, packet_fn, timeout: float | None = None) -> P.ArmReply | P.Packet:
-        """Send the packet built by `packet_fn(seq)`, return the reply with the same seq."""
+        """Send the frame built by `packet_fn(seq)`; return the reply with the same seq."""
         timeout = self.params.timeout_s if timeout is None else timeout
         assert self._link is not None
+        prm = self.params
         with self._io:
             seq = self._seq.next()
             packet = packet_fn(seq)
@@ -113,10 +132,16 @@ class PA10Arm(Arm):
                     raise DeviceTimeout(f"PA-10 on {self._link.description}: no reply to "
                                         f"{P.TYPES[packet[5:6]]!r} (seq {seq}) within "
                                         f"{timeout * 1000:.0f} ms")
-                reply = P.decode_reply(raw)
-                if reply.seq == seq and reply.type == packet[5:6]:
+                reply = P.decode_reply(raw, controller=prm.controller_id, host=prm.host_id)
+                if reply.seq == seq:
                     break  # else a stale reply to an earlier, timed-out packet
+            if packet[5:6] == P.COMMAND and not isinstance(reply, P.ArmReply):
+                raise P.ProtocolError(f"PA-10 motion reply (seq {seq}) without a status block")
         if isinstance(reply, P.ArmReply):
+            bad = reply.implausible_angles(PA10.lower, PA10.upper, prm.angle_margin_rad)
+            if bad:
+                raise P.ProtocolError("PA-10 reply with implausible joint angles: "
+                                      + "; ".join(bad))
             with self._state_lock:
                 self._reply = reply
                 self._last_reply_t = time.monotonic()
@@ -155,8 +180,8 @@ class PA10Arm(Arm):
                 qdot = np.zeros(7) if (stale or self._brake) else self._cmd.copy()
                 brake = self._brake
             try:
-                reply = self._exchange(lambda s, q=qdot, b=brake: P.motion_command(s, q, brake=b),
-                                       timeout=cycle)
+                reply = self._exchange(lambda s, q=qdot, b=brake: self._frame(
+                    P.motion_command(s, q, brake=b)), timeout=cycle)
                 self.cycles += 1
                 self._check_alarms(reply)
             except DeviceTimeout as exc:
@@ -205,23 +230,34 @@ class PA10Arm(Arm):
             self.context.shared["pa10.joints"] = self._joints_now
             link = self.emulator.url
         try:
-            self._link = open_link(link, allow_remote=self.params.allow_remote)
+            self._link = open_link(link, allow_remote=self.params.allow_remote,
+                                   controller_id=self.params.controller_id,
+                                   host_id=self.params.host_id)
             self._brake = True
-            self._check_alarms(self._exchange(lambda s: P.encode(P.START, s)))
+            self._start_control()
         except DeviceFault:
             self._teardown()
             raise
         self._cmd_t = time.monotonic()
         self._start_sender()
 
+    def _frame(self, packet: bytes) -> bytes:
+        """`packet` addressed from this host to the controller (node IDs from params)."""
+        return bytes((self.params.host_id, self.params.controller_id)) + packet[2:]
+
+    def _start_control(self) -> None:
+        """'A' for every axis, then 'S' (mhipa10arc Driver::enable: clearAlarms,
+        startMotionControl); a remaining alarm is a fault."""
+        for axis in range(1, P.N_AXES + 1):
+            self._exchange(lambda s, a=axis: self._frame(P.alarm_clear(s, a)))
+        self._check_alarms(self._exchange(lambda s: self._frame(P.encode(P.START, s))))
+
     def _on_activate(self) -> None:
         self._raise_pending()
         with self._state_lock:
             self._cmd[:] = 0.0  # setpoint reset: zero speed at the current angles
             self._cmd_t = time.monotonic()
-        self._check_alarms(self._exchange(lambda s: P.encode(P.BRAKE_RELEASE, s)))
-        with self._state_lock:
-            self._brake = False
+            self._brake = False  # the next 'C' packets clear the brake bit
 
     def _on_deactivate(self) -> None:
         with self._state_lock:
@@ -235,7 +271,7 @@ class PA10Arm(Arm):
         if self._link is not None and (dead or self.state.value in ("fault", "finalized")):
             self._stop_sender()
             try:
-                self._exchange(lambda s: P.encode(P.STOP, s))
+                self._exchange(lambda s: self._frame(P.encode(P.STOP, s)))
             except DeviceFault:
                 pass  # the controller brakes on its own watchdog anyway
 
@@ -243,10 +279,7 @@ class PA10Arm(Arm):
         self._stop_sender()
         if self._link is None:
             raise DeviceFault("PA-10: no link to recover (configure failed)")
-        for axis in range(1, 8):
-            self._exchange(lambda s, a=axis: P.alarm_clear(s, a))
-        reply = self._exchange(lambda s: P.encode(P.START, s))
-        self._check_alarms(reply)
+        self._start_control()
         with self._state_lock:
             self._error = None
             self._cmd_t = time.monotonic()
@@ -256,7 +289,7 @@ class PA10Arm(Arm):
         self._stop_sender()
         if self._link is not None:
             try:
-                self._exchange(lambda s: P.encode(P.STOP, s))
+                self._exchange(lambda s: self._frame(P.encode(P.STOP, s)))
             except DeviceFault:
                 pass
         self._teardown()

@@ -1,13 +1,23 @@
-"""The two links to a PA-10 controller: raw ARCNET on Linux, or one UDP datagram per packet.
+"""The two links to a PA-10 controller: raw ARCNET on Linux, or one UDP datagram per frame.
+
+Both carry the same bytes: the frame a Linux ARCNET packet socket hands over, i.e. the
+4-byte ARCNET hard header and the payload (see protocol.py and its sources).
 
 `open_link("arcnet://arc0")` opens an AF_PACKET socket on the ARCNET interface, the way the
-mhipa10arc driver does (packet socket, ETH_P_ALL, bound to the device; see protocol.py for
-the source). It has not been tested here: no ARCNET card is attached. Frames our own socket
-sends come back to ETH_P_ALL listeners marked PACKET_OUTGOING; those are skipped.
+mhipa10arc driver does (packet socket, ETH_P_ALL, bound to the device; arcnetio.cpp). It has
+not been run against hardware here: no ARCNET card is attached. Its receive path is tested
+with a stand-in socket. It keeps only frames whose source byte is the controller's node ID
+and whose destination is the host's (`controller_id`, `host_id`); frames our own socket
+sends come back to ETH_P_ALL listeners marked PACKET_OUTGOING and are skipped.
 
-`open_link("udp://127.0.0.1:PORT")` sends each 256-byte packet as one datagram and takes
-replies only from that address. It is for the emulator, tests and remote set-ups (a gateway
-next to the controller). Any address that is not loopback needs `allow_remote=True`.
+`open_link("udp://127.0.0.1:PORT")` sends each frame as one datagram on a *connected* UDP
+socket, so the kernel delivers only datagrams from the controller's address and port. It is
+for the emulator, tests and remote set-ups (a gateway next to the controller). Any address
+that is not loopback needs `allow_remote=True`.
+
+Both links bound their work per call: `recv` ends at its deadline whatever arrives, and
+`drain` drops at most `DRAIN_MAX` queued frames, so a flood cannot stretch the 2 ms command
+cycle without limit.
 """
 
 from __future__ import annotations
@@ -18,47 +28,52 @@ import socket
 import time
 from urllib.parse import urlparse
 
+from vfd_drivers.pa10.protocol import CONTROLLER_ID, HOST_ID
 from vfd_hal.errors import DeviceFault
 
 ETH_P_ALL = 0x0003
 PACKET_OUTGOING = 4
+DRAIN_MAX = 32  # frames dropped at most per drain() call
+RECV_SIZE = 4096
 
 
 class Link:
-    """Send one packet; receive one packet with a timeout (None on timeout)."""
+    """Send one frame; receive one frame with a timeout (None on timeout)."""
 
     description = ""
 
-    def send(self, packet: bytes) -> None:
+    def send(self, frame: bytes) -> None:
         raise NotImplementedError
 
     def recv(self, timeout: float) -> bytes | None:
         raise NotImplementedError
 
-    def drain(self) -> None:
-        """Drop packets already queued (stale replies)."""
-        while self.recv(0.0) is not None:
-            pass
+    def drain(self, max_frames: int = DRAIN_MAX) -> int:
+        """Drop up to `max_frames` frames already queued (stale replies); returns how many."""
+        n = 0
+        while n < max_frames and self.recv(0.0) is not None:
+            n += 1
+        return n
 
     def close(self) -> None:
         raise NotImplementedError
 
 
 class _SocketLink(Link):
-    """A non-blocking datagram socket: one packet per datagram, receive with a timeout."""
+    """A non-blocking datagram socket: one frame per datagram, receive with a timeout."""
 
     sock: socket.socket
 
-    def _send(self, packet: bytes) -> None:
+    def _send(self, frame: bytes) -> None:
         raise NotImplementedError
 
-    def _accept(self, addr) -> bool:
-        """Whether a datagram from `addr` is a reply from the controller."""
+    def _accept(self, data: bytes, addr) -> bool:
+        """Whether a datagram is a frame from the controller."""
         raise NotImplementedError
 
-    def send(self, packet: bytes) -> None:
+    def send(self, frame: bytes) -> None:
         try:
-            self._send(packet)
+            self._send(frame)
         except OSError as exc:
             raise DeviceFault(f"PA-10 link {self.description}: send failed: {exc}") from exc
 
@@ -66,7 +81,7 @@ class _SocketLink(Link):
         deadline = time.monotonic() + timeout
         while True:
             try:
-                data, addr = self.sock.recvfrom(4096)
+                data, addr = self.sock.recvfrom(RECV_SIZE)
             except BlockingIOError:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
@@ -79,8 +94,10 @@ class _SocketLink(Link):
                 continue
             except OSError as exc:
                 raise DeviceFault(f"PA-10 link {self.description}: receive failed: {exc}") from exc
-            if self._accept(addr):
+            if self._accept(data, addr):
                 return data
+            if deadline - time.monotonic() <= 0:
+                return None  # a stream of foreign frames cannot hold us past the deadline
 
     def close(self) -> None:
         self.sock.close()
@@ -99,44 +116,59 @@ class UdpLink(_SocketLink):
         self.peer = (str(addr), port)
         self.description = f"udp://{addr}:{port}"
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1" if addr.is_loopback else "0.0.0.0", 0))
+        try:
+            self.sock.bind(("127.0.0.1" if addr.is_loopback else "0.0.0.0", 0))
+            self.sock.connect(self.peer)  # the kernel drops datagrams from anyone else
+        except OSError as exc:
+            self.sock.close()
+            raise DeviceFault(f"PA-10 link {self.description}: cannot open: {exc}") from exc
         self.sock.setblocking(False)
+        self.local = self.sock.getsockname()
 
-    def _send(self, packet: bytes) -> None:
-        self.sock.sendto(packet, self.peer)
+    def _send(self, frame: bytes) -> None:
+        self.sock.send(frame)
 
-    def _accept(self, addr) -> bool:
+    def _accept(self, data: bytes, addr) -> bool:
         return addr[:2] == self.peer
 
 
 class ArcnetLink(_SocketLink):
-    """Raw ARCNET frames through a Linux packet socket (untested here: no hardware)."""
+    """Raw ARCNET frames through a Linux packet socket (`sock` only for tests)."""
 
-    def __init__(self, interface: str) -> None:
-        if not hasattr(socket, "AF_PACKET"):
-            raise DeviceFault("PA-10 link arcnet:// needs Linux packet sockets (AF_PACKET)")
+    def __init__(self, interface: str, *, controller_id: int = CONTROLLER_ID,
+                 host_id: int = HOST_ID, sock: socket.socket | None = None) -> None:
         self.description = f"arcnet://{interface}"
-        try:
-            self.sock = socket.socket(socket.AF_PACKET, socket.SOCK_RAW, socket.htons(ETH_P_ALL))
-            self.sock.bind((interface, ETH_P_ALL))
-        except PermissionError as exc:
-            raise DeviceFault(f"PA-10 link {self.description}: raw sockets need CAP_NET_RAW "
-                              f"(run as root or setcap): {exc}") from exc
-        except OSError as exc:
-            raise DeviceFault(f"PA-10 link {self.description}: cannot open the ARCNET "
-                              f"interface: {exc}") from exc
         self.interface = interface
+        self.controller_id, self.host_id = controller_id, host_id
+        if sock is None:
+            if not hasattr(socket, "AF_PACKET"):
+                raise DeviceFault("PA-10 link arcnet:// needs Linux packet sockets (AF_PACKET)")
+            try:
+                sock = socket.socket(socket.AF_PACKET, socket.SOCK_RAW,
+                                     socket.htons(ETH_P_ALL))
+                sock.bind((interface, ETH_P_ALL))
+            except PermissionError as exc:
+                raise DeviceFault(f"PA-10 link {self.description}: raw sockets need "
+                                  f"CAP_NET_RAW (run as root or setcap): {exc}") from exc
+            except OSError as exc:
+                raise DeviceFault(f"PA-10 link {self.description}: cannot open the ARCNET "
+                                  f"interface: {exc}") from exc
+        self.sock = sock
         self.sock.setblocking(False)
 
-    def _send(self, packet: bytes) -> None:
-        self.sock.send(packet)
+    def _send(self, frame: bytes) -> None:
+        self.sock.send(frame)
 
-    def _accept(self, addr) -> bool:
+    def _accept(self, data: bytes, addr) -> bool:
         # our own transmissions come back to ETH_P_ALL listeners: skip them
-        return not (len(addr) > 2 and addr[2] == PACKET_OUTGOING)
+        if isinstance(addr, tuple) and len(addr) > 2 and addr[2] == PACKET_OUTGOING:
+            return False
+        # only the controller's frames to us (hard header: source, destination)
+        return len(data) >= 2 and data[0] == self.controller_id and data[1] == self.host_id
 
 
-def open_link(url: str, *, allow_remote: bool = False) -> Link:
+def open_link(url: str, *, allow_remote: bool = False, controller_id: int = CONTROLLER_ID,
+              host_id: int = HOST_ID) -> Link:
     """Open `arcnet://IFACE` or `udp://HOST:PORT`."""
     u = urlparse(url)
     if u.scheme == "udp":
@@ -147,5 +179,5 @@ def open_link(url: str, *, allow_remote: bool = False) -> Link:
         iface = u.netloc or u.path.lstrip("/")
         if not iface:
             raise DeviceFault(f"PA-10 link {url!r}: expected arcnet://INTERFACE, e.g. arc0")
-        return ArcnetLink(iface)
+        return ArcnetLink(iface, controller_id=controller_id, host_id=host_id)
     raise DeviceFault(f"PA-10 link {url!r}: scheme must be arcnet:// or udp://")
