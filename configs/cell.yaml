@@ -32,13 +32,12 @@ devices:
       timeout_s: 0.005      # one strain-gauge read must answer within 5 ms
       calibration: 0        # active calibration index
   camera:
-    backend: photonfocus    # MV-D752-160-CL-8 through GenTL (harvesters) + CameraLink serial
+    backend: photonfocus    # MV-D752-160-CL-8: frames and GenICam (SFNC) settings via GenTL
     rate_hz: 100            # the paper's 100 fps at 320x240
     timeout_ms: 100
     params:
-      cti: /opt/grabber/lib/grabber_gentl.cti   # the frame grabber's GenTL producer
-      clser_library: /opt/grabber/lib/libclserxxx.so  # the grabber's CameraLink serial API
-      serial_index: 0       # CameraLink serial port of the camera
+      cti: /opt/grabber/lib/grabber_gentl.cti   # the grabber's GenTL producer (its CLProtocol
+                                                # module reaches the camera's features)
       width: 320            # ROI as in the paper
       height: 240
       offset_x: 216         # centred on the 752x582 sensor

@@ -1,19 +1,21 @@
-"""Photonfocus camera driver: register protocol, clser, emulator, and TLSimu for real."""
+"""Photonfocus camera driver: GenICam (SFNC) settings, image conversion, TLSimu for real.
+
+The settings logic is checked against a recording stand-in node map (the write order SFNC
+needs, fallback names, refusals) and against TLSimu's real node map (harvesters'
+remote-device node map of the GenTL reference producer shipped in genicam 1.5.0), read back
+through harvesters itself rather than through the driver.
+"""
 
 from __future__ import annotations
 
-import shutil
-import subprocess
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from vfd_drivers.photonfocus import registers as reg
-from vfd_drivers.photonfocus.clser import ClSerialPort, InProcessPort
+from vfd_drivers.photonfocus import features
 from vfd_drivers.photonfocus.driver import PhotonfocusCamera, tlsimu_path
-from vfd_drivers.photonfocus.emulator import ClRegisterFileEmulator
 from vfd_drivers.photonfocus.genicam_acq import GenTLAcquisition, RawFrame, fit_to, to_mono8
 from vfd_hal import DeviceContext, open_device
 from vfd_hal.device import State
@@ -34,161 +36,120 @@ def _wait_frames(cam, n: int, limit_s: float = 10.0):
     return seqs, img
 
 
-# -- register protocol: byte vectors ---------------------------------------------------------
-def test_write_telegram_matches_documented_example():
-    # Imperx manual example: write 0x11223344 to register 0x0410
-    assert reg.encode_write(0x0410, 0x11223344) == bytes.fromhex("57 04 10 11 22 33 44")
-    assert reg.encode_read(0x0410) == bytes.fromhex("52 04 10")
-    assert reg.decode_read_reply(bytes.fromhex("06 11 22 33 44")) == 0x11223344
-    reg.decode_write_reply(b"\x06")
+# -- SFNC settings against a recording node map -----------------------------------------------
+class FakeNode:
+    def __init__(self, log, name, value, *, lo=None, hi=None, inc=None, options=None,
+                 access=4):
+        self._log, self._name, self._value, self._access = log, name, value, access
+        if lo is not None:
+            self.min, self.max = lo, hi
+        if inc is not None:
+            self.inc = inc
+        if options is not None:
+            self.symbolics = options
+
+    def get_access_mode(self):
+        return self._access
+
+    @property
+    def value(self):
+        return self._value
+
+    @value.setter
+    def value(self, v):
+        self._log.append((self._name, v))
+        if isinstance(v, float):  # a camera rounds exposure to its 10 µs clock
+            v = round(v / 10.0) * 10.0
+        self._value = v
+
+    def execute(self):
+        self._log.append((self._name, "execute"))
 
 
-@pytest.mark.parametrize("reply, match", [
-    (bytes.fromhex("15 01"), r"NAK 0x1 \(invalid command\)"),
-    (bytes.fromhex("15 02"), "camera receive timeout"),
-    (bytes.fromhex("15 7f"), "unknown error code"),
-    (bytes.fromhex("3f 00"), "first byte 0x3f is neither ACK nor NAK"),
-    (bytes.fromhex("06 11 22"), "3 bytes, expected 5"),
-    (b"", "empty"),
+class FakeNodeMap:
+    def __init__(self, **nodes):
+        self.log: list = []
+        self.nodes = {}
+        for name, spec in nodes.items():
+            value, kw = spec if isinstance(spec, tuple) else (spec, {})
+            self.nodes[name] = FakeNode(self.log, name, value, **kw)
+
+    def has_node(self, name):
+        return name in self.nodes
+
+    def get_node(self, name):
+        return self.nodes[name]
+
+
+def full_camera() -> FakeNodeMap:
+    """A node map with every feature the driver uses, SFNC 1.x exposure name."""
+    return FakeNodeMap(
+        PixelFormat=("Mono8", {"options": ("Mono8", "Mono10", "Mono12")}),
+        Width=(752, {"lo": 16, "hi": 752, "inc": 16}), Height=(582, {"lo": 2, "hi": 582,
+                                                                     "inc": 2}),
+        OffsetX=(0, {"lo": 0, "hi": 736, "inc": 16}), OffsetY=(0, {"lo": 0, "hi": 580,
+                                                                   "inc": 2}),
+        ExposureAuto=("Continuous", {"options": ("Off", "Continuous")}),
+        ExposureTimeAbs=(1000.0, {"lo": 10.0, "hi": 1e6}),
+        AcquisitionFrameRateEnable=False, AcquisitionFrameRate=(30.0, {"lo": 1.0, "hi": 300.0}),
+        TriggerSelector=("FrameStart", {"options": ("FrameStart",)}),
+        TriggerMode=("Off", {"options": ("Off", "On")}),
+        TriggerSource=("Software", {"options": ("Software", "Line1")}),
+        TriggerSoftware=(None, {}))
+
+
+def test_settings_go_to_the_nodes_in_sfnc_order():
+    nm = full_camera()
+    got = features.apply(features.NodeMap(nm), features.Settings(
+        pixel_format="Mono12", width=320, height=240, offset_x=212, offset_y=170,
+        exposure_us=2004.0, frame_rate_hz=100.0, trigger="hardware", trigger_source="Line1"))
+    assert nm.log == [
+        ("PixelFormat", "Mono12"),
+        ("OffsetX", 0), ("OffsetY", 0),  # offsets first to 0: every step stays on the sensor
+        ("Width", 320), ("Height", 240), ("OffsetX", 208), ("OffsetY", 170),  # 212 → 16 px grid
+        ("ExposureAuto", "Off"), ("ExposureTimeAbs", 2004.0),  # the SFNC 1.x name
+        ("AcquisitionFrameRateEnable", True), ("AcquisitionFrameRate", 100.0),
+        ("TriggerSelector", "FrameStart"), ("TriggerMode", "On"), ("TriggerSource", "Line1")]
+    assert got["ExposureTime"] == 2000.0 and got["OffsetX"] == 208
+
+
+def test_free_run_is_set_and_software_trigger_fires():
+    nm = full_camera()
+    nm.nodes["TriggerMode"]._value = "On"
+    features.apply(features.NodeMap(nm), features.Settings())
+    assert nm.log == [("TriggerMode", "Off")]
+    nodes = features.NodeMap(nm)
+    features.apply(nodes, features.Settings(trigger="software"))
+    nodes.execute("TriggerSoftware")
+    assert nm.log[-3:] == [("TriggerMode", "On"), ("TriggerSource", "Software"),
+                           ("TriggerSoftware", "execute")]
+
+
+@pytest.mark.parametrize("settings, match", [
+    (features.Settings(exposure_us=500.0), "`exposure_us` needs the GenICam feature "
+     "ExposureTime / ExposureTimeAbs"),
+    (features.Settings(width=64, height=64, offset_x=8, offset_y=0), "`offset_x` needs .*OffsetX"),
+    (features.Settings(frame_rate_hz=50.0), "`frame_time_us` needs .*AcquisitionFrameRate"),
+    (features.Settings(trigger="software"), "`trigger` needs .*TriggerMode"),
 ])
-def test_bad_read_replies_are_faults(reply, match):
-    with pytest.raises(DeviceFault, match=match):
-        reg.decode_read_reply(reply)
+def test_a_missing_feature_refuses_before_anything_is_written(settings, match):
+    nm = FakeNodeMap(Width=(640, {"lo": 8, "hi": 640, "inc": 8}),
+                     Height=(480, {"lo": 8, "hi": 480, "inc": 8}))
+    with pytest.raises(features.FeatureMissing, match=match) as info:
+        features.apply(features.NodeMap(nm, "camera:photonfocus"), settings)
+    assert "it offers: Width, Height" in str(info.value)
+    assert nm.log == []
 
 
-def test_encode_rejects_out_of_range_fields():
-    with pytest.raises(ValueError, match="16 bits"):
-        reg.encode_read(0x10000)
-    with pytest.raises(ValueError, match="32 bits"):
-        reg.encode_write(0x10, 2**32)
-
-
-def test_register_map_overrides_are_checked():
-    m = reg.RegisterMap.from_params({"exposure": 0x3000, "time_unit_us": 0.5})
-    assert (m.exposure, m.time_unit_us, m.width) == (0x3000, 0.5, 0x0200)
-    with pytest.raises(ValueError, match="unknown register name"):
-        reg.RegisterMap.from_params({"gain": 1})
-    with pytest.raises(ValueError, match="16 bits"):
-        reg.RegisterMap.from_params({"width": 0x12345})
-
-
-# -- emulator over the in-process clser port ------------------------------------------------
-def test_emulator_round_trips_settings():
-    emu = ClRegisterFileEmulator()
-    client = reg.RegisterClient(emu.port())
-    assert client.model_id() == 0x0752
-    assert client.set_frame_time_us(10_000) == 10_000
-    assert client.set_exposure_us(2_500) == 2_500
-    assert emu.registers[emu.regmap.exposure] == 2_500
-    roi = reg.Roi(320, 240, 216, 171)
-    assert client.set_roi(roi) == roi
-    # moving a large ROI back to the origin works because offsets are cleared first
-    assert client.set_roi(reg.Roi(752, 582, 0, 0)) == reg.Roi(752, 582, 0, 0)
-
-
-def test_emulator_time_unit_scales_counts():
-    regmap = reg.RegisterMap(time_unit_us=0.5)
-    emu = ClRegisterFileEmulator(regmap)
-    client = reg.RegisterClient(emu.port(), regmap)
-    assert client.set_exposure_us(1000.0) == 1000.0
-    assert emu.registers[regmap.exposure] == 2000
-
-
-def test_emulator_parses_split_and_joined_telegrams():
-    emu = ClRegisterFileEmulator()
-    data = reg.encode_write(0x0100, 1234) + reg.encode_read(0x0100)
-    out = b"".join(emu.feed(bytes([b])) for b in data)
-    assert out == bytes.fromhex("06") + bytes.fromhex("06 00 00 04 d2")
-    assert emu.feed(data) == out
-    assert emu.feed(b"\x99\x57\x01") == bytes.fromhex("15 01")  # chunk dropped after NAK
-
-
-@pytest.mark.parametrize("address, value, match", [
-    (0x0100, 5, "value out of range"),  # exposure below 10 µs
-    (0x0100, 20_000, "value out of range"),  # exposure longer than the 10 ms frame time
-    (0x0200, 800, "value out of range"),  # wider than the 752-pixel sensor
-    (0x0000, 1, "read-only"),
-    (0x0F00, 1, "unknown register address"),
-])
-def test_emulator_refuses_bad_writes(address, value, match):
-    client = reg.RegisterClient(ClRegisterFileEmulator().port())
-    with pytest.raises(DeviceFault, match=match):
-        client.write(address, value)
-
-
-@pytest.mark.parametrize("fault, exc, match", [
-    ("silent", DeviceTimeout, "no complete reply"),
-    ("truncated", DeviceTimeout, "got 1 of 4 bytes"),
-    ("garbage", DeviceFault, "malformed"),
-    ("nak", DeviceFault, "receive timeout"),
-])
-def test_serial_faults_become_device_faults(fault, exc, match):
-    emu = ClRegisterFileEmulator()
-    port = emu.port()
-    client = reg.RegisterClient(port)
-    emu.fault = fault
-    with pytest.raises(exc, match=match):
-        client.read(0x0100)
-    emu.fault = None
-    port.flush()
-    assert client.read(0x0100) == 1000  # healthy again after the fault is gone
-
-
-def test_in_process_port_times_out_without_reply():
-    port = InProcessPort(lambda data: b"")
-    port.write(b"\x52\x00\x00", 50)
-    with pytest.raises(DeviceTimeout, match="got 0 of 1 bytes"):
-        port.read(1, 50)
-
-
-# -- the ctypes clser binding against a compiled stand-in library -----------------------------
-FAKE_CLSER = r"""
-#include <string.h>
-static char buf[256]; static unsigned n = 0; static int in_use[2];
-int clGetNumSerialPorts(unsigned *p) { *p = 2; return 0; }
-int clSerialInit(unsigned i, void **ref) {
-    if (i > 1) return -10005; if (in_use[i]) return -10003;
-    in_use[i] = 1; *ref = (void *)(buf + i); return 0; }
-int clSerialWrite(void *ref, char *b, unsigned *size, unsigned t) {
-    memcpy(buf + n, b, *size); n += *size; return 0; }
-int clSerialRead(void *ref, char *b, unsigned *size, unsigned t) {
-    unsigned k = *size < n ? *size : n; memcpy(b, buf, k); memmove(buf, buf + k, n - k);
-    n -= k; int short_read = k < *size; *size = k; return short_read ? -10004 : 0; }
-void clSerialClose(void *ref) { in_use[(char *)ref - buf] = 0; }
-"""
-
-
-@pytest.fixture(scope="module")
-def fake_clser(tmp_path_factory):
-    cc = shutil.which("cc") or shutil.which("gcc")
-    if cc is None:
-        pytest.skip("no C compiler to build the stand-in clser library")
-    d = tmp_path_factory.mktemp("clser")
-    (d / "fake.c").write_text(FAKE_CLSER)
-    lib = d / "libclserfake.so"
-    subprocess.run([cc, "-shared", "-fPIC", "-o", str(lib), str(d / "fake.c")], check=True)
-    return lib
-
-
-def test_ctypes_binding_loops_back(fake_clser):
-    port = ClSerialPort(fake_clser, 0)
-    port.write(bytes.fromhex("57 04 10 11 22 33 44"), 100)
-    assert port.read(3, 100) == bytes.fromhex("57 04 10")
-    assert port.read(4, 100) == bytes.fromhex("11 22 33 44")
-    port.write(b"\x06\x01", 100)
-    with pytest.raises(DeviceTimeout, match="got 2 of 3 bytes"):
-        port.read(3, 100)
-    with pytest.raises(DeviceFault, match="port in use"):
-        ClSerialPort(fake_clser, 0)
-    with pytest.raises(DeviceFault, match=r"index 2 out of range \(2 port"):
-        ClSerialPort(fake_clser, 2)
-    port.close()
-    ClSerialPort(fake_clser, 0).close()  # free again after close
-
-
-def test_ctypes_binding_rejects_non_clser_library():
-    with pytest.raises(BackendError, match="cannot load"):
-        ClSerialPort("/nonexistent/libclser.so")
+def test_read_only_node_and_rejected_values_are_clear():
+    nm = full_camera()
+    nm.nodes["ExposureTimeAbs"]._access = 3  # RO
+    with pytest.raises(features.FeatureMissing, match="ExposureTime"):
+        features.apply(features.NodeMap(nm), features.Settings(exposure_us=100.0))
+    with pytest.raises(DeviceFault, match="cannot set PixelFormat to 'RGB8'.*Mono8, Mono10"):
+        features.apply(features.NodeMap(full_camera()), features.Settings(pixel_format="RGB8"))
+    with pytest.raises(DeviceFault, match="ExposureTime.* outside"):
+        features.set_exposure(features.NodeMap(full_camera()), 5.0)
 
 
 # -- image conversion -----------------------------------------------------------------------
@@ -234,10 +195,9 @@ def test_gentl_underruns_are_counted():
         acq.close()
 
 
-def test_camera_streams_tlsimu_frames():
+def test_camera_streams_tlsimu_frames_with_settings_in_its_node_map():
     with open_device("camera", "photonfocus", emulate=True, width=320, height=240,
-                     exposure_us=2000, frame_time_us=10_000,
-                     fx=400.0, fy=401.0, cx=160.0, cy=120.0) as cam:
+                     pixel_format="Mono8", fx=400.0, fy=401.0, cx=160.0, cy=120.0) as cam:
         seqs, img = _wait_frames(cam, 5)
         assert seqs == sorted(seqs) and len(set(seqs)) == 5
         assert img.encoding == "mono8" and img.data.dtype == np.uint8
@@ -245,13 +205,40 @@ def test_camera_streams_tlsimu_frames():
         assert img.intrinsics.fx == 400.0 and img.intrinsics.width == 320
         s = cam.stats
         assert s.frames >= 5 and s.dropped == max(s.id_gaps, s.underruns) >= 0
-        settings = cam.describe_settings()
-        assert settings["exposure_us"] == 2000 and settings["frame_time_us"] == 10_000
-        assert settings["roi"] == reg.Roi(320, 240, 0, 0)
-        assert (settings["gentl_Width"], settings["gentl_Height"]) == (320, 240)
-        assert cam.set_exposure_us(3000) == 3000
-        assert cam.emulator.registers[cam.emulator.regmap.exposure] == 3000
+        nm = cam.acquisition.ia.remote_device.node_map  # harvesters' own view
+        assert (nm.Width.value, nm.Height.value, nm.PixelFormat.value) == (320, 240, "Mono8")
+        assert nm.TriggerMode.value == "Off"
+        assert cam.describe_settings()["Width"] == 320
     assert cam.state is State.FINALIZED
+
+
+@pytest.mark.parametrize("params, feature", [
+    ({"exposure_us": 2000}, "ExposureTime"),
+    ({"width": 320, "height": 240, "offset_x": 216}, "OffsetX"),
+    ({"frame_time_us": 10_000}, "AcquisitionFrameRate"),
+])
+def test_tlsimu_lacks_features_and_says_so(params, feature):
+    cam = open_device("camera", "photonfocus", emulate=True, **params)
+    with pytest.raises(BackendError, match=f"needs the GenICam feature {feature}.*it offers: "
+                                           "Width, Height, PixelFormat, TriggerMode"):
+        cam.configure()
+    assert cam.acquisition is None
+    cam.close()
+
+
+def test_software_trigger_through_tlsimu():
+    with open_device("camera", "photonfocus", emulate=True, width=64, height=64,
+                     trigger="software", frame_timeout_s=30.0) as cam:
+        nm = cam.acquisition.ia.remote_device.node_map
+        assert (nm.TriggerMode.value, nm.TriggerSource.value) == ("On", "Software")
+        time.sleep(0.3)
+        assert cam.read() is None  # no trigger, no frame
+        cam.trigger()
+        _, img = _wait_frames(cam, 1)
+        assert (img.width, img.height) == (64, 64)
+    with pytest.raises(BackendError, match=r"trigger\(\) needs trigger: software"):
+        with open_device("camera", "photonfocus", emulate=True) as cam:
+            cam.trigger()
 
 
 def test_size_the_producer_cannot_set_is_resized():
@@ -259,7 +246,7 @@ def test_size_the_producer_cannot_set_is_resized():
     with open_device("camera", "photonfocus", emulate=True, width=322, height=240) as cam:
         _, img = _wait_frames(cam, 2)
         assert (img.width, img.height) == (322, 240)
-        assert cam.describe_settings()["gentl_Width"] == 320
+        assert cam.acquisition.ia.remote_device.node_map.Width.value == 320
 
 
 def test_colour_producer_is_converted_to_mono8(tmp_path):
@@ -272,16 +259,14 @@ def test_colour_producer_is_converted_to_mono8(tmp_path):
         _, img = _wait_frames(cam, 2)
         assert img.data.shape == (96, 128)
         assert (img.intrinsics.fx, img.intrinsics.fy, img.intrinsics.cx) == (500, 510, 64)
-        assert cam.describe_settings()["gentl_PixelFormat"] == "RGB8"
+        assert cam.describe_settings()["PixelFormat"] == "RGB8"
 
 
 def test_frame_timeout_faults_and_recovers():
     cam = open_device("camera", "photonfocus", emulate=True, width=64, height=64,
-                      frame_timeout_s=0.3)
+                      trigger="software", frame_timeout_s=0.3)
     cam.configure()
-    # software trigger and nobody triggers: the producer delivers nothing
-    assert cam.acquisition.set_node("TriggerMode", "On")
-    cam.activate()
+    cam.activate()  # software trigger and nobody triggers: the producer delivers nothing
     deadline = time.monotonic() + 10
     with pytest.raises(DeviceTimeout, match="no frame from TLSimu.cti within 0.3 s"):
         while time.monotonic() < deadline:
@@ -289,19 +274,9 @@ def test_frame_timeout_faults_and_recovers():
             time.sleep(0.05)
     assert cam.state is State.FAULT
     cam.recover()
-    assert cam.acquisition.set_node("TriggerMode", "Off")
     cam.activate()
-    _wait_frames(cam, 2)
-    cam.close()
-
-
-def test_serial_fault_at_runtime_faults_the_camera():
-    cam = open_device("camera", "photonfocus", emulate=True, width=64, height=64)
-    cam.configure()
-    cam.emulator.fault = "garbage"
-    with pytest.raises(DeviceFault, match="malformed"):
-        cam.set_exposure_us(500)
-    assert cam.state is State.FAULT
+    cam.trigger()
+    _wait_frames(cam, 1)
     cam.close()
 
 
@@ -310,8 +285,10 @@ def test_bad_params_are_clear():
         open_device("camera", "photonfocus")
     with pytest.raises(BackendError, match="all of fx, fy, cx, cy"):
         open_device("camera", "photonfocus", emulate=True, fx=1.0)
-    with pytest.raises(BackendError, match="unknown register name"):
-        open_device("camera", "photonfocus", emulate=True, registers={"gain": 2})
+    with pytest.raises(BackendError, match="clser_library"):
+        open_device("camera", "photonfocus", emulate=True, clser_library="/x.so")
+    with pytest.raises(BackendError, match="offset_x/offset_y need width"):
+        open_device("camera", "photonfocus", emulate=True, offset_x=4)
     cam = open_device("camera", "photonfocus", cti="missing.cti",
                       context=DeviceContext(base_dir=Path("/nonexistent")))
     with pytest.raises(BackendError, match="/nonexistent/missing.cti does not exist"):

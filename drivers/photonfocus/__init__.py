@@ -1,4 +1,4 @@
-"""Photonfocus CameraLink camera: GenTL (harvesters) image path, clser register control."""
+"""Photonfocus CameraLink camera: images and GenICam (SFNC) settings through GenTL / harvesters."""
 
 from vfd_drivers.photonfocus.driver import PhotonfocusCamera, PhotonfocusParams
 

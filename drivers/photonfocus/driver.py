@@ -1,22 +1,25 @@
-"""Photonfocus CameraLink camera: images through GenTL (harvesters), control through clser.
+"""Photonfocus CameraLink camera: images and settings through GenTL / GenICam (harvesters).
 
 Image path: the frame grabber's GenTL producer (`cti`, relative paths resolve against
-`DeviceContext.base_dir`) opened with harvesters (`drivers.photonfocus.genicam_acq`); a
+`DeviceContext.base_dir`) opened with harvesters (`vfd_drivers.photonfocus.genicam_acq`); a
 background thread fetches every frame (timeout `frame_timeout_s`) and keeps the latest,
 converted to mono8. `read()` returns that latest frame as an `Image` (None before the
 first); a frame timeout or a fetch error is raised by the next `read()` and faults the
 camera. Dropped frames: the larger of the frame-id gaps and GenTL's underrun count.
 
-Control path: exposure, frame time and ROI are written to the camera's registers over the
-CameraLink serial link (`drivers.photonfocus.registers` over `drivers.photonfocus.clser`;
-param `clser_library` = the grabber's clser .dll/.so) and read back. The grabber side gets
-the same Width/Height through its GenICam nodes (and ExposureTime where it has it); when
-there is no serial link the offsets go to the producer's OffsetX/OffsetY instead. Where
-the producer cannot deliver the configured size, frames are centre-cropped (larger) or
-resized (smaller) to it, so downstream code always sees `width` × `height`.
+Settings: pixel format, ROI (width, height, offset_x, offset_y), exposure, frame time and
+trigger go through the remote device's GenICam node map with SFNC names
+(`vfd_drivers.photonfocus.features`): the standard path for a CameraLink camera, whose
+grabber's producer reaches it by GenICam CLProtocol over the CameraLink serial line.
+Photonfocus' own serial protocol is not public, so the driver writes no raw serial bytes.
+A setting the config asks for and the camera's node map lacks refuses to configure with a
+message naming the feature and what the device offers. Where the camera rounds the size to
+its increment, frames are centre-cropped (larger) or resized (smaller) to the configured
+size, so downstream code always sees `width` × `height`.
 
-`emulate: true` uses TLSimu.cti from the genicam 1.5.0 wheel as the producer and
-`drivers.photonfocus.emulator.ClRegisterFileEmulator` as the camera on the serial link.
+`emulate: true` uses TLSimu.cti from the genicam 1.5.0 wheel (the GenTL reference producer:
+Width, Height, PixelFormat, TriggerMode, TriggerSource, TriggerSoftware; no offsets, no
+exposure, no frame rate).
 Intrinsics: `fx, fy, cx, cy` or `calibration` (YAML/JSON with those keys, or
 `camera_matrix` as 9 numbers / 3 × 3 rows / OpenCV's {rows, cols, data}).
 """
@@ -28,16 +31,14 @@ import logging
 import threading
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import yaml
 from pydantic import Field, model_validator
 
-from vfd_drivers.photonfocus.clser import ClSerialPort, SerialPort
-from vfd_drivers.photonfocus.emulator import ClRegisterFileEmulator
+from vfd_drivers.photonfocus import features
 from vfd_drivers.photonfocus.genicam_acq import GenTLAcquisition, RawFrame, fit_to
-from vfd_drivers.photonfocus.registers import RegisterClient, RegisterMap, Roi
 from vfd_hal.device import Camera, Params
 from vfd_hal.errors import BackendError, DeviceFault
 from vfd_hal.types import CameraIntrinsics, Header, Image
@@ -62,29 +63,32 @@ def tlsimu_path() -> Path:
 
 
 class PhotonfocusParams(Params):
-    cti: str | None = None
-    emulate: bool = False
-    device_serial: str | None = None  # GenTL device serial number; else device_index
-    device_index: int = Field(0, ge=0)
-    clser_library: str | None = None
-    serial_index: int = Field(0, ge=0)
-    baudrate: int | None = None
-    serial_timeout_ms: int = Field(200, gt=0)
-    registers: dict[str, float] | None = None  # RegisterMap overrides (addresses, unit)
-    width: int | None = Field(None, gt=0)
-    height: int | None = Field(None, gt=0)
-    offset_x: int = Field(0, ge=0)
-    offset_y: int = Field(0, ge=0)
-    exposure_us: float | None = Field(None, gt=0)
-    frame_time_us: float | None = Field(None, gt=0)
-    pixel_format: str = "Mono8"
+    cti: str | None = Field(None, description="the frame grabber's GenTL producer (.cti)")
+    emulate: bool = Field(False, description="use TLSimu.cti (genicam 1.5.0) as producer")
+    device_serial: str | None = Field(None, description="GenTL device serial number; else "
+                                      "device_index")
+    device_index: int = Field(0, ge=0, description="GenTL device index")
+    width: int | None = Field(None, gt=0, description="ROI width, px (GenICam Width)")
+    height: int | None = Field(None, gt=0, description="ROI height, px (GenICam Height)")
+    offset_x: int = Field(0, ge=0, description="ROI offset, px (GenICam OffsetX)")
+    offset_y: int = Field(0, ge=0, description="ROI offset, px (GenICam OffsetY)")
+    exposure_us: float | None = Field(None, gt=0, description="exposure, µs (ExposureTime)")
+    frame_time_us: float | None = Field(None, gt=0, description="frame period, µs "
+                                        "(AcquisitionFrameRate = 1e6 / frame_time_us)")
+    pixel_format: str = Field("Mono8", description="GenICam PixelFormat")
+    trigger: Literal["off", "software", "hardware"] = Field(
+        "off", description="off: free run; software: frames on trigger(); hardware: on "
+        "trigger_source")
+    trigger_source: str | None = Field(None, description="GenICam TriggerSource (default "
+                                       "Software, or Line1 for hardware)")
     fx: float | None = None
     fy: float | None = None
     cx: float | None = None
     cy: float | None = None
-    calibration: str | None = None
-    frame_timeout_s: float = Field(1.0, gt=0)
-    num_buffers: int = Field(8, ge=1)
+    calibration: str | None = Field(None, description="intrinsics file (YAML/JSON)")
+    frame_timeout_s: float = Field(1.0, gt=0, description="fault after this long without "
+                                   "a frame")
+    num_buffers: int = Field(8, ge=1, description="GenTL buffers")
     frame_id: str = "camera"
 
     @model_validator(mode="after")
@@ -99,7 +103,8 @@ class PhotonfocusParams(Params):
             raise ValueError("give either fx/fy/cx/cy or calibration, not both")
         if (self.width is None) != (self.height is None):
             raise ValueError("give both width and height or neither")
-        RegisterMap.from_params(self.registers)
+        if self.width is None and (self.offset_x or self.offset_y):
+            raise ValueError("offset_x/offset_y need width and height")
         return self
 
 
@@ -150,10 +155,9 @@ class PhotonfocusCamera(Camera):
     def __init__(self, params=None, context=None):
         super().__init__(params, context)
         self.acquisition: GenTLAcquisition | None = None
-        self.registers: RegisterClient | None = None
-        self.emulator: ClRegisterFileEmulator | None = None
+        self.nodes: features.NodeMap | None = None
+        self.applied: dict[str, Any] = {}  # what the camera's nodes read back after configure
         self.stats = AcquisitionStats()
-        self._port: SerialPort | None = None
         self._calib: dict[str, float] | None = None
         self._intrinsics: dict[tuple[int, int], CameraIntrinsics] = {}
         self._latest: Image | None = None
@@ -201,68 +205,35 @@ class PhotonfocusCamera(Camera):
         elif p.fx is not None:
             self._calib = {"fx": p.fx, "fy": p.fy, "cx": p.cx, "cy": p.cy}
         try:
-            self._open_serial()
             self._open_acquisition()
             self._apply_settings()
         except BaseException:
             self._release()
             raise
 
-    def _open_serial(self) -> None:
-        p = self.params
-        regmap = RegisterMap.from_params(p.registers)
-        if p.emulate:
-            self.emulator = ClRegisterFileEmulator(regmap)
-            self._port = self.emulator.port()
-        elif p.clser_library:
-            self._port = ClSerialPort(self._path(p.clser_library), p.serial_index, p.baudrate)
-        else:
-            log.info("%s: no clser_library: camera registers are not set over CameraLink "
-                     "serial", self.describe())
-            return
-        self.registers = RegisterClient(self._port, regmap, p.serial_timeout_ms)
-        model = self.registers.model_id()  # proves the camera answers
-        log.info("%s: camera model id %#06x on the serial link", self.describe(), model)
-
     def _open_acquisition(self) -> None:
         p = self.params
         cti = tlsimu_path() if p.emulate and not p.cti else self._path(p.cti or "")
         self.acquisition = GenTLAcquisition(cti, self._selector(), p.num_buffers)
         self.acquisition.open()
+        self.nodes = features.NodeMap(self.acquisition.node_map, self.describe())
 
     def _apply_settings(self) -> None:
-        p, acq, regs = self.params, self.acquisition, self.registers
-        assert acq is not None
-        acq.set_node("PixelFormat", p.pixel_format)
-        if regs is not None:
-            if p.frame_time_us is not None and p.frame_time_us < regs.exposure_us():
-                # The camera refuses a frame time shorter than the exposure: order matters.
-                order = [("exposure", p.exposure_us), ("frame_time", p.frame_time_us)]
-            else:
-                order = [("frame_time", p.frame_time_us), ("exposure", p.exposure_us)]
-            for name, value in order:
-                if value is not None:
-                    setter = regs.set_exposure_us if name == "exposure" else regs.set_frame_time_us
-                    got = setter(value)
-                    if abs(got - value) > regs.regmap.time_unit_us:
-                        raise DeviceFault(f"{self.describe()}: {name} set to {value} µs but "
-                                          f"the camera reports {got} µs")
-            if p.width is not None:
-                want = Roi(p.width, p.height, p.offset_x, p.offset_y)
-                got_roi = regs.set_roi(want)
-                if got_roi != want:
-                    raise DeviceFault(f"{self.describe()}: ROI {want} reads back as {got_roi}")
-        if p.width is not None:
-            acq.set_node("Width", p.width)
-            acq.set_node("Height", p.height)
-            if regs is None:
-                acq.set_node("OffsetX", p.offset_x)
-                acq.set_node("OffsetY", p.offset_y)
-        if p.exposure_us is not None and not acq.set_node("ExposureTime", float(p.exposure_us)):
-            if regs is None:
-                raise BackendError(f"{self.describe()}: exposure_us is set but there is no "
-                                   f"serial link (clser_library) and the GenTL device has no "
-                                   f"writable ExposureTime node")
+        p = self.params
+        assert self.nodes is not None
+        wanted = features.Settings(
+            pixel_format=p.pixel_format, width=p.width, height=p.height,
+            offset_x=p.offset_x if p.width is not None else None,
+            offset_y=p.offset_y if p.width is not None else None,
+            exposure_us=p.exposure_us,
+            frame_rate_hz=None if p.frame_time_us is None else 1e6 / p.frame_time_us,
+            trigger=p.trigger, trigger_source=p.trigger_source)
+        self.applied = features.apply(self.nodes, wanted)
+        if p.width is not None and (self.applied.get("Width"), self.applied.get("Height")) != (
+                p.width, p.height):
+            log.info("%s: the camera delivers %s×%s; frames are fitted to %d×%d",
+                     self.describe(), self.applied.get("Width"), self.applied.get("Height"),
+                     p.width, p.height)
 
     def _on_activate(self) -> None:
         assert self.acquisition is not None
@@ -293,8 +264,6 @@ class PhotonfocusCamera(Camera):
     def _on_recover(self) -> None:
         self._stop_streaming()
         self._error = None
-        if self._port is not None:
-            self._port.flush()
 
     def _on_close(self) -> None:
         self._release()
@@ -306,9 +275,7 @@ class PhotonfocusCamera(Camera):
                 self.acquisition.close()
         finally:
             self.acquisition = None
-            if self._port is not None:
-                self._port.close()
-                self._port = None
+            self.nodes = None
 
     # -- frames ----------------------------------------------------------------------------
     def _fetch_loop(self) -> None:
@@ -352,25 +319,24 @@ class PhotonfocusCamera(Camera):
             return self._latest
 
     # -- runtime control -------------------------------------------------------------------
+    def _require_nodes(self) -> features.NodeMap:
+        if self.nodes is None:
+            raise BackendError(f"{self.describe()}: not configured")
+        return self.nodes
+
     def set_exposure_us(self, us: float) -> float:
-        """Change the exposure now (serial registers and/or GenICam node); returns it."""
+        """Change the exposure now (GenICam ExposureTime); returns what the camera reports."""
         with self._lock:
-            if self.registers is not None:
-                return self._guard(self.registers.set_exposure_us, us)
-            if self.acquisition is not None and self.acquisition.set_node("ExposureTime",
-                                                                          float(us)):
-                return float(self.acquisition.get_node("ExposureTime"))
-            raise BackendError(f"{self.describe()}: no way to set the exposure (no serial "
-                               f"link, no ExposureTime node)")
+            return self._guard(features.set_exposure, self._require_nodes(), float(us))
+
+    def trigger(self) -> None:
+        """One software trigger (GenICam TriggerSoftware); needs `trigger: software`."""
+        with self._lock:
+            if self.params.trigger != "software":
+                raise BackendError(f"{self.describe()}: trigger() needs trigger: software "
+                                   f"(configured: {self.params.trigger})")
+            self._guard(self._require_nodes().execute, "TriggerSoftware")
 
     def describe_settings(self) -> dict[str, Any]:
-        """What the camera and the producer report now (for logs and `vfd check`)."""
-        out: dict[str, Any] = {}
-        if self.registers is not None:
-            roi = self.registers.roi()
-            out.update(exposure_us=self.registers.exposure_us(),
-                       frame_time_us=self.registers.frame_time_us(), roi=roi)
-        if self.acquisition is not None:
-            for node in ("Width", "Height", "PixelFormat", "ExposureTime"):
-                out[f"gentl_{node}"] = self.acquisition.get_node(node)
-        return out
+        """The standard features' values the camera reports now (for logs and tests)."""
+        return {} if self.nodes is None else features.report(self.nodes)

@@ -9,11 +9,10 @@ ImageAcquirer with `.remote_device.node_map`, `.num_buffers`, `.start()`, `.stop
 with `.data` (a view into the GenTL buffer, copied here before the buffer is re-queued),
 `.width`, `.height`, `.data_format`; `buffer.queue()` hands it back to the producer.
 
-GenICam nodes (Width, Height, OffsetX, OffsetY, ExposureTime, PixelFormat, ...) are set
-only where the producer has them; a missing or read-only node is skipped with a logged
-note. TLSimu.cti (the GenTL reference producer shipped in the genicam 1.5.0 wheel) has
-Width, Height, PixelFormat and TriggerMode/TriggerSoftware but no OffsetX/Y or
-ExposureTime.
+The remote device's node map (`node_map`) is written by `vfd_drivers.photonfocus.features`
+with SFNC names. TLSimu.cti (the GenTL reference producer shipped in the genicam 1.5.0
+wheel) has Width, Height, PixelFormat, TriggerMode, TriggerSource and TriggerSoftware but
+no OffsetX/Y, ExposureTime or AcquisitionFrameRate.
 """
 
 from __future__ import annotations
@@ -123,31 +122,6 @@ class GenTLAcquisition:
     @property
     def node_map(self):
         return self.ia.remote_device.node_map
-
-    def has_node(self, name: str) -> bool:
-        return bool(self.node_map.has_node(name))
-
-    def get_node(self, name: str) -> Any:
-        return self.node_map.get_node(name).value if self.has_node(name) else None
-
-    def set_node(self, name: str, value: Any) -> bool:
-        """Set a GenICam node if the producer has it (integers snap to the node's increment).
-
-        Returns whether the node now holds `value`; a missing node is a logged note.
-        """
-        if not self.has_node(name):
-            log.info("GenTL device has no node %s: %s not set there", name, value)
-            return False
-        node = self.node_map.get_node(name)
-        try:
-            if isinstance(value, int) and hasattr(node, "inc"):
-                lo, hi, inc = node.min, node.max, max(1, node.inc)
-                value = int(min(max(lo + round((value - lo) / inc) * inc, lo), hi))
-            node.value = value
-        except Exception as exc:  # noqa: BLE001 - not writable now / out of range
-            log.info("GenTL node %s not set to %s: %s", name, value, exc)
-            return False
-        return node.value == value
 
     # -- streaming -------------------------------------------------------------------------
     def start(self) -> None:
