@@ -19,7 +19,6 @@ emulator's own arithmetic.
 from __future__ import annotations
 
 import itertools
-import threading
 from pathlib import Path
 
 import can
@@ -31,7 +30,8 @@ from vfd_drivers.ati_netcan import protocol as p
 from vfd_drivers.ati_netcan.emulator import AtiNetCanEmulator
 from vfd_hal.device import DeviceContext, State
 from vfd_hal.emulation import CanEmulator, open_can_bus
-from vfd_hal.errors import BackendError, DeviceFault, DeviceTimeout
+from vfd_hal.errors import DeviceFault, DeviceTimeout
+from vfd_hal.testing import BackendContract
 
 _counter = itertools.count()
 T_OK = 2.0  # answer timeout where success is expected: holds on a loaded 2-core machine
@@ -351,25 +351,6 @@ def test_shared_wrench_source(channel):
 
 
 # -- faults ------------------------------------------------------------------------------
-def test_silence_times_out_and_faults_then_recovers(channel):
-    # A silent sensor can only time out, so the generous timeout costs time, never a flake.
-    ft = vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel,
-                             emulate=True, timeout_s=1.0)
-    with ft:
-        ft.emulator.silence()
-        with pytest.raises(DeviceTimeout, match="no answer to read SG data within 1000 ms"):
-            ft.read()
-        assert ft.state is State.FAULT
-        with pytest.raises(DeviceTimeout):
-            ft.recover()  # the sensor is still silent: stays in FAULT
-        assert ft.state is State.FAULT
-        ft.emulator.resume()
-        ft.recover()
-        assert ft.state is State.INACTIVE
-        ft.activate()
-        assert np.allclose(ft.read().force, 0.0, atol=F_TOL)
-
-
 def test_flood_on_the_sensor_ids_neither_breaks_reads_nor_recover(channel):
     # 5000 frames shaped like SG part B (opcode 1) that no request asked for: the emulator
     # ignores them, the driver must skip them, and recover() must empty its queue.
@@ -400,7 +381,7 @@ def test_critical_status_bits_become_fault_with_names(channel):
         with pytest.raises(DeviceFault) as info:
             ft.read()
         msg = str(info.value)
-        assert "0x8820" in msg
+        assert "0x8820" in msg and info.value.code == 0x8820
         for name in ("SUPPLY_VOLTAGE_TOO_LOW", "TEMP_TOO_HIGH", "ANY_ERROR"):
             assert name in msg
         assert ft.state is State.FAULT and "TEMP_TOO_HIGH" in ft.fault_reason
@@ -414,15 +395,6 @@ def test_non_critical_status_is_a_warning(channel, caplog):
         assert abs(ft.read().force[2] - 7.0) <= F_TOL
         assert ft.status_warnings == ["CAN_BUS_ERROR"] and ft.state is State.ACTIVE
         assert "0x4000" in caplog.text
-
-
-def test_malformed_frame_faults(channel):
-    with vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel,
-                             emulate=True, timeout_s=T_OK) as ft:
-        ft.emulator.malform_next(1)
-        with pytest.raises(DeviceFault, match="malformed frame.*must carry 8 bytes, got 7"):
-            ft.read()
-        assert ft.state is State.FAULT
 
 
 def test_bus_error_frame_faults(channel):
@@ -453,29 +425,25 @@ def test_no_sensor_on_bus_fails_configure(channel):
     assert ft.state is State.FINALIZED
 
 
-@pytest.mark.parametrize("params, message", [
-    ({"interface": "udp_multicast"}, "not loopback-only"),
-    ({"interface": "pcan", "emulate": True}, "emulate: true needs interface"),
-    ({"base_id": 0x80}, "base_id"),
-    ({"calibration": 16}, "calibration"),
-    ({"timeout_s": 0.0}, "timeout_s"),
-    ({"force_unit": "stone"}, "force_unit"),
-    ({"bogus": 1}, "bogus"),
-])
-def test_bad_params_are_named(params, message):
-    with pytest.raises(BackendError, match=message):
-        vfd_hal.open_device("ft", "ati-netcan", **params)
+class TestAtiNetCanContract(BackendContract):
+    """Silence, malformed frames, bad params, failing hooks, leftovers (vfd_hal.testing)."""
 
+    KIND, BACKEND = "ft", "ati-netcan"
+    PARAMS = {"interface": "virtual", "channel": "ati-contract", "emulate": True,
+              "timeout_s": 1.0}
+    BAD_PARAMS = [({"interface": "udp_multicast"}, "not loopback-only"),
+                  ({"interface": "pcan", "emulate": True}, "emulate: true needs interface"),
+                  ({"base_id": 0x80}, "base_id"), ({"calibration": 16}, "calibration"),
+                  ({"timeout_s": 0.0}, "timeout_s"), ({"force_unit": "stone"}, "force_unit")]
 
-def test_close_leaves_no_threads(channel):
-    before = {t.ident for t in threading.enumerate()}
-    for i in range(3):
-        with vfd_hal.open_device("ft", "ati-netcan", interface="virtual",
-                                 channel=f"{channel}-{i}", emulate=True, timeout_s=T_OK) as ft:
-            ft.read()
-    leftover = [t for t in threading.enumerate()
-                if t.ident not in before and t.name == "ati-netcan-emulator"]
-    assert leftover == []
+    def silence(self, dev):
+        dev.emulator.silence()
+
+    def resume(self, dev):
+        dev.emulator.resume()
+
+    def malform(self, dev):
+        dev.emulator.malform_next(1)
 
 
 # -- socketcan ---------------------------------------------------------------------------

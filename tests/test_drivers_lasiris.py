@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import itertools
 import subprocess
 import sys
 import textwrap
@@ -16,6 +17,7 @@ from vfd_drivers.lasiris.lines import open_line
 from vfd_hal import open_device
 from vfd_hal.device import State
 from vfd_hal.errors import BackendError, DeviceFault, LifecycleError
+from vfd_hal.testing import BackendContract
 from vfd_hal.types import LaserCommand
 
 REPO = Path(__file__).resolve().parents[1]
@@ -144,15 +146,6 @@ def test_interpreter_exit_switches_laser_off(tmp_path, ending):
     assert levels == [False, True, False]
 
 
-def test_bad_line_spec_is_a_backend_error():
-    with pytest.raises(BackendError, match="expected serial:PORT:rts"):
-        open_device("laser", "lasiris", line="serial:/dev/ttyUSB0:cts")
-    with pytest.raises(BackendError, match="gpio:/dev/gpiochipN:OFFSET"):
-        open_device("laser", "lasiris", line="gpio:/dev/gpiochip0:x")
-    with pytest.raises(BackendError, match="unknown laser line"):
-        open_device("laser", "lasiris", line="usb:1")
-
-
 @pytest.mark.parametrize("spec, module, package", [
     ("gpio:/dev/gpiochip0:17", "gpiod", "gpiod"),
     ("serial:/dev/ttyUSB0:rts", "serial", "pyserial"),
@@ -199,3 +192,22 @@ def test_serial_line_sets_rts_before_open(monkeypatch):
     # drive off, write on, deactivate and close drive off again, then the port closes
     assert [e[1] for e in events[4:] if e[0] == "dtr"] == [True, True, False, True, True]
     assert events[-1][0] == "close"
+
+
+class TestLasirisContract(BackendContract):
+    """Bad params, a stuck line (read-back mismatch), failing hooks, leftovers
+    (vfd_hal.testing). A TTL line cannot go silent: it has no answer to wait for."""
+
+    KIND, BACKEND = "laser", "lasiris"
+    BAD_PARAMS = [({"line": "usb:1"}, "unknown laser line"),
+                  ({"line": "serial:/dev/ttyUSB0:cts"}, "expected serial:PORT:rts"),
+                  ({"line": "gpio:/dev/gpiochip0:x"}, "gpio:/dev/gpiochipN:OFFSET")]
+    _names = itertools.count()
+
+    def params(self, mode):
+        if mode == "hardware":
+            return super().params(mode)
+        return {"line": f"emulated:contract-{next(self._names)}"}  # a fresh line each time
+
+    def malform(self, dev):
+        dev.line.get = lambda: not dev.line.level  # output stuck at the other level

@@ -28,7 +28,8 @@ from vfd_drivers.pa10.model import PA10, READY_Q
 from vfd_hal import open_device
 from vfd_hal.device import State
 from vfd_hal.emulation import ManualClock
-from vfd_hal.errors import BackendError, DeviceFault, DeviceTimeout
+from vfd_hal.errors import DeviceFault
+from vfd_hal.testing import BackendContract
 from vfd_hal.types import Header, Twist
 
 
@@ -305,21 +306,6 @@ def test_controller_watchdog_brakes_when_the_sender_stops():
             arm.close()
 
 
-def test_emulator_silence_faults_with_timeout(emulator):
-    arm = make_arm(emulator.url)
-    with arm:
-        emulator.silence()
-        assert wait_for(lambda: arm._error is not None)
-        with pytest.raises(DeviceTimeout, match="no reply"):
-            arm.read()
-        assert arm.state is State.FAULT
-        emulator.resume()
-        arm.recover()
-        assert arm.state is State.INACTIVE
-        arm.activate()
-        assert arm.state is State.ACTIVE
-
-
 def test_joint_limit_alarm_faults_and_recovers():
     q0 = READY_Q.copy()
     q0[6] = PA10.upper[6] - 0.002
@@ -334,15 +320,6 @@ def test_joint_limit_alarm_faults_and_recovers():
             assert arm.state is State.FAULT
             arm.recover()
             assert not emu.model.alarm and arm.state is State.INACTIVE
-
-
-def test_truncated_reply_faults(emulator):
-    arm = make_arm(emulator.url)
-    with arm:
-        emulator.malform_next(1000)
-        assert wait_for(lambda: arm._error is not None)
-        with pytest.raises(DeviceFault, match="announces 74 payload bytes, it has 36"):
-            arm.read()
 
 
 def test_injected_alarm_faults(emulator):
@@ -389,7 +366,7 @@ def test_reply_with_impossible_angles_faults():
         arm = make_arm(ctl.url)
         with pytest.raises(DeviceFault, match="implausible joint angles: S1 \\(axis 1\\)"):
             arm.configure()
-        assert arm.state is State.FAULT
+        assert arm.state is State.UNCONFIGURED  # undone; configure may be retried
         arm.close()
     finally:
         ctl.stop()
@@ -429,7 +406,7 @@ def test_link_takes_only_the_controllers_datagrams_and_drains_a_bounded_number(e
         assert 100 <= n <= 101  # none of the stranger's 2000 datagrams was queued
 
 
-def test_emulate_param_runs_in_process_and_bad_params_fail():
+def test_emulate_param_runs_in_process_and_remote_needs_allow_remote():
     arm = open_device("arm", "pa10", emulate=True, emulate_watchdog_s=0.5, timeout_s=0.5)
     with arm:
         assert arm.emulator is not None
@@ -440,7 +417,23 @@ def test_emulate_param_runs_in_process_and_bad_params_fail():
     remote = open_device("arm", "pa10", link="udp://10.1.2.3:5000")
     with pytest.raises(DeviceFault, match="allow_remote"):
         remote.configure()
-    with pytest.raises(BackendError, match="qdot_limits"):
-        open_device("arm", "pa10", qdot_limits=[1.0] * 6)
-    with pytest.raises(BackendError, match="angle_margin_rad"):
-        open_device("arm", "pa10", angle_margin_rad=0.0)
+
+
+class TestPA10Contract(BackendContract):
+    """Silence, truncated replies, bad params, failing hooks, leftovers (vfd_hal.testing)."""
+
+    KIND, BACKEND = "arm", "pa10"
+    PARAMS = {"emulate": True, "emulate_watchdog_s": 0.5, "timeout_s": 0.5,
+              "command_timeout_s": 2.0}
+    BAD_PARAMS = [({"qdot_limits": [1.0] * 6}, "qdot_limits"),
+                  ({"angle_margin_rad": 0.0}, "angle_margin_rad"),
+                  ({"cycle_s": 0.01}, "cycle_s")]
+
+    def silence(self, dev):
+        dev.emulator.silence()
+
+    def resume(self, dev):
+        dev.emulator.resume()
+
+    def malform(self, dev):
+        dev.emulator.malform_next(1)

@@ -20,6 +20,7 @@ from vfd_drivers.photonfocus.genicam_acq import GenTLAcquisition, RawFrame, fit_
 from vfd_hal import DeviceContext, open_device
 from vfd_hal.device import State
 from vfd_hal.errors import BackendError, DeviceFault, DeviceTimeout
+from vfd_hal.testing import BackendContract
 
 pytest.importorskip("harvesters")
 
@@ -280,16 +281,23 @@ def test_frame_timeout_faults_and_recovers():
     cam.close()
 
 
-def test_bad_params_are_clear():
-    with pytest.raises(BackendError, match="cti .* is required unless emulate"):
-        open_device("camera", "photonfocus")
-    with pytest.raises(BackendError, match="all of fx, fy, cx, cy"):
-        open_device("camera", "photonfocus", emulate=True, fx=1.0)
-    with pytest.raises(BackendError, match="clser_library"):
-        open_device("camera", "photonfocus", emulate=True, clser_library="/x.so")
-    with pytest.raises(BackendError, match="offset_x/offset_y need width"):
-        open_device("camera", "photonfocus", emulate=True, offset_x=4)
+def test_a_missing_producer_is_named():
     cam = open_device("camera", "photonfocus", cti="missing.cti",
                       context=DeviceContext(base_dir=Path("/nonexistent")))
     with pytest.raises(BackendError, match="/nonexistent/missing.cti does not exist"):
         cam.configure()
+
+
+class TestPhotonfocusContract(BackendContract):
+    """Bad params, failing hooks, leftovers (vfd_hal.testing) against TLSimu. TLSimu cannot
+    be silenced or made to send garbage (its trigger mode is locked while it acquires): the
+    frame timeout is tested above with a software trigger nobody fires."""
+
+    KIND, BACKEND = "camera", "photonfocus"
+    PARAMS = {"emulate": True, "width": 64, "height": 64}
+    BAD_PARAMS = [({"emulate": False}, "cti .* is required unless emulate"),
+                  ({"fx": 1.0}, "all of fx, fy, cx, cy"),
+                  ({"clser_library": "/x.so"}, "clser_library"),
+                  ({"width": None, "height": None, "offset_x": 4},
+                   "offset_x/offset_y need width"),
+                  ({"trigger": "sometimes"}, "trigger")]

@@ -130,13 +130,10 @@ class AtiNetCanSensor(ForceTorqueSensor):
                                      filters=filters)
         except (can.CanError, OSError, ValueError, ImportError) as exc:
             raise DeviceFault(f"{self._where()}: cannot open the CAN bus: {exc}") from exc
-        try:
-            if prm.emulate:
-                self._emulator = self._start_emulator()
-            self._handshake()
-        except BaseException:
-            self._release()
-            raise
+        # a failure below is undone by the base class (_on_close releases what is open)
+        if prm.emulate:
+            self._emulator = self._start_emulator()
+        self._handshake()
 
     def _on_recover(self) -> None:
         # Empty the receive queue (a flood may have left thousands of stale frames), then
@@ -225,7 +222,7 @@ class AtiNetCanSensor(ForceTorqueSensor):
         critical = p.critical_status(status)
         if critical:
             raise DeviceFault(f"{self._where()}: sensor status {status:#06x}: "
-                              + ", ".join(p.decode_status(status)))
+                              + ", ".join(p.decode_status(status)), code=status)
         if status != self.last_status:
             self.status_warnings = p.decode_status(status)
             if status:
@@ -314,5 +311,6 @@ class AtiNetCanSensor(ForceTorqueSensor):
             self._emulator = None
 
     def _where(self) -> str:
+        """Where on the bus (the base class adds the ``ft:ati-netcan`` prefix)."""
         prm = self.params
-        return (f"ft:ati-netcan ({prm.interface}:{prm.channel}, base ID {prm.base_id:#04x})")
+        return f"{prm.interface}:{prm.channel}, base ID {prm.base_id:#04x}"

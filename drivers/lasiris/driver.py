@@ -20,7 +20,7 @@ import logging
 import threading
 import weakref
 
-from pydantic import field_validator
+from pydantic import Field, field_validator
 
 from vfd_drivers.lasiris.lines import TtlLine, open_line, parse_line_spec
 from vfd_hal.device import Laser, Params
@@ -31,10 +31,12 @@ log = logging.getLogger(__name__)
 
 
 class LasirisParams(Params):
-    line: str = "emulated"
-    active_low: bool = False
-    emulator_log: str | None = None  # emulated lines only: append level changes to a file
-    frame_id: str = "laser"
+    line: str = Field("emulated", description="TTL enable line: gpio:/dev/gpiochipN:OFFSET, "
+                      "serial:PORT:rts|dtr, or emulated[:NAME]")
+    active_low: bool = Field(False, description="the laser is on when the line is low")
+    emulator_log: str | None = Field(None, description="emulated lines only: append each "
+                                     "level change to this file")
+    frame_id: str = Field("laser", description="frame_id of the published laser states")
 
     @field_validator("line")
     @classmethod
@@ -84,13 +86,13 @@ class LasirisLaser(Laser):
 
     def _drive(self, on: bool) -> None:
         if self.line is None:
-            raise DeviceFault(f"{self.describe()}: line not open")
+            raise DeviceFault("line not open")
         level = self._level_for(on)
         self.line.set(level)
         self._commanded = on
         if self.line.supports_readback and self.line.get() != level:
             raise DeviceFault(
-                f"{self.describe()}: line {self.line.describe()} reads back "
+                f"line {self.line.describe()} reads back "
                 f"{int(not level)} after driving {int(level)} (wiring or driver fault)"
             )
 
@@ -133,7 +135,7 @@ class LasirisLaser(Laser):
 
     def _write(self, command: LaserCommand) -> None:
         if not isinstance(command, LaserCommand):
-            raise TypeError(f"{self.describe()}: write() takes a LaserCommand, "
+            raise TypeError(f"write() takes a LaserCommand, "
                             f"got {type(command).__name__}")
         self._drive(bool(command.on))
 

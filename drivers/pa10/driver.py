@@ -74,7 +74,7 @@ class PA10Params(Params):
     emulate_watchdog_s: float = Field(0.010, gt=0, description="emulator watchdog")
     emulate_process: bool = Field(False, description="run the emulator in its own process "
                                   "(keeps its 2 ms cycle under a busy interpreter)")
-    frame_id: str = "base_link"
+    frame_id: str = Field("base_link", description="base frame of states and twists")
 
     @field_validator("qdot_limits")
     @classmethod
@@ -129,18 +129,18 @@ class PA10Arm(Arm):
             while True:
                 raw = self._link.recv(max(0.0, deadline - time.monotonic()))
                 if raw is None:
-                    raise DeviceTimeout(f"PA-10 on {self._link.description}: no reply to "
-                                        f"{P.TYPES[packet[5:6]]!r} (seq {seq}) within "
+                    raise DeviceTimeout(f"no reply to {P.TYPES[packet[5:6]]!r} (seq {seq}) "
+                                        f"on {self._link.description} within "
                                         f"{timeout * 1000:.0f} ms")
                 reply = P.decode_reply(raw, controller=prm.controller_id, host=prm.host_id)
                 if reply.seq == seq:
                     break  # else a stale reply to an earlier, timed-out packet
             if packet[5:6] == P.COMMAND and not isinstance(reply, P.ArmReply):
-                raise P.ProtocolError(f"PA-10 motion reply (seq {seq}) without a status block")
+                raise P.ProtocolError(f"motion reply (seq {seq}) without a status block")
         if isinstance(reply, P.ArmReply):
             bad = reply.implausible_angles(PA10.lower, PA10.upper, prm.angle_margin_rad)
             if bad:
-                raise P.ProtocolError("PA-10 reply with implausible joint angles: "
+                raise P.ProtocolError("reply with implausible joint angles: "
                                       + "; ".join(bad))
             with self._state_lock:
                 self._reply = reply
@@ -151,7 +151,7 @@ class PA10Arm(Arm):
         if isinstance(reply, P.ArmReply):
             alarms = reply.alarms()
             if alarms:
-                raise DeviceFault("PA-10 alarm: " + "; ".join(alarms))
+                raise DeviceFault("controller alarm: " + "; ".join(alarms))
 
     # -- sender thread --------------------------------------------------------------------
     def _start_sender(self) -> None:
@@ -229,15 +229,12 @@ class PA10Arm(Arm):
                                              watchdog_s=self.params.emulate_watchdog_s).start()
             self.context.shared["pa10.joints"] = self._joints_now
             link = self.emulator.url
-        try:
-            self._link = open_link(link, allow_remote=self.params.allow_remote,
-                                   controller_id=self.params.controller_id,
-                                   host_id=self.params.host_id)
-            self._brake = True
-            self._start_control()
-        except DeviceFault:
-            self._teardown()
-            raise
+        # a failure from here on is undone by the base class (_on_close tears down)
+        self._link = open_link(link, allow_remote=self.params.allow_remote,
+                               controller_id=self.params.controller_id,
+                               host_id=self.params.host_id)
+        self._brake = True
+        self._start_control()
         self._cmd_t = time.monotonic()
         self._start_sender()
 
@@ -277,8 +274,6 @@ class PA10Arm(Arm):
 
     def _on_recover(self) -> None:
         self._stop_sender()
-        if self._link is None:
-            raise DeviceFault("PA-10: no link to recover (configure failed)")
         self._start_control()
         with self._state_lock:
             self._error = None
@@ -306,7 +301,7 @@ class PA10Arm(Arm):
     def joint_positions(self) -> np.ndarray:
         with self._state_lock:
             if self._reply is None:
-                raise DeviceFault("PA-10: no controller reply yet")
+                raise DeviceFault("no controller reply yet")
             return self._reply.angles()
 
     def _joints_now(self) -> tuple[np.ndarray, np.ndarray] | None:
@@ -320,7 +315,7 @@ class PA10Arm(Arm):
         with self._state_lock:
             reply = self._reply
         if reply is None:
-            raise DeviceFault("PA-10: no controller reply yet")
+            raise DeviceFault("no controller reply yet")
         q = reply.angles()
         T = PA10.fk(q)
         header = Header(stamp=self.context.now(), seq=self.cycles, frame_id=self.params.frame_id)
@@ -331,9 +326,9 @@ class PA10Arm(Arm):
     def _write(self, command: Twist) -> None:
         self._raise_pending()
         if not isinstance(command, Twist):
-            raise TypeError(f"PA-10 write() takes a Twist, got {type(command).__name__}")
+            raise TypeError(f"write() takes a Twist, got {type(command).__name__}")
         if command.header.frame_id not in BASE_FRAMES + (self.params.frame_id,):
-            raise ValueError(f"PA-10 write(): twist must be in the base frame "
+            raise ValueError(f"write(): twist must be in the base frame "
                              f"({self.params.frame_id!r}), got {command.header.frame_id!r}")
         qdot = PA10.twist_to_joint_velocity(
             self.joint_positions(), command.as_vector(), self.params.damping,

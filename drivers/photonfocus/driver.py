@@ -81,15 +81,15 @@ class PhotonfocusParams(Params):
         "trigger_source")
     trigger_source: str | None = Field(None, description="GenICam TriggerSource (default "
                                        "Software, or Line1 for hardware)")
-    fx: float | None = None
-    fy: float | None = None
-    cx: float | None = None
-    cy: float | None = None
+    fx: float | None = Field(None, description="focal length x, px (or give calibration)")
+    fy: float | None = Field(None, description="focal length y, px")
+    cx: float | None = Field(None, description="principal point x, px")
+    cy: float | None = Field(None, description="principal point y, px")
     calibration: str | None = Field(None, description="intrinsics file (YAML/JSON)")
     frame_timeout_s: float = Field(1.0, gt=0, description="fault after this long without "
                                    "a frame")
     num_buffers: int = Field(8, ge=1, description="GenTL buffers")
-    frame_id: str = "camera"
+    frame_id: str = Field("camera", description="frame_id of the published images")
 
     @model_validator(mode="after")
     def _check(self):
@@ -191,7 +191,7 @@ class PhotonfocusCamera(Camera):
             c = self._calib
             cal_w, cal_h = c.get("width"), c.get("height")
             if cal_w is not None and (int(cal_w), int(cal_h or 0)) != (width, height):
-                raise DeviceFault(f"{self.describe()}: calibration is for {int(cal_w)}×"
+                raise DeviceFault(f"calibration is for {int(cal_w)}×"
                                   f"{int(cal_h or 0)} but frames are {width}×{height}")
             cached = CameraIntrinsics(width, height, c["fx"], c["fy"], c["cx"], c["cy"])
             self._intrinsics[(width, height)] = cached
@@ -204,19 +204,15 @@ class PhotonfocusCamera(Camera):
             self._calib = load_calibration(self._path(p.calibration))
         elif p.fx is not None:
             self._calib = {"fx": p.fx, "fy": p.fy, "cx": p.cx, "cy": p.cy}
-        try:
-            self._open_acquisition()
-            self._apply_settings()
-        except BaseException:
-            self._release()
-            raise
+        self._open_acquisition()  # a failure is undone by the base class (_on_close)
+        self._apply_settings()
 
     def _open_acquisition(self) -> None:
         p = self.params
         cti = tlsimu_path() if p.emulate and not p.cti else self._path(p.cti or "")
         self.acquisition = GenTLAcquisition(cti, self._selector(), p.num_buffers)
         self.acquisition.open()
-        self.nodes = features.NodeMap(self.acquisition.node_map, self.describe())
+        self.nodes = features.NodeMap(self.acquisition.node_map)
 
     def _apply_settings(self) -> None:
         p = self.params
@@ -244,7 +240,7 @@ class PhotonfocusCamera(Camera):
         try:
             self.acquisition.start()
         except Exception as exc:  # noqa: BLE001
-            raise DeviceFault(f"{self.describe()}: cannot start acquisition: {exc}") from exc
+            raise DeviceFault(f"cannot start acquisition: {exc}") from exc
         self._underruns0 = self.acquisition.underruns()
         self._thread = threading.Thread(target=self._fetch_loop, name="photonfocus-fetch",
                                         daemon=True)

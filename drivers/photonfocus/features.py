@@ -72,9 +72,9 @@ class NodeMap:
     """A thin, checked view of a GenICam node map (harvesters' or any object with
     `has_node(name)` and `get_node(name)` returning nodes with `.value`)."""
 
-    def __init__(self, node_map: Any, where: str = "camera") -> None:
+    def __init__(self, node_map: Any, where: str = "") -> None:
         self.nm = node_map
-        self.where = where
+        self.where = f"{where}: " if where else ""  # message prefix (the device adds its own)
 
     def has(self, name: str) -> bool:
         try:
@@ -109,7 +109,7 @@ class NodeMap:
                 return name
         looked = " / ".join(SFNC_ALIASES.get(feature, (feature,)))
         raise FeatureMissing(
-            f"{self.where}: `{param}` needs the GenICam feature {looked}, which the camera's "
+            f"{self.where}`{param}` needs the GenICam feature {looked}, which the camera's "
             f"node map does not offer as writable (it offers: "
             f"{', '.join(self.names()) or 'none of the standard features'}); remove "
             f"`{param}` from the config or use a camera and producer that have it")
@@ -132,14 +132,14 @@ class NodeMap:
             node.value = value
             return node.value
         except Exception as exc:  # noqa: BLE001 - GenApi raises many types
-            raise DeviceFault(f"{self.where}: cannot set {name} to {value!r}: "
+            raise DeviceFault(f"{self.where}cannot set {name} to {value!r}: "
                               f"{type(exc).__name__}: {exc}") from exc
 
     def execute(self, name: str) -> None:
         try:
             self.nm.get_node(name).execute()
         except Exception as exc:  # noqa: BLE001
-            raise DeviceFault(f"{self.where}: {name} failed: {type(exc).__name__}: {exc}"
+            raise DeviceFault(f"{self.where}{name} failed: {type(exc).__name__}: {exc}"
                               ) from exc
 
 
@@ -178,7 +178,7 @@ def apply(nm: NodeMap, s: Settings) -> dict[str, Any]:
         if feature in names:
             got[feature] = nm.set(feature, int(value))
             if got[feature] != value:
-                log.info("%s: %s is %s (asked %s: the node's increment/range)", nm.where,
+                log.info("%s%s is %s (asked %s: the node's increment/range)", nm.where,
                          feature, got[feature], value)
     if s.exposure_us is not None:
         if nm.writable("ExposureAuto"):
@@ -207,7 +207,7 @@ def set_exposure(nm: NodeMap, us: float) -> float:
 def _set_float(nm: NodeMap, name: str, value: float) -> float:
     got = float(nm.set(name, value))
     if abs(got - value) > 0.01 * abs(value):
-        raise DeviceFault(f"{nm.where}: {name} set to {value:g} but the camera reports "
+        raise DeviceFault(f"{nm.where}{name} set to {value:g} but the camera reports "
                           f"{got:g}")
     return got
 

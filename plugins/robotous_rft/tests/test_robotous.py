@@ -23,7 +23,8 @@ from vfd_robotous_rft.emulator import RftEmulator
 import vfd_hal
 from vfd_hal import registry
 from vfd_hal.device import State
-from vfd_hal.errors import BackendError, DeviceFault, DeviceTimeout
+from vfd_hal.errors import DeviceFault, DeviceTimeout
+from vfd_hal.testing import BackendContract
 
 _counter = itertools.count()
 T_OK = 2.0  # answer timeout where success is expected: holds on a loaded 2-core machine
@@ -188,21 +189,6 @@ def test_samples_are_stamped_at_arrival(channel):
         assert time.monotonic() - w.header.stamp >= 0.2
 
 
-def test_silence_times_out_and_recovers(channel):
-    with vfd_hal.open_device("ft", "robotous-rft", interface="virtual", channel=channel,
-                             emulate=True, timeout_s=1.0) as ft:
-        ft.read()
-        ft.emulator.silence()
-        with pytest.raises(DeviceTimeout, match="no F/T data streamed for 1000 ms"):
-            read_for(ft, 6.0)  # the cached sample is served until it is older than 1 s
-        assert ft.state is State.FAULT
-        ft.emulator.resume()
-        ft.recover()
-        assert ft.state is State.INACTIVE
-        ft.activate()
-        ft.read()
-
-
 def test_overload_faults_with_axes(channel):
     with vfd_hal.open_device("ft", "robotous-rft", interface="virtual", channel=channel,
                              emulate=True, timeout_s=T_OK) as ft:
@@ -210,17 +196,6 @@ def test_overload_faults_with_axes(channel):
         with pytest.raises(DeviceFault, match=r"overload on Fx, Tx \(status 0x24\)"):
             read_for(ft, 2.0)
         assert ft.state is State.FAULT
-
-
-def test_malformed_frame_faults(channel):
-    ft = vfd_hal.open_device("ft", "robotous-rft", interface="virtual", channel=channel,
-                             emulate=True, timeout_s=T_OK)
-    ft.configure()
-    ft.emulator.malform_next(1)
-    with pytest.raises(DeviceFault, match="frame 1 must carry 8 bytes, got 7"):
-        ft.read()
-    assert ft.state is State.FAULT
-    ft.close()
 
 
 def test_no_sensor_times_out(channel):
@@ -231,15 +206,26 @@ def test_no_sensor_times_out(channel):
     ft.close()
 
 
-@pytest.mark.parametrize("params, message", [
-    ({"interface": "udp_multicast"}, "not loopback-only"),
-    ({"response_ids": (1, 1)}, "two different"),
-    ({"command_id": 0x01}, "must differ"),
-    ({"interface": "kvaser", "emulate": True}, "emulate: true needs"),
-])
-def test_bad_params(params, message):
-    with pytest.raises(BackendError, match=message):
-        vfd_hal.open_device("ft", "robotous-rft", **params)
+class TestRobotousRftContract(BackendContract):
+    """Silence, malformed frames, bad params, failing hooks, leftovers (vfd_hal.testing),
+    found through the entry point only."""
+
+    KIND, BACKEND, PLUGIN = "ft", "robotous-rft", True
+    PARAMS = {"interface": "virtual", "channel": "rft-contract", "emulate": True,
+              "timeout_s": 1.0}
+    BAD_PARAMS = [({"interface": "udp_multicast"}, "not loopback-only"),
+                  ({"response_ids": (1, 1)}, "two different"),
+                  ({"command_id": 0x01}, "must differ"),
+                  ({"interface": "kvaser", "emulate": True}, "emulate: true needs")]
+
+    def silence(self, dev):
+        dev.emulator.silence()
+
+    def resume(self, dev):
+        dev.emulator.resume()
+
+    def malform(self, dev):
+        dev.emulator.malform_next(1)
 
 
 @pytest.mark.skipif(not Path("/sys/class/net/vcan0").exists(),

@@ -92,26 +92,20 @@ class RobotousRft(ForceTorqueSensor):
                                      filters=filters)
         except (can.CanError, OSError, ValueError, ImportError) as exc:
             raise DeviceFault(f"{self._where()}: cannot open the CAN bus: {exc}") from exc
+        # a failure below is undone by the base class (_on_close releases what is open)
+        if prm.emulate:
+            self._emulator = RftEmulator(
+                prm.channel, prm.command_id, prm.response_ids, interface=prm.interface,
+                rate_hz=prm.emulator_rate_hz)
+            self._emulator.set_wrench(prm.emulator_wrench)
+            self._emulator.start()
+        self._send(p.CMD_FT_CONT_STOP)  # a sensor left streaming by a crashed client
         try:
-            if prm.emulate:
-                self._emulator = RftEmulator(
-                    prm.channel, prm.command_id, prm.response_ids, interface=prm.interface,
-                    rate_hz=prm.emulator_rate_hz)
-                self._emulator.set_wrench(prm.emulator_wrench)
-                self._emulator.start()
-            self._send(p.CMD_FT_CONT_STOP)  # a sensor left streaming by a crashed client
-            self.product_name = p.decode_text(self._request(p.CMD_GET_PRODUCT_NAME),
-                                              p.CMD_GET_PRODUCT_NAME)
-            self.serial = p.decode_text(self._request(p.CMD_GET_SERIAL_NUMBER),
-                                        p.CMD_GET_SERIAL_NUMBER)
-            self.firmware = p.decode_text(self._request(p.CMD_GET_FIRMWARE_VER),
-                                          p.CMD_GET_FIRMWARE_VER)
+            self.product_name, self.serial, self.firmware = (
+                p.decode_text(self._request(code), code) for code in (
+                    p.CMD_GET_PRODUCT_NAME, p.CMD_GET_SERIAL_NUMBER, p.CMD_GET_FIRMWARE_VER))
         except p.ProtocolError as exc:
-            self._release()
             raise DeviceFault(f"{self._where()}: malformed response: {exc}") from exc
-        except BaseException:
-            self._release()
-            raise
 
     def _on_activate(self) -> None:
         self._drain()
@@ -267,5 +261,6 @@ class RobotousRft(ForceTorqueSensor):
             self._emulator = None
 
     def _where(self) -> str:
+        """Where on the bus (the base class adds the ``ft:robotous-rft`` prefix)."""
         prm = self.params
-        return f"ft:robotous-rft ({prm.interface}:{prm.channel}, command ID {prm.command_id:#x})"
+        return f"{prm.interface}:{prm.channel}, command ID {prm.command_id:#x}"
