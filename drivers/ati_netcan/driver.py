@@ -107,7 +107,7 @@ class AtiNetCanSensor(ForceTorqueSensor):
             raise ValueError(f"tare needs n_samples >= 1, got {n_samples}")
         with self._lock:
             if self._state not in (State.INACTIVE, State.ACTIVE):
-                raise LifecycleError(f"{self._where()}: tare() needs an inactive or active "
+                raise LifecycleError(f"{self.describe()}: tare() needs an inactive or active "
                                      f"device, state is {self._state.value}")
             total = np.zeros(6)
             for _ in range(n_samples):
