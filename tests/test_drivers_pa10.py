@@ -33,6 +33,13 @@ from vfd_hal.testing import BackendContract
 from vfd_hal.types import Header, Twist
 
 
+def stop_sender(arm) -> None:
+    """Stop the driver's sender thread and wait until it has really ended."""
+    thread = arm._thread
+    arm._stop_sender()
+    assert wait_for(lambda: thread is None or not thread.is_alive(), timeout=30.0)
+
+
 def wait_for(cond, timeout=5.0, step=0.005):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -292,7 +299,7 @@ def test_controller_watchdog_brakes_when_the_sender_stops():
             assert wait_for(lambda: emu.model.packets > 20)
             with emu.lock:  # controller time stands still: no watchdog whatever the load
                 assert not emu.model.alarm and emu.model.control
-            arm._stop_sender()  # the upper controller goes quiet
+            stop_sender(arm)  # the upper controller goes quiet
             clock.advance(0.008)
             assert wait_for(lambda: emu.model.time >= 0.008)
             assert not emu.model.alarm
@@ -395,7 +402,7 @@ def test_link_takes_only_the_controllers_datagrams_and_drains_a_bounded_number(e
         for _ in range(2000):  # a flood from another port: the connected socket refuses it
             stranger.sendto(REPLY_C, link.local)
         stranger.close()
-        arm._stop_sender()
+        stop_sender(arm)
         # 100 stale frames from the controller's own address: one drain drops DRAIN_MAX
         for _ in range(100):
             emulator.sock.sendto(REPLY_C, link.local)

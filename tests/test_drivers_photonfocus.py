@@ -25,7 +25,7 @@ from vfd_hal.testing import BackendContract
 pytest.importorskip("harvesters")
 
 
-def _wait_frames(cam, n: int, limit_s: float = 10.0):
+def _wait_frames(cam, n: int, limit_s: float = 30.0):
     """Read until n distinct frames were seen (bounded wait, no timing assertion)."""
     seqs, deadline, img = [], time.monotonic() + limit_s, None
     while len(seqs) < n and time.monotonic() < deadline:
@@ -204,12 +204,13 @@ def test_camera_streams_tlsimu_frames_with_settings_in_its_node_map():
         assert img.encoding == "mono8" and img.data.dtype == np.uint8
         assert (img.width, img.height) == (320, 240)
         assert img.intrinsics.fx == 400.0 and img.intrinsics.width == 320
-        s = cam.stats
-        assert s.frames >= 5 and s.dropped == max(s.id_gaps, s.underruns) >= 0
         nm = cam.acquisition.ia.remote_device.node_map  # harvesters' own view
         assert (nm.Width.value, nm.Height.value, nm.PixelFormat.value) == (320, 240, "Mono8")
         assert nm.TriggerMode.value == "Off"
         assert cam.describe_settings()["Width"] == 320
+        cam.deactivate()  # the fetch thread has stopped: its counters are final
+        s = cam.stats
+        assert s.frames >= 5 and s.dropped == max(s.id_gaps, s.underruns) >= 0
     assert cam.state is State.FINALIZED
 
 

@@ -164,7 +164,7 @@ class PA10Arm(Arm):
     def _stop_sender(self) -> None:
         self._stop.set()
         if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(timeout=1.0)
+            self._thread.join(timeout=5.0)
         self._thread = None
 
     def _sender(self) -> None:
