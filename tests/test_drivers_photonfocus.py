@@ -198,7 +198,8 @@ def test_gentl_underruns_are_counted():
 
 def test_camera_streams_tlsimu_frames_with_settings_in_its_node_map():
     with open_device("camera", "photonfocus", emulate=True, width=320, height=240,
-                     pixel_format="Mono8", fx=400.0, fy=401.0, cx=160.0, cy=120.0) as cam:
+                     pixel_format="Mono8", fx=400.0, fy=401.0, cx=160.0, cy=120.0,
+                     frame_timeout_s=10.0) as cam:
         seqs, img = _wait_frames(cam, 5)
         assert seqs == sorted(seqs) and len(set(seqs)) == 5
         assert img.encoding == "mono8" and img.data.dtype == np.uint8
@@ -245,7 +246,8 @@ def test_software_trigger_through_tlsimu():
 
 def test_size_the_producer_cannot_set_is_resized():
     # TLSimu's Width moves in steps of 4: 322 is delivered as 320 and resized to 322
-    with open_device("camera", "photonfocus", emulate=True, width=322, height=240) as cam:
+    with open_device("camera", "photonfocus", emulate=True, width=322, height=240,
+                     frame_timeout_s=10.0) as cam:
         _, img = _wait_frames(cam, 2)
         assert (img.width, img.height) == (322, 240)
         assert cam.acquisition.ia.remote_device.node_map.Width.value == 320
@@ -257,7 +259,8 @@ def test_colour_producer_is_converted_to_mono8(tmp_path):
                      "\nimage_width: 128\nimage_height: 96\n")
     with open_device("camera", "photonfocus", context=DeviceContext(base_dir=tmp_path),
                      emulate=True, device_serial="SN_InterfaceA_1", pixel_format="RGB8",
-                     width=128, height=96, calibration="cam.yaml") as cam:
+                     width=128, height=96, calibration="cam.yaml",
+                     frame_timeout_s=10.0) as cam:
         _, img = _wait_frames(cam, 2)
         assert img.data.shape == (96, 128)
         assert (img.intrinsics.fx, img.intrinsics.fy, img.intrinsics.cx) == (500, 510, 64)
@@ -266,11 +269,11 @@ def test_colour_producer_is_converted_to_mono8(tmp_path):
 
 def test_frame_timeout_faults_and_recovers():
     cam = open_device("camera", "photonfocus", emulate=True, width=64, height=64,
-                      trigger="software", frame_timeout_s=0.3)
+                      trigger="software", frame_timeout_s=3.0)
     cam.configure()
     cam.activate()  # software trigger and nobody triggers: the producer delivers nothing
     deadline = time.monotonic() + 10
-    with pytest.raises(DeviceTimeout, match="no frame from TLSimu.cti within 0.3 s"):
+    with pytest.raises(DeviceTimeout, match="no frame from TLSimu.cti within 3 s"):
         while time.monotonic() < deadline:
             assert cam.read() is None
             time.sleep(0.05)
@@ -295,7 +298,8 @@ class TestPhotonfocusContract(BackendContract):
     frame timeout is tested above with a software trigger nobody fires."""
 
     KIND, BACKEND = "camera", "photonfocus"
-    PARAMS = {"emulate": True, "width": 64, "height": 64}
+    PARAMS = {"emulate": True, "width": 64, "height": 64,
+              "frame_timeout_s": 10.0}  # a fault threshold: generous on a loaded machine
     BAD_PARAMS = [({"emulate": False}, "cti .* is required unless emulate"),
                   ({"fx": 1.0}, "all of fx, fy, cx, cy"),
                   ({"clser_library": "/x.so"}, "clser_library"),

@@ -148,12 +148,12 @@ class GenTLAcquisition:
                 return None
             left = deadline - time.monotonic()
             if left <= 0:
-                raise DeviceTimeout(f"camera: no frame from {self.cti.name} within "
+                raise DeviceTimeout(f"no frame from {self.cti.name} within "
                                     f"{timeout_s:g} s")
             try:
                 buf = self.ia.try_fetch(timeout=min(0.05, left))
             except Exception as exc:  # noqa: BLE001
-                raise DeviceFault(f"camera: fetch from {self.cti.name} failed: "
+                raise DeviceFault(f"fetch from {self.cti.name} failed: "
                                   f"{type(exc).__name__}: {exc}") from exc
             if buf is None:
                 continue
