@@ -403,6 +403,11 @@ def test_link_takes_only_the_controllers_datagrams_and_drains_a_bounded_number(e
             stranger.sendto(REPLY_C, link.local)
         stranger.close()
         stop_sender(arm)
+        quiet_since = time.monotonic()  # late replies to the last cycles: let them all land
+        while time.monotonic() - quiet_since < 0.5:
+            if link.drain() > 0:
+                quiet_since = time.monotonic()
+            time.sleep(0.01)
         # 100 stale frames from the controller's own address: one drain drops DRAIN_MAX
         for _ in range(100):
             emulator.sock.sendto(REPLY_C, link.local)
@@ -410,7 +415,7 @@ def test_link_takes_only_the_controllers_datagrams_and_drains_a_bounded_number(e
         n = DRAIN_MAX
         while (k := link.drain()) > 0:
             n += k
-        assert 100 <= n <= 101  # none of the stranger's 2000 datagrams was queued
+        assert n == 100  # none of the stranger's 2000 datagrams was queued
 
 
 def test_emulate_param_runs_in_process_and_remote_needs_allow_remote():
