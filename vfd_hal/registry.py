@@ -46,7 +46,7 @@ _BUILTIN: tuple[BackendSpec, ...] = (
                 summary="eye-in-hand camera in PyBullet"),
     BackendSpec("camera", "photonfocus", "vfd_drivers.photonfocus.driver:PhotonfocusCamera",
                 ("harvesters", "genicam"),
-                summary="Photonfocus CameraLink via GenTL + clser"),
+                summary="Photonfocus CameraLink via GenTL, GenICam SFNC features"),
     BackendSpec("ft", "mock", "vfd_sim.mock_backends:MockForceTorque", (),
                 summary="contact force from the scenario"),
     BackendSpec("ft", "pybullet", "vfd_sim.pybullet_backends:PyBulletForceTorque", ("pybullet",),
