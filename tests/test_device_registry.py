@@ -220,3 +220,17 @@ def test_backends_params_prints_every_param(capsys):
     assert "  width (int; default 320; >= 16, <= 4096)" in out
     assert main(["backends", "--params", "camera", "nope"]) == 2
     assert "unknown camera backend 'nope'" in capsys.readouterr().err
+
+
+def test_every_param_of_every_backend_has_a_description():
+    """`vfd backends --params` is the params reference: no param without a description, for
+    every backend that loads here (built-ins and plugins)."""
+    missing = []
+    for s in registry.backends():
+        try:
+            cls = registry.load(s.kind, s.name)
+        except BackendError:
+            continue  # a vendor package missing here: reported by `vfd backends`
+        missing += [f"{s.kind}.{s.name}: {r['name']}" for r in registry.params_reference(cls)
+                    if not r["description"]]
+    assert missing == []

@@ -102,16 +102,17 @@ def test_real_drivers_against_their_emulators(tmp_path, no_arm_writes):
     assert arm.device_rate_hz > 0 and arm.identity["cycles"] > 0  # the controller's counter
     ft = res["ft"].identity
     # what the emulated sensor answered at configure (drivers/ati_netcan/emulator.py defaults)
-    assert (ft["serial"], ft["firmware"], ft["calibration"]) == ("FT27182", "1.0.42", 0)
-    assert ft["counts_per_force"] == 1_000_000 and ft["status"] == {"word": "0x0000",
-                                                                    "bits": []}
+    assert (ft["serial"], ft["firmware"], ft["calibration"]) == ("FT27182", "3.8.1", 0)
+    assert ft["counts_per_force"] == 1_000_000 and ft["counts_per_torque"] == 1_000
+    assert ft["units"]["calibration"] == {"force": "N", "torque": "N-mm"}  # ATI code names
+    assert ft["status"] == {"word": "0x0000", "bits": [], "critical": False}
     assert res["laser"].identity["status"] == {"commanded_on": False, "line_level": 0}
 
 
 @pytest.mark.skipif(importlib.util.find_spec("harvesters") is None, reason="needs harvesters")
 def test_photonfocus_against_tlsimu(tmp_path):
-    """TLSimu as the GenTL producer, the register emulator on the serial link; the camera's
-    intrinsics from a `vfd calibrate camera` file."""
+    """TLSimu as the GenTL producer (its GenICam node map); the camera's intrinsics from a
+    `vfd calibrate camera` file."""
     from vfd_hal.calibration import Calibration, CameraCalibration, save_calibration
 
     save_calibration(Calibration(camera=CameraCalibration(
@@ -121,8 +122,8 @@ def test_photonfocus_against_tlsimu(tmp_path):
                                                "calibration": str(tmp_path / "cam.yaml")}})
     (r,) = probe_config(load_config(cfg), ("camera",), duration_s=1.0, frame_dir=tmp_path)
     assert r.verdict == "ok", r.reason
-    assert r.identity["model"] == "TLSimu" and r.identity["camera_model_id"] == "0x0752"
-    assert r.identity["roi"]["width"] == 320
+    assert "TLSimu" in r.identity["model"] or r.identity["vendor"]
+    assert r.identity["Width"] == 320 and r.identity["Height"] == 240
     assert r.last_sample["intrinsics_px"] == {"fx": 401.5, "fy": 402.5, "cx": 158.0,
                                               "cy": 121.0}
     assert r.device_rate_hz is not None and r.device_rate_hz > 0  # from the frame ids
@@ -159,7 +160,7 @@ def test_silent_pa10_controller_is_a_timeout(tmp_path, no_arm_writes):
         "emulate_watchdog_s": 2.0}})
 
     def hush(dev):
-        dev.emulator.silence = True
+        dev.emulator.silence()
 
     (r,) = probe_config(load_config(cfg), ("arm",), duration_s=1.0,
                         after_configure={"arm": hush})

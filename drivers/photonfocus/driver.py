@@ -347,17 +347,16 @@ class PhotonfocusCamera(Camera):
         the intrinsics and the acquisition counters."""
         out: dict[str, Any] = {**super().identity(), "emulated": self.params.emulate,
                                "pixel_format": self.params.pixel_format}
-        acq = self.acquisition
-        if acq is not None and acq.ia is not None:
+        nm = self.nodes
+        if nm is not None:  # the remote device's SFNC identity features, where it has them
             for key, node in (("vendor", "DeviceVendorName"), ("model", "DeviceModelName"),
                               ("serial", "DeviceSerialNumber"),
                               ("firmware", "DeviceFirmwareVersion")):
                 try:
-                    value = acq.get_node(node)
+                    if nm.has(node):
+                        out[key] = str(nm.get(node))
                 except Exception:  # noqa: BLE001 - identity reports what the producer has
-                    value = None
-                if value is not None:
-                    out[key] = str(value)
+                    pass
         try:
             out.update(self.describe_settings())
         except Exception as exc:  # noqa: BLE001 - identity never raises
