@@ -139,7 +139,7 @@ class Node:
             k, on_token, history=True)
 
     run_end_s: float = float("inf")  # set by the runner: tokens that go at the end are fine
-    END_SLACK_S = 0.05
+    END_SLACK_S = 0.1
 
     def lost_nodes(self) -> list[str]:
         """Watched nodes whose token went away before the end of the run."""

@@ -73,9 +73,9 @@ def apply(cfg: RealtimeConfig) -> dict[str, str]:
 
 def enter_hot_loop(cfg: RealtimeConfig) -> None:
     """Called once start-up is done, right before the node's loop starts."""
+    # no gc.collect() here: a full collection holds the interpreter lock for tens of ms,
+    # long enough for a driver thread of this process to miss its device's watchdog
     if cfg.gc == "freeze":
-        gc.collect()
-        gc.freeze()
+        gc.freeze()  # a list splice: the objects built so far are never scanned again
     elif cfg.gc == "disable":
-        gc.collect()
         gc.disable()

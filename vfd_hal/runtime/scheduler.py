@@ -98,12 +98,14 @@ class Scheduler:
             k += 1
 
     # -- wall ------------------------------------------------------------------------------
-    def run_wall(self, duration_s: float) -> None:
+    def run_wall(self, duration_s: float, switch_interval_s: float = 5e-4) -> None:
         assert isinstance(self.clock, WallClock)
         # Node threads share one interpreter lock: hand it over every 0.5 ms instead of the
         # default 5 ms, or a 1 kHz node can wait a whole 5 ms behind a 100 Hz image step.
+        # A node process's driver talks to its device through threads (request, reply):
+        # each hand-over can wait one interval, so a node process uses a shorter one.
         switch = sys.getswitchinterval()
-        sys.setswitchinterval(5e-4)
+        sys.setswitchinterval(switch_interval_s)
         try:
             self._run_threads(duration_s)
         finally:

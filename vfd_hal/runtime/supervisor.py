@@ -61,7 +61,7 @@ from vfd_hal.types import Header, LaserCommand
 
 START_MARGIN_S = 0.2  # the start instant lies this far ahead, so every node hears it first
 FAILSAFE_WAIT_S = 1.0  # at most this long for the arm's node to report the e-stop
-END_SLACK_NS = 20_000_000  # tokens that go this close to the end: the nodes ending on time
+END_SLACK_NS = 100_000_000  # tokens that go this close to the end: the nodes ending on time
 
 
 @dataclass

@@ -6,7 +6,9 @@ on another host agrees too. The supervisor answers time queries on
 `vfd/<cell>/supervisor/time` with its `time.monotonic_ns()`; a node asks `SAMPLES` times and
 keeps the answer with the shortest round trip (Cristian's algorithm): offset =
 t_supervisor − (t_sent + t_received) / 2, uncertainty = round trip / 2; an offset within its
-uncertainty of zero is taken as zero (one host: the same clock). A node refuses to start
+uncertainty of zero is taken as zero, and a node on the same kernel as the supervisor (the
+same boot id: one machine, network namespaces included) uses zero without measuring: it
+shares CLOCK_MONOTONIC. A node refuses to start
 when the uncertainty exceeds the configured bound (`supervisor.max_clock_skew_ms`): its
 stamps could not be compared with the others'.
 
@@ -44,11 +46,22 @@ class ClockOffset:
                 "uncertainty_us": round(self.uncertainty_ns * 1e-3, 1)}
 
 
+def boot_id() -> bytes:
+    """This kernel's boot id: two processes with the same one share CLOCK_MONOTONIC
+    (network namespaces of one machine included)."""
+    try:
+        with open("/proc/sys/kernel/random/boot_id", "rb") as f:
+            return f.read().strip()
+    except OSError:
+        return b""
+
+
 def serve_time(session, cell: str):
     """Declare the supervisor's time queryable (keep the returned object alive)."""
+    me = boot_id()
 
     def on_query(query) -> None:
-        query.reply(query.key_expr, _NS.pack(time.monotonic_ns()))
+        query.reply(query.key_expr, _NS.pack(time.monotonic_ns()) + me)
 
     return session.declare_queryable(time_key(cell), on_query)
 
@@ -57,6 +70,7 @@ def measure_offset(session, cell: str, *, samples: int = SAMPLES, timeout_s: flo
                    max_uncertainty_ms: float = 1.0) -> ClockOffset:
     """The offset of the supervisor's clock; ClockSyncError if it cannot be bounded."""
     best: ClockOffset | None = None
+    me = boot_id()
     deadline = time.monotonic() + timeout_s * samples
     got = 0
     while got < samples and time.monotonic() < deadline:
@@ -67,7 +81,10 @@ def measure_offset(session, cell: str, *, samples: int = SAMPLES, timeout_s: flo
         if not ok:
             continue
         got += 1
-        t_sup = _NS.unpack(ok[0].payload.to_bytes())[0]
+        raw = ok[0].payload.to_bytes()
+        t_sup = _NS.unpack(raw[:_NS.size])[0]
+        if me and raw[_NS.size:] == me:  # the same kernel: the same clock, exactly
+            return ClockOffset(0, 0)
         cand = ClockOffset(t_sup - (t_sent + t_recv) // 2, (t_recv - t_sent) // 2)
         if best is None or cand.uncertainty_ns < best.uncertainty_ns:
             best = cand

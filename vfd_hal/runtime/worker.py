@@ -3,10 +3,11 @@
 Started by the supervisor (vfd_hal.runtime.supervisor) for one real-time node (or for the
 devices of one simulated world). In order:
 
-1. connect to the supervisor's router over mutual TLS with this process's identity;
-2. measure the clock offset to the supervisor (vfd_hal.runtime.timebase): refuse to start
+1. the node's real-time settings (affinity, SCHED_FIFO, memory lock), first of all, so that
+   every thread made afterwards inherits them;
+2. connect to the supervisor's router over mutual TLS with this process's identity;
+3. measure the clock offset to the supervisor (vfd_hal.runtime.timebase): refuse to start
    (status `clock`) if it cannot be bounded;
-3. apply the node's real-time settings (affinity, SCHED_FIFO, memory lock);
 4. build the node(s), configure and activate the devices, declare the liveliness tokens
    (= ready);
 5. wait for the supervisor's start instant, run on the wall clock until the end of the run,
@@ -29,6 +30,7 @@ import traceback
 from pathlib import Path
 from typing import Any
 
+SWITCH_INTERVAL_S = 5e-5  # see Scheduler.run_wall: few threads, request/reply drivers
 START = struct.Struct("<qq")  # the start instant (supervisor clock, ns), the duration (ns)
 
 
@@ -64,6 +66,11 @@ def run(spec: dict[str, Any]) -> int:
     cfg = loaded.model
     cell = cfg.cell
     cred = keys.credential(Path(spec["keys_dir"]), spec["identity"])
+    # real-time settings first: every thread made from here on (zenoh's own, the drivers',
+    # the nodes') inherits them, so none of them can hold the interpreter lock at a lower
+    # priority than the others wait with (priority inversion)
+    rt = _realtime_of(cfg, nodes)
+    report["realtime"] = realtime.apply(rt)
     sup = cfg.supervisor
     bus = Bus(TransportConfig(mode="client", connect=[spec["connect"]],
                               allow_remote=sup.allow_remote), cell=cell,
@@ -101,8 +108,6 @@ def run(spec: dict[str, Any]) -> int:
             report.update(status="clock", reason=str(exc))
             return exit_code("clock")
         report["clock"] = offset.as_dict()
-        rt = _realtime_of(cfg, nodes)
-        report["realtime"] = realtime.apply(rt)
         clock = WallClock(offset_ns=offset.offset_ns)
         cellrun = CellRun(loaded, duration_s=spec.get("duration_s"), hosted=nodes,
                           progress=False, clock=clock, bus=bus, worker=True)
@@ -130,7 +135,7 @@ def run(spec: dict[str, Any]) -> int:
             if delay > 0:
                 time.sleep(delay)
             realtime.enter_hot_loop(rt)
-            sched.run_wall(cellrun.duration_s)
+            sched.run_wall(cellrun.duration_s, switch_interval_s=SWITCH_INTERVAL_S)
         finally:
             _restore_signals(previous)
         failure = sched.failure
