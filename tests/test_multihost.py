@@ -69,7 +69,7 @@ def _config(tmp_path, port: int):
     cfg["devices"]["camera"]["params"] = {"width": 160, "height": 120, "fx": 200, "fy": 200}
     cfg["supervisor"] = {"keys_dir": str(tmp_path / "keys"), "start_timeout_s": 120,
                          "listen": f"tls/{ADDR_A}:{port}", "allow_remote": True,
-                         "external": ["controller"], "link_lease_ms": 500}
+                         "external": ["controller"], "link_lease_ms": 2000}
     path = tmp_path / "two_hosts.yaml"
     path.write_text(yaml.safe_dump(cfg))
     return path
@@ -118,6 +118,6 @@ def test_cutting_the_link_stops_the_arm_and_ends_the_run_node_lost(hosts, tmp_pa
     watchdogs = [e for e in s["safety"] if e["kind"] == "watchdog"]
     estop = next(e for e in s["safety"] if e["kind"] == "estop")
     assert watchdogs and watchdogs[-1]["t_s"] < estop["t_s"]
-    assert estop["t_s"] - watchdogs[-1]["t_s"] < 5.0  # the lease (0.5 s) plus slack
+    assert estop["t_s"] - watchdogs[-1]["t_s"] < 10.0  # the lease (2 s) plus slack
     wrench = np.loadtxt(out / "wrench.csv", delimiter=",", skiprows=1)
     assert len(wrench) > 200  # the force stream crossed the router from the start

@@ -174,7 +174,7 @@ class SupervisorConfig(_Model):
     external: list[Literal["ft", "camera", "laser", "arm", "detector", "controller"]] = Field(
         default_factory=list, description="nodes started elsewhere (`vfd node`, e.g. on "
         "another host): the supervisor waits for them instead of starting them")
-    link_lease_ms: int = Field(1000, ge=100, le=60000, description="a silent link (a cut "
+    link_lease_ms: int = Field(10000, ge=100, le=60000, description="a silent link (a cut "
                                "cable) is declared dead after this; its nodes are lost")
 
     @model_validator(mode="after")
