@@ -20,7 +20,7 @@ devices:
              emulate_watchdog_s: 0.010, timeout_s: 0.05, command_timeout_s: 0.1}
     # the arm's process (and the emulator it starts) preempts the rest: SCHED_FIFO where
     # permitted (root, CAP_SYS_NICE or an rtprio limit), reported where not
-    realtime: {priority: 80, lock_memory: true}
+    realtime: {priority: 80}
   ft:
     backend: ati-netcan
     rate_hz: 1000

@@ -151,7 +151,9 @@ class PA10Arm(Arm):
         if isinstance(reply, P.ArmReply):
             alarms = reply.alarms()
             if alarms:
-                raise DeviceFault("controller alarm: " + "; ".join(alarms))
+                gap = self.max_cycle_gap_s * 1e3
+                raise DeviceFault("controller alarm: " + "; ".join(alarms)
+                                  + f" (longest gap between our commands so far: {gap:.1f} ms)")
 
     # -- sender thread --------------------------------------------------------------------
     def _start_sender(self) -> None:

@@ -23,11 +23,13 @@ import ctypes
 import ctypes.util
 import gc
 import os
+import threading
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
+THREAD_STACK_LOCKED = 512 * 1024
 
 
 class RealtimeConfig(BaseModel):
@@ -61,6 +63,10 @@ def apply(cfg: RealtimeConfig) -> dict[str, str]:
         except OSError as exc:
             out["priority"] = f"not applied: {exc}"
     if cfg.lock_memory:
+        # with MCL_FUTURE every new thread's stack is faulted in and locked at creation,
+        # while the creating thread holds the interpreter lock: the default 8 MiB stacks
+        # stalled a 2 ms driver thread for tens of ms; 512 KiB is ample for our threads
+        threading.stack_size(THREAD_STACK_LOCKED)
         libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
         if libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
             out["lock_memory"] = "ok"
