@@ -174,8 +174,11 @@ class SupervisorConfig(_Model):
     external: list[Literal["ft", "camera", "laser", "arm", "detector", "controller"]] = Field(
         default_factory=list, description="nodes started elsewhere (`vfd node`, e.g. on "
         "another host): the supervisor waits for them instead of starting them")
-    link_lease_ms: int = Field(10000, ge=100, le=60000, description="a silent link (a cut "
-                               "cable) is declared dead after this; its nodes are lost")
+    link_lease_ms: int = Field(10000, ge=100, le=60000, description="zenoh's lease: a "
+                               "silent link is closed after this")
+    heartbeat_timeout_s: float = Field(
+        2.0, ge=0.3, le=60, description="a node process whose 10 Hz heartbeat stops for "
+        "this long (a cut link, a frozen process) is lost")
 
     @model_validator(mode="after")
     def _loopback_unless_allowed(self) -> SupervisorConfig:

@@ -302,7 +302,12 @@ class Publisher:
         self._ke = zenoh.KeyExpr(key_expr)
         self._pub = bus.session.declare_publisher(
             self._ke, encoding=zenoh.Encoding.APPLICATION_CDR.with_schema(self.type_name),
-            congestion_control=zenoh.CongestionControl.BLOCK,  # never drop: lockstep
+            # lockstep never drops (the barrier counts every message); on the wall clock a
+            # congested link drops instead of blocking: a real-time stream's next sample
+            # replaces it, and a blocked router would stall every other link behind a dead
+            # one (seen: a cut link to another host froze the local nodes' keep-alives)
+            congestion_control=(zenoh.CongestionControl.BLOCK if bus.accounting
+                                else zenoh.CongestionControl.DROP),
             express=True)  # no batching: latency over throughput
         self.count = 0  # messages put (lets a lockstep peer check it received them all)
         self._local: tuple[int, int] = (-1, 0)  # (the bus's subscription version, matches)
@@ -604,6 +609,19 @@ class Bus:
         if k not in self._tokens:
             self._tokens[k] = self.session.liveliness().declare_token(k)
         return self._tokens[k]
+
+    def token_alive(self, key_expr: str, timeout_s: float = 1.0) -> bool:
+        """Whether a liveliness token on `key_expr` exists now (a liveliness query).
+
+        A token's DELETE alone is not proof that its owner went: when a router loses one
+        face it may undeclare and redeclare the tokens it forwards to its other faces (seen
+        with zenoh 1.10 when a link to another host is cut), so watchers confirm with this.
+        """
+        try:
+            replies = self.session.liveliness().get(key_expr, timeout=timeout_s)
+            return any(r.ok is not None for r in replies)
+        except Exception:  # noqa: BLE001 - a closing session: nothing is alive for us
+            return False
 
     def pending(self) -> int:
         """Messages put by this Bus and not yet handled by its own subscriptions."""

@@ -20,7 +20,8 @@ on the keys of its role:
 | `operator`   | the e-stop key, `operator/**`                                     |
 
 and every node process `clock/ack/<its node>` (lockstep splits), `<its node>/events` and
-`<its node>/report` (its final report, for a supervisor on another host).
+`<its node>/report` (its final report, for a supervisor on another host) and
+`<its node>/heartbeat` (10 Hz: the supervisor's proof that the process and its link live).
 Messages the router itself publishes (its local session) are not subject to these rules.
 zenoh-python 1.x `access_control` schema: rules (id, messages, flows, permission,
 key_exprs), subjects (id, cert_common_names), policies (rules, subjects)
@@ -80,7 +81,8 @@ def access_control(cell: str, estop_key: str) -> dict:
     for ident, keys in rights.items():
         own = list(keys)
         for n in members(ident):
-            own += [f"{c}/clock/ack/{n}", f"{c}/{n}/events", f"{c}/{n}/report"]
+            own += [f"{c}/clock/ack/{n}", f"{c}/{n}/events", f"{c}/{n}/report",
+                    f"{c}/{n}/heartbeat"]
         rules.append({"id": f"put_{ident}", "messages": ["put", "delete"],
                       "flows": ["ingress"], "permission": "allow",
                       "key_exprs": sorted(set(own))})

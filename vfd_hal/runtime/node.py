@@ -129,11 +129,20 @@ class Node:
             import zenoh
 
             with self._watch_lock:
-                alive = sample.kind != zenoh.SampleKind.DELETE
-                if alive:
+                if sample.kind != zenoh.SampleKind.DELETE:
                     self._watched[node] = "alive"
-                elif self._watched[node] == "alive":
-                    self._watched[node] = "lost"
+                    return
+                if self._watched[node] != "alive":
+                    return
+                self._watched[node] = "checking"
+            threading.Thread(target=confirm, daemon=True).start()
+
+        def confirm() -> None:
+            # a router may flap the tokens it forwards: ask whether the node is really gone
+            gone = not self.bus.token_alive(k, timeout_s=0.5)
+            with self._watch_lock:
+                if self._watched[node] == "checking":
+                    self._watched[node] = "lost" if gone else "alive"
 
         self._watch_sub = self.bus.session.liveliness().declare_subscriber(
             k, on_token, history=True)

@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zenoh
 
 from vfd_hal import keys
 from vfd_hal.config import LoadedConfig
@@ -213,6 +214,27 @@ class Supervisor:
                 pass
 
         self.bus.subscribe(f"vfd/{cell}/*/report", None, on_report)
+        self._beats: dict[str, int] = {}  # node → monotonic ns of its process's last heartbeat
+
+        def on_beat(sample) -> None:
+            self._beats[str(sample.key_expr).split("/")[-2]] = time.monotonic_ns()
+
+        self.bus.subscribe(f"vfd/{cell}/*/heartbeat", None, on_beat)
+        beat_pub = self.bus.session.declare_publisher(
+            f"vfd/{cell}/supervisor/heartbeat",
+            congestion_control=zenoh.CongestionControl.DROP)
+
+        self._quit_beat = threading.Event()
+
+        def heartbeat() -> None:  # the node processes' proof that the supervisor lives
+            while not self._quit_beat.wait(0.1):
+                try:
+                    beat_pub.put(b"\x00")
+                except Exception:  # noqa: BLE001 - a closing session
+                    return
+
+        self._beating = threading.Thread(target=heartbeat, daemon=True, name="heartbeat")
+        self._beating.start()
         self._alive_sub = self.bus.session.liveliness().declare_subscriber(
             f"vfd/{cell}/alive/*", self._on_token, history=True)
         self._start_pub = self.bus.session.declare_publisher(start_key(cell))
@@ -231,13 +253,25 @@ class Supervisor:
 
         node = str(sample.key_expr).rsplit("/", 1)[-1]
         with self._alive_lock:
-            if sample.kind == zenoh.SampleKind.DELETE:
-                if self._alive.get(node) == "alive" and not self._ending():
-                    self._alive[node] = "lost"
-                    self.lost.append(f"node {node}: its liveliness token went away")
-                    self._fail_safe(f"node {node} lost")
-            else:
+            if sample.kind != zenoh.SampleKind.DELETE:
                 self._alive[node] = "alive"
+                return
+            if self._alive.get(node) != "alive" or self._ending():
+                return
+            self._alive[node] = "checking"
+        threading.Thread(target=self._confirm_lost, args=(node, str(sample.key_expr)),
+                         daemon=True).start()
+
+    def _confirm_lost(self, node: str, key: str) -> None:
+        """A token's DELETE, confirmed by a liveliness query (routers may flap tokens)."""
+        gone = not self.bus.token_alive(key, timeout_s=0.5)
+        with self._alive_lock:
+            if self._alive.get(node) != "checking":
+                return
+            self._alive[node] = "lost" if gone else "alive"
+        if gone and not self._ending():
+            self.lost.append(f"node {node}: its liveliness token went away")
+            self._fail_safe(f"node {node} lost")
 
     def _ending(self) -> bool:
         """The run is over (stopped, or at its end: the nodes stop by themselves)."""
@@ -268,7 +302,11 @@ class Supervisor:
                 "report": str(proc.report_path), "duration_s": self.duration_s}
         proc.spec_path.write_text(json.dumps(spec))
         log = proc.log_path.open("wb")
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        # one BLAS thread: a node's small matrices gain nothing from a thread pool, and
+        # pool threads at normal priority would make a real-time thread wait on them while
+        # it holds the interpreter lock (measured: an 86 ms stall of the PA-10's sender)
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "OPENBLAS_NUM_THREADS": "1",
+               "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
         proc.popen = subprocess.Popen(
             [sys.executable, "-m", "vfd_hal.runtime.worker", str(proc.spec_path)],
             stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
@@ -405,8 +443,26 @@ class Supervisor:
         for a in self._attached:
             a.close()
         summary = self.summary(wall, interrupted)
+        self._quit_beat.set()  # no thread may use the session once it closes (pyo3 aborts)
+        self._beating.join(2.0)
         self.bus.close()
         return summary
+
+    def _check_heartbeats(self, now: int) -> None:
+        """A node process whose heartbeat stopped (a cut link, a frozen process) is lost,
+        even while its liveliness token has not gone yet (zenoh keeps a link with traffic
+        queued on it open until its lease, and longer)."""
+        limit = int(self.cfg.supervisor.heartbeat_timeout_s * 1e9)
+        for p in self.procs:
+            beat = self._beats.get(p.nodes[0])
+            if beat is None or p.identity in self._exited:
+                continue
+            if now - beat > limit:
+                self._exited.add(p.identity)
+                self.lost.append(f"node {', '.join(p.nodes)}: no heartbeat from its process "
+                                 f"for {(now - beat) / 1e9:.1f} s (link down or process "
+                                 "frozen)")
+                self._fail_safe(f"{p.identity} silent")
 
     def _write_partial(self, wall0: float) -> None:
         """summary.json as the run stands, status `running` (what a killed run leaves)."""
@@ -427,6 +483,7 @@ class Supervisor:
                 break
             if self._fatal_seen.is_set():
                 break
+            self._check_heartbeats(now)
             for p in self.procs:
                 code = p.popen.poll() if p.popen is not None else None
                 if code is not None and now < end and p.identity not in self._exited:

@@ -30,6 +30,7 @@ import traceback
 from pathlib import Path
 from typing import Any
 
+HEARTBEAT_S = 0.1
 SWITCH_INTERVAL_S = 5e-5  # see Scheduler.run_wall: few threads, request/reply drivers
 START = struct.Struct("<qq")  # the start instant (supervisor clock, ns), the duration (ns)
 
@@ -49,6 +50,8 @@ def _report(path: Path, data: dict) -> None:
 
 
 def run(spec: dict[str, Any]) -> int:
+    import zenoh
+
     from vfd_hal import keys
     from vfd_hal.config import load_config
     from vfd_hal.runtime import realtime
@@ -83,10 +86,19 @@ def run(spec: dict[str, Any]) -> int:
         import zenoh
 
         if sample.kind == zenoh.SampleKind.DELETE:
-            sup_alive["lost"] = sup_alive["seen"]
-            stop.set()
+            if sup_alive["seen"] and not stop.is_set():
+                threading.Thread(target=confirm_lost, daemon=True).start()
         else:
             sup_alive["seen"] = True
+
+    def confirm_lost() -> None:
+        time.sleep(0.2)  # a router may flap its tokens: ask whether it is really gone
+        if stop.is_set() or bus.token_alive(alive_key(cell, "supervisor")):
+            return
+        sup_alive["lost"] = True
+        print(f"vfd node {spec['identity']}: the supervisor went away", file=sys.stderr,
+              flush=True)
+        stop.set()
 
     liveliness = bus.session.liveliness().declare_subscriber(  # noqa: F841 - kept alive
         alive_key(cell, "supervisor"), on_supervisor, history=True)
@@ -98,7 +110,37 @@ def run(spec: dict[str, Any]) -> int:
         started.set()
 
     bus.subscribe(start_key(cell), None, on_start)
-    bus.subscribe(stop_key(cell), None, lambda sample: stop.set())
+    def on_stop(sample) -> None:
+        print(f"vfd node {spec['identity']}: stop from the supervisor", file=sys.stderr,
+              flush=True)
+        stop.set()
+
+    bus.subscribe(stop_key(cell), None, on_stop)
+    beat_pub = bus.session.declare_publisher(
+        f"vfd/{cell}/{nodes[0]}/heartbeat", congestion_control=zenoh.CongestionControl.DROP)
+
+    last_sup_beat = [time.monotonic()]
+    bus.subscribe(f"vfd/{cell}/supervisor/heartbeat", None,
+                  lambda sample: last_sup_beat.__setitem__(0, time.monotonic()))
+
+    quit_beat = threading.Event()
+
+    def heartbeat() -> None:
+        """Ours, the supervisor's proof that this process and its link are alive; and
+        theirs: a supervisor silent for longer than its timeout (a cut link) is gone."""
+        while not quit_beat.wait(HEARTBEAT_S):
+            try:
+                beat_pub.put(START.pack(time.monotonic_ns(), 0)[:8])
+            except Exception:  # noqa: BLE001 - a closing session
+                return
+            if time.monotonic() - last_sup_beat[0] > sup.heartbeat_timeout_s:
+                sup_alive["lost"] = True
+                print(f"vfd node {spec['identity']}: no heartbeat from the supervisor for "
+                      f"{sup.heartbeat_timeout_s:g} s", file=sys.stderr, flush=True)
+                stop.set()
+                return
+
+    beating = threading.Thread(target=heartbeat, daemon=True, name="heartbeat")
     cellrun = None
     try:
         try:
@@ -113,6 +155,7 @@ def run(spec: dict[str, Any]) -> int:
                           progress=False, clock=clock, bus=bus, worker=True)
         cellrun.build()
         cellrun.start_devices()  # configured, activated, tokens declared: ready
+        beating.start()
         report["status"] = "ready"
         _report(report_path, report)
         while not started.wait(0.05):
@@ -162,6 +205,9 @@ def run(spec: dict[str, Any]) -> int:
             report["safety"] = [e.as_dict() for e in arm.safety.events] if arm else []
         report["dropped"] = bus.dropped()
         _report(report_path, report)
+        quit_beat.set()  # no thread may use the session once it closes (pyo3 aborts)
+        if beating.is_alive():
+            beating.join(2.0)
         try:  # the supervisor may be on another host: the report goes over the bus too
             bus.session.put(f"vfd/{cell}/{nodes[0]}/report", json.dumps(report).encode(),
                             encoding="application/json")
