@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from vfd_hal.calibration import NOMINAL, Calibration, load_calibration
 from vfd_hal.control.visual_force import ControlConfig
@@ -80,6 +80,56 @@ class SafetyConfig(_Model):
         return v
 
 
+class HealthConfig(_Model):
+    """Pre-flight and run-time health checks (`vfd_hal.health`): how long a run may go
+    without what it needs before it is reported, and when it is given up. Times in s,
+    forces as a fraction of the task's contact force F_d."""
+
+    view_margin_px: float = Field(
+        2.0, ge=0, description="pre-flight: every mark must lie this far inside the image, "
+        "whole, from the ready pose and all along the planned path")
+    ready_clearance_m: float = Field(
+        0.002, ge=0, description="the ready pose holds the tool tip this far above the "
+        "path's start (the simulated arms start there)")
+    features_timeout_s: float = Field(
+        1.0, gt=0, description="the four marks must be seen within this time of the first "
+        "image, else `no_features`")
+    features_lost_warn_s: float = Field(
+        0.2, gt=0, description="marks not all seen for this long: a `features_lost` warning")
+    features_lost_fatal_s: float = Field(
+        1.0, gt=0, description="... for this long: the run ends `features_lost`")
+    contact_timeout_s: float = Field(
+        2.0, gt=0, description="contact must be reached within this time of the first "
+        "command, else `no_contact`")
+    contact_fraction: float = Field(
+        0.5, gt=0, le=1, description="in contact when the force reaches this fraction of F_d")
+    contact_lost_fraction: float = Field(
+        0.2, ge=0, lt=1, description="contact lost when the force falls below this fraction "
+        "of F_d (below `contact_fraction`: a hysteresis)")
+    contact_lost_warn_s: float = Field(
+        0.2, gt=0, description="contact lost for this long: a `contact_lost` warning")
+    contact_lost_fatal_s: float = Field(
+        2.0, gt=0, description="... for this long: the run ends `contact_lost`")
+    rings_timeout_s: float = Field(
+        1.0, gt=0, description="with the laser on, its rings must be seen within this time, "
+        "else `no_rings`")
+    path_error_m: float = Field(
+        0.01, gt=0, description="the tool farther than this from its planned position ...")
+    path_error_s: float = Field(
+        1.0, gt=0, description="... for this long: the arm cannot follow the path, "
+        "`unreachable`")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> HealthConfig:
+        if self.features_lost_fatal_s < self.features_lost_warn_s:
+            raise ValueError("features_lost_fatal_s must be ≥ features_lost_warn_s")
+        if self.contact_lost_fatal_s < self.contact_lost_warn_s:
+            raise ValueError("contact_lost_fatal_s must be ≥ contact_lost_warn_s")
+        if self.contact_lost_fraction >= self.contact_fraction:
+            raise ValueError("contact_lost_fraction must be < contact_fraction")
+        return self
+
+
 class CellConfig(_Model):
     cell: str = Field("cell1", pattern=r"^[A-Za-z0-9_-]+$")
     clock: Literal["sim", "wall"] = "sim"
@@ -99,6 +149,7 @@ class CellConfig(_Model):
     detector: DetectorConfig = DetectorConfig()
     controller: ControllerConfig = ControllerConfig()
     safety: SafetyConfig = SafetyConfig()
+    health: HealthConfig = HealthConfig()
 
 
 @dataclass
