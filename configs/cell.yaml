@@ -65,7 +65,7 @@ detector:
   gate: {distance_px: 8}
 controller:
   rate_hz: 100
-  control: {lambda_v: 1.0, lambda_f: 0.002, force_desired_n: 10, max_linear_mps: 0.02}
+  control: {lambda_v: 1.0, lambda_f: 0.002, max_linear_mps: 0.02}  # F_d: the task's
 safety:
   watchdog_ms: 50           # no fresh twist for 50 ms: zero velocity, hold
   max_linear_mps: 0.02

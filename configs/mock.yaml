@@ -21,5 +21,5 @@ detector:
   gate: {distance_px: 8}
 controller:
   rate_hz: 100
-  control: {lambda_v: 1.0, lambda_f: 0.002, force_desired_n: 10}
+  control: {lambda_v: 1.0, lambda_f: 0.002}   # F_d: the task's contact force
 safety: {watchdog_ms: 50, force_warn_n: 30, force_stop_n: 60}

@@ -15,7 +15,9 @@ from collections.abc import Callable
 import numpy as np
 
 from vfd_drivers.pa10 import model as pa10_model
+from vfd_hal.calibration import NOMINAL
 from vfd_hal.scenario import Scenario
+from vfd_hal.task import READY_CLEARANCE_M, Task
 from vfd_hal.types import CameraIntrinsics
 from vfd_sim.render import Mark, RingLaser, SceneRenderer
 
@@ -37,15 +39,10 @@ def _footprint(r: float, rings: int = 4, per_ring: int = 12):
 _FOOTPRINT_X, _FOOTPRINT_Y, _FOOTPRINT_LIFT = _footprint(TIP_RADIUS_M)
 
 
-def start_configuration(sc: Scenario, lift_m: float = 0.002) -> np.ndarray:
-    """Joint vector with the tool tip `lift_m` above the path's start, pointing down."""
-    from vfd_hal.control.trajectory import tool_pose_on_plane
-
-    surf = sc.surface_model()
-    x, y = sc.path.start_m
-    z = float(surf.height(np.array([x]), np.array([y]))[0]) + lift_m + TIP_RADIUS_M
-    T_world_tool = tool_pose_on_plane((x, y), z)
-    T_base_tool = np.linalg.inv(sc.base_transform()) @ T_world_tool
+def start_configuration(sc: Scenario, lift_m: float = READY_CLEARANCE_M) -> np.ndarray:
+    """Joint vector at the task's ready pose: the ball tip `lift_m` above the path's start."""
+    T_base_tool = Task.from_scenario(sc).ready_pose_base(NOMINAL.T_tool_camera(),
+                                                         lift_m + TIP_RADIUS_M)
     return pa10_model.PA10.solve_ik(T_base_tool, pa10_model.READY_Q)
 
 

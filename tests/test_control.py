@@ -168,7 +168,7 @@ def test_optical_axis_projection_is_paper_eq3():
     p1, p2 = 0.2, -0.1  # plane p1·x + p2·y − z + p4 = 0 in the camera frame
     n = np.array([-p1, -p2, 1.0])  # its normal, pointing away from the camera
     cfg = ControlConfig(lambda_v=1.5, lambda_f=0.003, tangent_projection="optical_axis",
-                        max_linear_mps=10.0, max_angular_rps=10.0)
+                        max_linear_mps=10.0, max_angular_rps=10.0, force_desired_n=10.0)
     ctl = VisualForceController(cfg, K)
     rng = np.random.default_rng(3)
     s_d = Camera(DOWN, [0.0, 0.0, 0.3]).project(MARKS)[0]
@@ -188,11 +188,12 @@ def test_optical_axis_projection_is_paper_eq3():
 
 
 def test_orthogonal_projection_keeps_visual_motion_tangent():
-    ctl = VisualForceController(ControlConfig(max_linear_mps=10.0, max_angular_rps=10.0), K)
+    ctl = VisualForceController(ControlConfig(max_linear_mps=10.0, max_angular_rps=10.0), K,
+                                force_desired_n=10.0)
     s_d = Camera(DOWN, [0.0, 0.0, 0.3]).project(MARKS)[0]
     s = s_d + np.array([8.0, -3.0])
     n = np.array([0.1, 0.2, 1.0])
-    out = ctl.compute_detailed(s, s_d, force_n=ctl.config.force_desired_n, normal_cam=n)
+    out = ctl.compute_detailed(s, s_d, force_n=ctl.force_desired_n, normal_cam=n)
     assert abs(out.twist[:3] @ n) < 1e-12
     assert np.linalg.norm(out.twist[:3]) > 1e-4
 
@@ -214,6 +215,10 @@ def test_velocity_limits_scale_whole_twist():
 def test_bad_inputs_raise_clear_errors():
     ctl = VisualForceController(ControlConfig(), K)
     s = np.zeros((4, 2)) + 100.0
+    with pytest.raises(ValueError, match="no desired force"):
+        ctl.compute(s + [[0, 0], [50, 0], [50, 50], [0, 50]], s, force_n=3.0,
+                    normal_cam=[0.0, 0.0, 1.0])
+    ctl = VisualForceController(ControlConfig(), K, force_desired_n=10.0)
     with pytest.raises(ValueError, match="N ≥ 4"):
         ctl.compute(s[:3], s[:3])
     with pytest.raises(ValueError, match="both normal_cam and force_n"):

@@ -21,6 +21,7 @@ from vfd_hal.errors import BackendError, ConfigError
 from vfd_hal.fusion.force import ForceDetectorConfig
 from vfd_hal.fusion.gate import GateConfig
 from vfd_hal.fusion.light import LightConfig
+from vfd_hal.task import READY_CLEARANCE_M, TaskConfig
 from vfd_hal.transport import TransportConfig
 from vfd_hal.yamlio import Locator, load_yaml, validate
 
@@ -89,8 +90,8 @@ class HealthConfig(_Model):
         2.0, ge=0, description="pre-flight: every mark must lie this far inside the image, "
         "whole, from the ready pose and all along the planned path")
     ready_clearance_m: float = Field(
-        0.002, ge=0, description="the ready pose holds the tool tip this far above the "
-        "path's start (the simulated arms start there)")
+        READY_CLEARANCE_M, ge=0, description="the ready pose holds the tool tip this far "
+        "above the path's start (the simulated arms start at the default)")
     features_timeout_s: float = Field(
         1.0, gt=0, description="the four marks must be seen within this time of the first "
         "image, else `no_features`")
@@ -150,6 +151,9 @@ class CellConfig(_Model):
     controller: ControllerConfig = ControllerConfig()
     safety: SafetyConfig = SafetyConfig()
     health: HealthConfig = HealthConfig()
+    task: TaskConfig | None = Field(
+        None, description="the marks, path and contact force (base frame) for a cell "
+        "without a scenario; with both, this one is used (vfd_hal.task)")
 
 
 @dataclass

@@ -3,6 +3,13 @@
 The marks are darker than the surface; the laser stripes are brighter. A mark is a connected
 blob below `threshold` whose area lies in [min_area, max_area]; its feature is the blob's
 centroid (image moments m10/m00, m01/m00), in pixels.
+
+A laser ring that crosses a mark paints a bright stripe through it and would cut it in two
+(a silent no-op run in issue 8: a 0.05 m mark square put a mark under the rings, the
+controller never saw four marks). The dark mask is therefore closed (dilate, then erode)
+with a `bridge_px` square before the blobs are labelled: a stripe up to `bridge_px` − 1
+pixels wide no longer splits a mark, and the pixels it covered count to the mark, so its
+centroid is not pulled away from the stripe either.
 """
 
 from __future__ import annotations
@@ -13,16 +20,31 @@ import numpy as np
 
 def extract_marks(gray: np.ndarray, threshold: int = 32, min_area: int = 6,
                   max_area: int | None = None, reference: np.ndarray | None = None,
-                  border_px: int = 1) -> np.ndarray | None:
+                  border_px: int = 1, bridge_px: int = 5) -> np.ndarray | None:
     """Centroids (4×2, px) of the four marks, or None if not exactly four are found.
 
     With `reference` (4×2, e.g. the previous or desired features) the result is ordered to
     match it (nearest assignment over the 24 permutations); without, counter-clockwise
     (in image coordinates) starting from the top-left-most mark.
     """
+    keep = dark_blobs(gray, threshold, min_area, max_area, border_px, bridge_px)
+    if len(keep) < 4:
+        return None
+    pts = np.array([c for _, c in keep[:4]], dtype=np.float64)
+    if len(keep) > 4 and keep[4][0] > 0.5 * keep[3][0]:
+        return None  # ambiguous: a fifth blob as large as the marks
+    return order_like(pts, reference) if reference is not None else order_ccw(pts)
+
+
+def dark_blobs(gray: np.ndarray, threshold: int = 32, min_area: int = 6,
+               max_area: int | None = None, border_px: int = 1, bridge_px: int = 5
+               ) -> list[tuple[int, np.ndarray]]:
+    """(area, centroid) of the candidate marks, largest first (see `extract_marks`)."""
     if gray.ndim != 2:
         raise ValueError("extract_marks needs a single-channel image")
     mask = (gray < threshold).astype(np.uint8)
+    if bridge_px > 1:
+        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _square(bridge_px))
     n, labels, stats, centroids = cv2.connectedComponentsWithStats(mask, connectivity=8)
     h, w = gray.shape
     max_area = max_area if max_area is not None else (h * w) // 20
@@ -33,14 +55,19 @@ def extract_marks(gray: np.ndarray, threshold: int = 32, min_area: int = 6,
             continue
         if x < border_px or y < border_px or x + bw > w - border_px or y + bh > h - border_px:
             continue  # a mark cut by the border has a biased centroid
-        keep.append((area, centroids[i]))
-    if len(keep) < 4:
-        return None
+        keep.append((int(area), centroids[i]))
     keep.sort(key=lambda a: -a[0])
-    pts = np.array([c for _, c in keep[:4]], dtype=np.float64)
-    if len(keep) > 4 and keep[4][0] > 0.5 * keep[3][0]:
-        return None  # ambiguous: a fifth blob as large as the marks
-    return order_like(pts, reference) if reference is not None else order_ccw(pts)
+    return keep
+
+
+_KERNELS: dict[int, np.ndarray] = {}
+
+
+def _square(n: int) -> np.ndarray:
+    k = _KERNELS.get(n)
+    if k is None:
+        k = _KERNELS[n] = np.ones((n, n), np.uint8)
+    return k
 
 
 def order_ccw(pts: np.ndarray) -> np.ndarray:

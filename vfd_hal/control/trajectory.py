@@ -1,9 +1,9 @@
 """Desired image trajectory s_d(t) of the four marks (paper §II: γ(t) → s_d(t)).
 
 The planned 3-D trajectory is the tool tip sliding along a path on the surface with the
-tool perpendicular to the base plane; the camera rides on the tool (`T_tool_cam`), so the
-desired features are the marks projected from the planned camera pose at time t.
-∂s_d/∂t is a central difference over `dt_s`.
+tool perpendicular to it (`vfd_hal.task.Task.tool_pose` plans it from the task); the camera
+rides on the tool (`T_tool_cam`), so the desired features are the marks projected from the
+planned camera pose at time t. ∂s_d/∂t is a central difference over `dt_s`.
 """
 
 from __future__ import annotations
@@ -33,19 +33,27 @@ def project(K: np.ndarray, T_world_cam: np.ndarray, points_world: np.ndarray) ->
 
 
 class ImageTrajectory:
-    """s_d(t) and ∂s_d/∂t for marks at `marks_world` (4×3) seen along a planned path."""
+    """s_d(t) and ∂s_d/∂t for marks at `marks_world` (4×3) seen along a planned path.
+
+    `tool_pose(t)` gives the planned 4×4 world pose of the tool, or a 2-vector: the tip on
+    the base plane, the tool pointing down (`tool_pose_on_plane`)."""
 
     def __init__(self, K: np.ndarray, marks_world: np.ndarray,
-                 tool_xy: Callable[[float], np.ndarray], T_tool_cam: np.ndarray,
+                 tool_pose: Callable[[float], np.ndarray], T_tool_cam: np.ndarray,
                  dt_s: float = 1e-3) -> None:
         self.K = np.asarray(K, dtype=np.float64)
         self.marks_world = np.asarray(marks_world, dtype=np.float64)
-        self.tool_xy = tool_xy
+        self._tool_pose = tool_pose
         self.T_tool_cam = np.asarray(T_tool_cam, dtype=np.float64)
         self.dt_s = dt_s
 
+    def tool_pose(self, t: float) -> np.ndarray:
+        """The planned 4×4 world pose of the tool at time t."""
+        T = np.asarray(self._tool_pose(t), dtype=np.float64)
+        return tool_pose_on_plane(T) if T.shape == (2,) else T
+
     def camera_pose(self, t: float) -> np.ndarray:
-        return tool_pose_on_plane(self.tool_xy(t)) @ self.T_tool_cam
+        return self.tool_pose(t) @ self.T_tool_cam
 
     def s_d(self, t: float) -> np.ndarray:
         return project(self.K, self.camera_pose(t), self.marks_world)

@@ -60,7 +60,8 @@ class ControlConfig(BaseModel):
 
     lambda_v: float = Field(1.0, gt=0, description="visual gain λ_V (1/s)")
     lambda_f: float = Field(0.002, ge=0, description="force gain λ_F (m/s per N)")
-    force_desired_n: float = Field(10.0, description="desired contact force F_d (N)")
+    force_desired_n: float | None = Field(
+        None, gt=0, description="desired contact force F_d (N); None: the task's")
     max_linear_mps: float = Field(0.1, gt=0, description="limit on |v| (m/s)")
     max_angular_rps: float = Field(0.5, gt=0, description="limit on |ω| (rad/s)")
     feature_depth_m: float = Field(0.3, gt=0, description="depth estimate Z when none is given")
@@ -87,11 +88,15 @@ class ControlOutput:
 class VisualForceController:
     """Eqs. 1–3 of the paper for N ≥ 4 point features (the paper uses four grey marks)."""
 
-    def __init__(self, config: ControlConfig | None = None, K=None) -> None:
+    def __init__(self, config: ControlConfig | None = None, K=None,
+                 force_desired_n: float | None = None) -> None:
         if K is None:
             raise ValueError("VisualForceController: camera matrix K is required")
         self.config = config or ControlConfig()
         self.K = check_intrinsics(K)
+        # F_d: the config's if it sets one, else the task's (the contact force it asks for)
+        self.force_desired_n = (self.config.force_desired_n
+                                if self.config.force_desired_n is not None else force_desired_n)
 
     def compute(self, s_px, s_d_px, ds_d_dt_px=None, Z=None, force_n: float | None = None,
                 normal_cam=None) -> np.ndarray:
@@ -144,11 +149,14 @@ class VisualForceController:
             raise ValueError("compute: give both normal_cam and force_n (contact) or neither "
                              f"(free motion); got normal_cam={normal_cam}, force_n={force_n}")
         else:
+            if self.force_desired_n is None:
+                raise ValueError("compute: no desired force F_d (give force_desired_n in the "
+                                 "config or to the controller)")
             n = self._unit_normal(normal_cam)
             f = float(force_n)
             if not np.isfinite(f):
                 raise ValueError(f"force_n: not finite ({force_n})")
-            v_force = -cfg.lambda_f * (f - cfg.force_desired_n) * n     # eq. 3, v_F
+            v_force = -cfg.lambda_f * (f - self.force_desired_n) * n     # eq. 3, v_F
             lin = self._tangential(v_vis[:3], n) + v_force               # eq. 3, v_I + v_F
             ang = v_vis[3:].copy() if cfg.rotation == "visual" else np.zeros(3)
             if cfg.align_gain > 0:

@@ -17,17 +17,20 @@ import math
 import numpy as np
 
 from vfd_hal.calibration import Calibration
-from vfd_hal.control.features import extract_marks
+from vfd_hal.config import HealthConfig
+from vfd_hal.control.features import dark_blobs, extract_marks
 from vfd_hal.control.trajectory import ImageTrajectory
 from vfd_hal.control.visual_force import VisualForceController
 from vfd_hal.fusion.force import ForceJumpDetector
 from vfd_hal.fusion.gate import FusionGate
 from vfd_hal.fusion.light import LightConfig, StructuredLightDetector
 from vfd_hal.fusion.tracking import LineTracker
-from vfd_hal.messages import CameraInfo, DetectionEvent, GlrSample, LineObservation
+from vfd_hal.health import HealthMonitor
+from vfd_hal.messages import CameraInfo, DetectionEvent, GlrSample, LineObservation, RunEvent
 from vfd_hal.runtime.node import Inbox, Node
+from vfd_hal.task import Task
 from vfd_hal.transport import key
-from vfd_hal.types import Header, Image, Pose, Twist, Wrench
+from vfd_hal.types import Header, Image, LaserState, Pose, Twist, Wrench
 
 
 def cell_light_config(cfg: LightConfig, geometry: Calibration) -> LightConfig:
@@ -46,47 +49,74 @@ def contact_force(w: Wrench) -> float:
     return -float(w.force[2])
 
 
-class PlannerMixin:
-    """What the controller and the detector share: the camera, wrench and pose inputs, and
-    s_d(t), built lazily once the camera intrinsics are known (from `camera/info`)."""
+def _px(points) -> str:
+    """Pixel points for a message: (u, v) rounded."""
+    return ", ".join(f"({p[0]:.0f}, {p[1]:.0f})" for p in np.asarray(points).reshape(-1, 2))
 
-    def _init_planner(self, make_trajectory, geometry: Calibration) -> None:
-        self._make_trajectory = make_trajectory
+
+class PlannerMixin:
+    """What the controller and the detector share: the camera, wrench and pose inputs, the
+    task, and s_d(t), built once the camera intrinsics are known (from `camera/info`)."""
+
+    def _init_planner(self, task: Task, geometry: Calibration,
+                      health: HealthConfig | None) -> None:
+        self.task = task
         self.geometry = geometry
         self.T_tool_cam = geometry.T_tool_camera()
         self.trajectory: ImageTrajectory | None = None
+        self.image_size: tuple[int, int] | None = None
         self.info_inbox = Inbox()
         self.image_inbox, self.wrench_inbox, self.pose_inbox = Inbox(), Inbox(), Inbox()
+        self.health = HealthMonitor(self.name, health or HealthConfig())
 
     def _subscribe_inputs(self, bus, cell: str) -> None:
         bus.subscribe(key(cell, "ft", "wrench"), Wrench, self.wrench_inbox.put)
         bus.subscribe(key(cell, "camera", "image"), Image, self.image_inbox.put)
         bus.subscribe(key(cell, "camera", "info"), CameraInfo, self.info_inbox.put)
         bus.subscribe(key(cell, "arm", "pose"), Pose, self.pose_inbox.put)
+        self.events_pub = bus.publisher(key(cell, self.name, "events"), RunEvent)
+
+    def _report(self, event: RunEvent | None) -> None:
+        if event is not None:
+            self.events_pub.put(event)
 
     def _update_planner(self, t: float) -> None:
         info: CameraInfo | None = self.info_inbox.latest(t)
         if info is not None and self.trajectory is None:
             cam = self.geometry.camera  # a calibration beats what the camera reports
-            K = (cam.scaled_to(info.intrinsics.width, info.intrinsics.height).matrix()
-                 if cam is not None else info.intrinsics.matrix())
-            self.trajectory = self._make_trajectory(K)
+            w, h = info.intrinsics.width, info.intrinsics.height
+            K = cam.scaled_to(w, h).matrix() if cam is not None else info.intrinsics.matrix()
+            self.trajectory = self.task.trajectory(K, self.T_tool_cam)
+            self.image_size = (w, h)
 
 
 class ControllerNode(Node, PlannerMixin):
+    """The visual-force loop, and the health of the run as the loop needs it: the marks in
+    view (pre-flight: they fit the image all along the path; then they are seen), contact
+    reached and kept, the tool on its path (`vfd_hal.health`)."""
+
     name = "controller"
 
-    def __init__(self, cell: str, cfg, make_trajectory, geometry: Calibration) -> None:
+    def __init__(self, cell: str, cfg, task: Task, geometry: Calibration,
+                 health: HealthConfig | None = None) -> None:
         super().__init__(cfg.rate_hz)
         self.cell, self.cfg = cell, cfg
-        self._init_planner(make_trajectory, geometry)
+        self._init_planner(task, geometry, health)
         # the force loop pushes along the tool axis, expressed in the camera frame
         self.normal_cam = self.T_tool_cam[:3, :3].T @ np.array([0.0, 0.0, 1.0])
         self.law: VisualForceController | None = None
         self.s: np.ndarray | None = None
         self.pose: Pose | None = None
         self.force_n = 0.0
+        self.max_force_n = 0.0
+        self._view_checked = False
+        self._last_gray: np.ndarray | None = None
         self._seq = 0
+
+    @property
+    def force_desired_n(self) -> float:
+        f = self.cfg.control.force_desired_n
+        return float(f if f is not None else self.task.contact_force_n)
 
     def setup(self, bus, clock) -> None:
         super().setup(bus, clock)
@@ -101,20 +131,38 @@ class ControllerNode(Node, PlannerMixin):
         wrenches = self.wrench_inbox.drain(t)
         if wrenches:  # mean over the samples since the last step: less noise in the loop
             self.force_n = float(np.mean([contact_force(w) for w in wrenches]))
+            self.max_force_n = max(self.max_force_n, self.force_n)
         img = self.image_inbox.latest(t)
         traj = self.trajectory
+        if self.health.failed:
+            return self._hold(t)
         if traj is None or self.pose is None:
             return  # nothing to command yet: the arm's watchdog holds it
+        if not self._view_checked:
+            self._view_checked = True
+            self._check_view(t, traj)
+            if self.health.failed:
+                return self._hold(t)
         if self.law is None:
-            self.law = VisualForceController(self.cfg.control, traj.K)
+            self.law = VisualForceController(self.cfg.control, traj.K, self.force_desired_n)
         s_d = traj.s_d(t)
         if img is not None:
+            self._last_gray = img.data
             s = extract_marks(img.data, self.cfg.feature_threshold,
                               reference=self.s if self.s is not None else s_d)
             if s is not None:  # marks not all seen: keep the last features
                 self.s = s
-        if self.s is None:
+            self._report(self.health.update("features", t, s is not None, {
+                "features": lambda: f"four marks at {_px(self.s)} px",
+                "no_features": lambda: self._features_detail(s_d),
+                "features_lost": lambda: self._features_detail(s_d)}))
+        if self.health.failed:
+            return self._hold(t)
+        if self.s is None or not self.health.watch("features").acquired:
             return
+        self._watch_contact_and_path(t)
+        if self.health.failed:
+            return self._hold(t)
         R_base_tool = self.pose.rotation_matrix()
         twist = self.law.compute(self.s, s_d, traj.ds_d(t), traj.depths(t), self.force_n,
                                  self.normal_cam)
@@ -125,19 +173,87 @@ class ControllerNode(Node, PlannerMixin):
         self._seq += 1
         self.pub.put(Twist(v_tip, w_cam, Header(t, self._seq, "base")))
 
+    def _hold(self, t: float) -> None:
+        """After a fatal event: command zero velocity (the arm stops now, not at its
+        watchdog) until the runner ends the run."""
+        self._seq += 1
+        self.pub.put(Twist(np.zeros(3), np.zeros(3), Header(t, self._seq, "base")))
+
+    # -- health ----------------------------------------------------------------------------
+    def _check_view(self, t: float, traj: ImageTrajectory) -> None:
+        """Pre-flight: the marks must fit the image, whole, from the ready pose and all along
+        the planned path; a layout that does not cannot work."""
+        w, h = self.image_size
+        hc = self.health.config
+        problems = self.task.view_problems(traj.K, w, h, self.T_tool_cam,
+                                           hc.ready_clearance_m, hc.view_margin_px)
+        if problems:
+            self._report(self.health.emit(
+                t, "no_features", "pre-flight: the marks do not fit the camera's view "
+                f"(fx {traj.K[0, 0]:.0f} px, {w}×{h}) for the task's {self.task.describe()}: "
+                + "; ".join(problems) + ". Move the marks or the path, or use a shorter path "
+                "(the camera rides on the tool).", "fatal"))
+
+    def _features_detail(self, s_d: np.ndarray) -> str:
+        thr = self.cfg.feature_threshold
+        seen = "no image"
+        if self._last_gray is not None:
+            blobs = dark_blobs(self._last_gray, thr)
+            seen = (f"the last image has {len(blobs)} dark blob(s)"
+                    + (f" at {_px([c for _, c in blobs[:6]])} px (areas "
+                       f"{', '.join(str(a) for a, _ in blobs[:6])} px)" if blobs else "")
+                    + f", its darkest pixel is {int(self._last_gray.min())}")
+        return (f"expected four dark marks (grey < {thr}, controller.feature_threshold) near "
+                f"{_px(s_d)} px; {seen}")
+
+    def _tool_world(self) -> np.ndarray:
+        T = self.task.T_world_base
+        return T[:3, :3] @ self.pose.position + T[:3, 3]
+
+    def _watch_contact_and_path(self, t: float) -> None:
+        hc, F_d = self.health.config, self.force_desired_n
+        watch = self.health.watch("contact")
+        frac = hc.contact_lost_fraction if watch.acquired else hc.contact_fraction
+        p = self._tool_world()
+
+        def where() -> str:
+            return f"tool at ({p[0]:.4f}, {p[1]:.4f}, {p[2]:.4f}) m (world)"
+
+        self._report(self.health.update("contact", t, self.force_n >= frac * F_d, {
+            "contact": lambda: f"{self.force_n:.1f} N (F_d = {F_d:g} N), {where()}",
+            "no_contact": lambda: (
+                f"the force stayed below {frac * F_d:.1f} N ({frac:g} × F_d = {F_d:g} N; "
+                f"largest {self.max_force_n:.2f} N) while the loop pushed from the ready pose; "
+                f"{where()}, the path starts at ({self.task.start_m[0]:.4f}, "
+                f"{self.task.start_m[1]:.4f}, {self.task.start_m[2]:.4f}) m: is the surface "
+                f"there, within reach, and the F/T sensor reading?"),
+            "contact_lost": lambda: (
+                f"the force is {self.force_n:.2f} N < {frac * F_d:.1f} N ({frac:g} × F_d), "
+                f"{where()}")}))
+        plan = self.task.tip(t)
+        err = float(np.hypot(*(p[:2] - plan[:2])))
+        self._report(self.health.path_error(t, err, lambda: (
+            f"the tool stayed more than {1e3 * hc.path_error_m:g} mm from its planned "
+            f"position for {hc.path_error_s:g} s: {1e3 * err:.1f} mm at t = {t:.2f} s, "
+            f"{where()}, planned ({plan[0]:.4f}, {plan[1]:.4f}) m; the arm cannot follow the "
+            f"path (out of reach or at a joint limit?)")))
+
 
 class DetectorNode(Node, PlannerMixin):
+    """Fusion (paper §III–V), and the rings' health: with the laser on they must be seen
+    (`no_rings` otherwise)."""
+
     name = "detector"
 
-    def __init__(self, cell: str, cfg, make_trajectory, camera_rate_hz: float,
-                 base_to_world: np.ndarray, feature_threshold: int,
-                 geometry: Calibration) -> None:
+    def __init__(self, cell: str, cfg, task: Task, camera_rate_hz: float,
+                 feature_threshold: int, geometry: Calibration,
+                 health: HealthConfig | None = None) -> None:
         super().__init__(cfg.rate_hz)
         self.feature_threshold = feature_threshold
         self.cell, self.cfg = cell, cfg
-        self._init_planner(make_trajectory, geometry)
+        self._init_planner(task, geometry, health)
         self.camera_dt = 1.0 / camera_rate_hz
-        self.base_to_world = base_to_world
+        self.base_to_world = task.T_world_base
         self.force = ForceJumpDetector(cfg.force)
         self.light = StructuredLightDetector(cell_light_config(cfg.light, geometry))
         self.gate = FusionGate(cfg.gate)
@@ -149,6 +265,8 @@ class DetectorNode(Node, PlannerMixin):
         self.s: np.ndarray | None = None
         self._pose_t: list[float] = []
         self._pose_p: list[np.ndarray] = []
+        self.laser_inbox = Inbox()
+        self.laser_on = False
         self.last_image: np.ndarray | None = None
         self.last_detection_frame: tuple[np.ndarray, object] | None = None
         self._seq = 0
@@ -157,6 +275,7 @@ class DetectorNode(Node, PlannerMixin):
         super().setup(bus, clock)
         c = self.cell
         self._subscribe_inputs(bus, c)
+        bus.subscribe(key(c, "laser", "state"), LaserState, self.laser_inbox.put)
         self.glr_pub = bus.publisher(key(c, "detector", "glr"), GlrSample)
         self.line_pub = bus.publisher(key(c, "detector", "line"), LineObservation)
         self.event_pub = bus.publisher(key(c, "detector", "event"), DetectionEvent)
@@ -173,6 +292,9 @@ class DetectorNode(Node, PlannerMixin):
                         else self.trajectory.contact_point_px())
             self.tracker = LineTracker(self.trajectory.K)
             self.light.set_camera(self.trajectory.K)
+        laser = self.laser_inbox.latest(t)
+        if laser is not None:
+            self.laser_on = bool(laser.on)
         for pose in self.pose_inbox.drain(t):
             p = self.base_to_world[:3, :3] @ pose.position + self.base_to_world[:3, 3]
             self._pose_t.append(pose.header.stamp)
@@ -192,6 +314,11 @@ class DetectorNode(Node, PlannerMixin):
                           reference=prev_s if prev_s is not None else traj.s_d(t))
         result = self.light.detect(img.data)
         self.last_image = img.data
+        if self.laser_on:
+            self._report(self.health.update("rings", t, bool(result.polylines), {
+                "rings": lambda: f"{len(result.polylines)} ring contour(s) in view",
+                "no_rings": lambda: self._rings_detail(img.data),
+                "rings_lost": lambda: self._rings_detail(img.data)}))
         if result.lines:
             best = max(result.lines, key=lambda ln: ln.n_points)
             self.line = (np.asarray(best.p1, float), np.asarray(best.p2, float))
@@ -212,6 +339,14 @@ class DetectorNode(Node, PlannerMixin):
         if self.cfg.tracking == "desired" and self.line is not None and self.s is not None:
             # the paper's prediction (eq. 10): G_k from s_k to the next desired features
             self._predicted = self._move_line(self.line, self.s, traj.s_d(t + self.camera_dt))
+
+    def _rings_detail(self, gray: np.ndarray) -> str:
+        thr = self.light.config.threshold
+        return (f"the laser is on but the image has no ring contour brighter than {thr} "
+                f"(detector.light.threshold) and longer than "
+                f"{self.light.config.min_contour_px} px; its brightest pixel is "
+                f"{int(gray.max())}: check the laser's aim and power, the camera's exposure "
+                f"and the threshold")
 
     def _move_line(self, line, s_from: np.ndarray, s_to: np.ndarray):
         """The line moved by the camera motion that takes the features s_from to s_to."""
