@@ -24,7 +24,6 @@ from pydantic import ValidationError
 
 from vfd_hal import registry
 from vfd_hal.config import LoadedConfig
-from vfd_hal.control.trajectory import ImageTrajectory
 from vfd_hal.device import DeviceContext
 from vfd_hal.errors import ConfigError
 from vfd_hal.messages import DetectionEvent, GlrSample, LineObservation
@@ -131,10 +130,11 @@ class CellRun:
         if duration_s is None:
             duration_s = cfg.duration_s
         if duration_s is None:
-            if self.scenario is None:
-                raise ConfigError("no duration: give --duration or `duration_s:`, or a scenario",
-                                  file=str(loaded.path))
-            duration_s = round(self.scenario.path_duration_s + 0.5, 3)
+            if cfg.task is None and self.scenario is None:
+                raise ConfigError("no duration: give --duration or `duration_s:`, a scenario "
+                                  "or a task", file=str(loaded.path))
+            duration_s = round((cfg.task.task().duration_s if cfg.task is not None
+                                else self.scenario.path_duration_s) + 0.5, 3)
         self.duration_s = float(duration_s)
         self.clock = SimClock() if cfg.clock == "sim" else WallClock()
         for name in (only_node,) + tuple(remote):
@@ -184,19 +184,15 @@ class CellRun:
             return name == self.only_node
         return name not in self.remote
 
-    def _trajectory_factory(self):
-        sc = self.scenario
-        if sc is None:
+    def _task(self):
+        from vfd_hal.task import task_of
+
+        task = task_of(self.loaded)
+        if task is None:
             raise ConfigError("the controller and detector need the task's marks and path: "
-                              "name a scenario file in the config (`scenario:`)",
+                              "name a scenario file (`scenario:`) or give a `task:` section",
                               file=str(self.loaded.path))
-        marks = sc.marks_world()
-        T_tool_cam = self.loaded.geometry.T_tool_camera()
-
-        def make(K: np.ndarray) -> ImageTrajectory:
-            return ImageTrajectory(K, marks, sc.tool_xy, T_tool_cam)
-
-        return make
+        return task
 
     def _base_to_world(self) -> np.ndarray:
         T = np.eye(4)
@@ -233,13 +229,12 @@ class CellRun:
                                      safety=ArmSafety.from_config(cfg.safety),
                                      estop_stream=cfg.safety.estop_key)
         if self._hosted("detector"):
-            made["detector"] = DetectorNode(c, cfg.detector, self._trajectory_factory(),
-                                            devs.camera.rate_hz, self._base_to_world(),
+            made["detector"] = DetectorNode(c, cfg.detector, self._task(), devs.camera.rate_hz,
                                             cfg.controller.feature_threshold,
-                                            self.loaded.geometry)
+                                            self.loaded.geometry, cfg.health)
         if self._hosted("controller"):
-            made["controller"] = ControllerNode(c, cfg.controller, self._trajectory_factory(),
-                                                self.loaded.geometry)
+            made["controller"] = ControllerNode(c, cfg.controller, self._task(),
+                                                self.loaded.geometry, cfg.health)
         self.nodes = {n: made[n] for n in NODE_ORDER if n in made}
         for node in self.nodes.values():
             node.setup(self.bus, self.clock)
