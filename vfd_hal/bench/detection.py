@@ -200,12 +200,14 @@ def metrics(ev: dict) -> dict[str, Any]:
     ({tp, fp, fn, localization_error_mm, delay_ms}, as in the runner's summary)."""
     tp, fp, fn = int(ev["tp"]), int(ev["fp"]), int(ev["fn"])
     err, delay = list(ev["localization_error_mm"]), list(ev["delay_ms"])
+    alarm = list(ev.get("alarm_delay_ms", []))
     return {"tp": tp, "fp": fp, "fn": fn,
             "precision": _ratio(tp, tp + fp), "recall": _ratio(tp, tp + fn),
             "localization_error_mm": {"median": _median(err),
                                       "max": round(max(err), 3) if err else None,
                                       "values": err},
-            "delay_ms": {"median": _median(delay), "values": delay}}
+            "delay_ms": {"median": _median(delay), "values": delay},
+            "alarm_delay_ms": {"median": _median(alarm), "values": alarm}}
 
 
 def score(row: dict) -> dict[str, Any]:
@@ -231,13 +233,14 @@ def overall(entries: list[dict]) -> dict[str, Any]:
         "failed": [e["name"] for e in entries if e["status"] != "ok"],
         "pooled": len(scored)}
     for p in PATHS:
-        ev = {"tp": 0, "fp": 0, "fn": 0, "localization_error_mm": [], "delay_ms": []}
+        ev = {"tp": 0, "fp": 0, "fn": 0, "localization_error_mm": [], "delay_ms": [],
+              "alarm_delay_ms": []}
         for e in scored:
             m = e[p]
             for k in ("tp", "fp", "fn"):
                 ev[k] += m[k]
-            ev["localization_error_mm"] += m["localization_error_mm"]["values"]
-            ev["delay_ms"] += m["delay_ms"]["values"]
+            for k in ("localization_error_mm", "delay_ms", "alarm_delay_ms"):
+                ev[k] += m[k]["values"]
         out[p] = metrics(ev)
     return out
 
