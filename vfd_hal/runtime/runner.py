@@ -30,7 +30,7 @@ from vfd_hal.messages import DetectionEvent, GlrSample, LineObservation
 from vfd_hal.runtime.app_nodes import ControllerNode, DetectorNode
 from vfd_hal.runtime.clock import SimClock, WallClock
 from vfd_hal.runtime.device_nodes import ArmNode, CameraNode, FtNode, LaserNode
-from vfd_hal.runtime.evaluation import evaluate
+from vfd_hal.runtime.evaluation import actual_crossings, evaluate
 from vfd_hal.runtime.node import Node
 from vfd_hal.runtime.safety import ArmSafety
 from vfd_hal.runtime.scheduler import Scheduler
@@ -344,7 +344,7 @@ class CellRun:
         truth = self.scenario.ground_truth() if self.scenario is not None else []
 
         def ev(kind: str) -> list[dict]:
-            return [{"t_s": round(e.t_s, 6),
+            return [{"t_s": round(e.t_s, 6), "alarm_t_s": round(e.header.stamp, 6),
                      "position_m": [round(float(x), 6) for x in e.position],
                      "glr": round(e.glr, 3),
                      "jump_n": round(float(e.jump[-1]), 4) if len(e.jump) else None,
@@ -354,6 +354,8 @@ class CellRun:
 
         fused, force_only = ev("fused"), ev("force_only")
         match_mm = self.scenario.match_distance_mm if self.scenario is not None else 10.0
+        crossings = (actual_crossings(self.scenario, rec.path, self._base_to_world())
+                     if self.scenario is not None else None)
         failure = self.scheduler.failure
         arm = self.nodes.get("arm")
         summary: dict[str, Any] = {
@@ -367,8 +369,9 @@ class CellRun:
             "force_only_alarms": force_only,
             "evaluation": {
                 "match_distance_mm": match_mm,
-                "fused": evaluate(fused, truth, match_mm),
-                "force_only": evaluate(force_only, truth, match_mm),
+                "crossing_t_s": crossings,
+                "fused": evaluate(fused, truth, match_mm, crossings),
+                "force_only": evaluate(force_only, truth, match_mm, crossings),
             },
             "lines": {"detected": sum(1 for m in rec.lines if m.kind == "detected"),
                       "tracked": sum(1 for m in rec.lines if m.kind == "tracked")},
