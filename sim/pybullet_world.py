@@ -200,7 +200,11 @@ class PyBulletWorld:
         mid = (np.asarray(sc.path.start_m) + np.asarray(sc.path.end_m)) / 2
         p0 = np.asarray(surf.point, dtype=np.float64)
         foot = np.array([*(p0 + float((mid - p0) @ d2) * d2), 0.0])
-        R_line = np.column_stack([nrm, d, z])  # box frame: x across the line, y along it
+        # box frame: x along the line, y across it towards the raised/tilted side, z up; a
+        # proper rotation (det +1): the frame [across, along, up] is a reflection, which a
+        # quaternion cannot hold (it came out as the identity: every line along world y,
+        # every crease a flat box in mid-air)
+        R_line = np.column_stack([d, nrm, z])
 
         def box(center: np.ndarray, R: np.ndarray, half: tuple[float, float, float]) -> int:
             shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=list(half),
@@ -212,17 +216,17 @@ class PyBulletWorld:
         if kind == "flat":
             ids = [box(foot - H * z, R_line, (E, E, H))]
         else:
-            ids = [box(foot - E / 2 * nrm - H * z, R_line, (E / 2, E, H))]
+            ids = [box(foot - E / 2 * nrm - H * z, R_line, (E, E / 2, H))]
             if kind == "step":
                 h = surf.height_m
-                ids.append(box(foot + E / 2 * nrm + (h - H) * z, R_line, (E / 2, E, H)))
+                ids.append(box(foot + E / 2 * nrm + (h - H) * z, R_line, (E, E / 2, H)))
             else:  # crease: tilted about the line; the top face starts at the line
                 a = surf.angle_rad
                 ex = math.cos(a) * nrm + math.sin(a) * z      # up the slope
                 ez = -math.sin(a) * nrm + math.cos(a) * z     # the tilted face's normal
                 half_len = E / 2 / math.cos(a)
-                ids.append(box(foot + half_len * ex - H * ez, np.column_stack([ex, d, ez]),
-                               (half_len, E, H)))
+                ids.append(box(foot + half_len * ex - H * ez, np.column_stack([d, ex, ez]),
+                               (E, half_len, H)))
         k = sc.surface.stiffness_n_per_m
         c = sc.surface.damping_n_s_per_m or MIN_CONTACT_DAMPING
         for b in ids:
