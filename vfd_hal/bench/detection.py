@@ -25,6 +25,7 @@ import dataclasses
 import json
 import statistics
 import sys
+import tempfile
 import time
 import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -43,8 +44,18 @@ PATHS = ("fused", "force_only")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--suite", type=Path, default=DEFAULT_SUITE,
-                   help="folder of scenario YAML files (default: configs/scenarios/suite)")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--suite", type=Path, default=None,
+                     help="folder of scenario YAML files (default: configs/scenarios/suite)")
+    src.add_argument("--random", type=int, default=None, metavar="N",
+                     help="draw N scenarios from the documented ranges instead "
+                          "(vfd_hal.bench.random_suite; docs/benchmarks.md)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="with --random: the suite's seed (scenario i of a seed is the same "
+                        "whatever N)")
+    p.add_argument("--write", type=Path, default=None, metavar="DIR",
+                   help="with --random: write the drawn scenario files here (default: a "
+                        "temporary folder), to re-run one by hand with `vfd run` or --suite")
     p.add_argument("--backend", choices=sorted(BACKEND_CONFIGS), default="mock",
                    help="mock → configs/mock.yaml, pybullet → configs/sim.yaml")
     p.add_argument("--config", type=Path, default=None,
@@ -93,13 +104,24 @@ def run_scenario(config_path: str, scenario_path: str, index: int = 0) -> dict[s
         loaded = load_config(config_path)
         # a cell name of its own keeps concurrent runs apart should the transport connect
         loaded = with_scenario(loaded, scenario_path, cell=f"{loaded.model.cell}-bench{index}")
-        summary = CellRun(loaded, progress=False).run()
+        cell = CellRun(loaded, progress=False)
+        summary = cell.run()
     except Exception as exc:  # noqa: BLE001 - one broken scenario must not stop the suite
         row.update(kind=row.get("kind", "?"), status="error", fault=f"{type(exc).__name__}: "
                    f"{exc}", traceback=traceback.format_exc(limit=3), summary=None,
                    wall_time_s=round(time.perf_counter() - t0, 3))
         return row
-    row.update(status=summary["status"], fault=summary["fault"], summary=summary,
+    events = summary.get("events")
+    if events is None:  # a runner that does not list the nodes' health events yet
+        events = [{"t_s": round(e.header.stamp, 6), "source": e.source, "kind": e.kind,
+                   "severity": e.severity, "detail": e.detail}
+                  for n in ("controller", "detector") if n in cell.nodes
+                  for e in cell.nodes[n].health.events]
+    status, fault = summary["status"], summary["fault"]
+    fatal = next((e for e in events if e["severity"] == "fatal"), None)
+    if status == "ok" and fatal is not None:  # a run that could not work is never ok
+        status, fault = fatal["kind"], fatal["detail"]
+    row.update(status=status, fault=fault, summary=summary, events=events,
                wall_time_s=round(time.perf_counter() - t0, 3))
     return row
 
@@ -301,18 +323,46 @@ def run(args: argparse.Namespace) -> int:
     if args.jobs < 1:
         print("vfd bench detection: --jobs must be ≥ 1", file=sys.stderr)
         return 2
+    if args.random is not None and args.random < 1:
+        print("vfd bench detection: --random must be ≥ 1", file=sys.stderr)
+        return 2
+    if args.random is None and args.write is not None:
+        print("vfd bench detection: --write needs --random", file=sys.stderr)
+        return 2
+    tmp = None
     try:
-        files = suite_files(args.suite)
-        load_config(config)  # fail early on a broken cell config, before any run
+        loaded = load_config(config)  # fail early on a broken cell config, before any run
+        if args.random is not None:
+            from vfd_hal.bench import random_suite
+
+            folder = args.write
+            if folder is None:
+                tmp = tempfile.TemporaryDirectory(prefix="vfd-random-")
+                folder = Path(tmp.name)
+            K, w, h = random_suite.cell_camera(loaded)
+            files = random_suite.write_suite(folder, args.random, args.seed, K, w, h,
+                                             loaded.geometry.T_tool_camera())
+            suite, source = folder, (f"random suite seed {args.seed} ("
+                                     f"{random_suite.describe_ranges()})")
+        else:
+            suite = args.suite or DEFAULT_SUITE
+            files, source = suite_files(suite), str(suite)
     except Exception as exc:  # noqa: BLE001 - a usage error, reported in one line
         print(f"vfd bench detection: {exc}", file=sys.stderr)
         return 2
-    print(f"vfd bench detection: {len(files)} scenarios from {args.suite}, backend "
+    print(f"vfd bench detection: {len(files)} scenarios from {source}, backend "
           f"{args.backend}, {args.jobs} job(s)", file=sys.stderr)
     t0 = time.perf_counter()
-    rows = run_suite(config, files, args.jobs, ProgressBar(len(files)))
-    doc = report(rows, backend=args.backend, config=config, suite=args.suite, jobs=args.jobs,
+    try:
+        rows = run_suite(config, files, args.jobs, ProgressBar(len(files)))
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    doc = report(rows, backend=args.backend, config=config, suite=suite, jobs=args.jobs,
                  wall_s=time.perf_counter() - t0)
+    if args.random is not None:
+        doc["random"] = {"n": args.random, "seed": args.seed,
+                         "written": str(args.write) if args.write is not None else None}
     if args.summaries is not None:
         args.summaries.mkdir(parents=True, exist_ok=True)
         for f, r in zip(files, rows, strict=True):
