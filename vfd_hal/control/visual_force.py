@@ -12,6 +12,11 @@ Force loop (eq. 3, first line)::
 
     v_F = −λ_F·(F − F_d)·n
 
+Out of contact (F < `approach_below_fraction`·F_d) the force term moves the tool towards the
+surface at no less than `approach_mps` (0 by default: eq. 3 alone): a guarded approach, so
+that a surface falling away faster than λ_F·F_d (a deep step down, a steep convex crease at
+speed) is caught up with instead of lost.
+
 Fusion (eq. 3, second line): the paper keeps the two visual translational components
 (vx, vy) and lifts them onto the tracked plane p = (p1, p2, −1, p4) with [[1,0],[0,1],[p1,p2]],
 i.e. vz = p1·vx + p2·vy: an oblique projection along the optical axis onto the tangent plane.
@@ -71,6 +76,10 @@ class ControlConfig(BaseModel):
     tangent_projection: Literal["orthogonal", "optical_axis"] = "orthogonal"
     rotation: Literal["visual", "none"] = "visual"
     align_gain: float = Field(0.0, ge=0, description="gain turning the optical axis onto n (1/s)")
+    approach_mps: float = Field(
+        0.0, ge=0, description="out of contact (F below approach_below_fraction·F_d) the tool "
+        "moves towards the surface at least this fast (m/s); 0: eq. 3 alone")
+    approach_below_fraction: float = Field(0.2, gt=0, le=1, description="see approach_mps")
 
 
 @dataclass(frozen=True, slots=True)
@@ -157,6 +166,10 @@ class VisualForceController:
             if not np.isfinite(f):
                 raise ValueError(f"force_n: not finite ({force_n})")
             v_force = -cfg.lambda_f * (f - self.force_desired_n) * n     # eq. 3, v_F
+            if cfg.approach_mps > 0 and f < cfg.approach_below_fraction * self.force_desired_n:
+                # a guarded approach: where the surface falls away (a step down, a convex
+                # crease) the P law alone closes the gap at only λ_F·F_d
+                v_force = max(float(v_force @ n), cfg.approach_mps) * n
             lin = self._tangential(v_vis[:3], n) + v_force               # eq. 3, v_I + v_F
             ang = v_vis[3:].copy() if cfg.rotation == "visual" else np.zeros(3)
             if cfg.align_gain > 0:

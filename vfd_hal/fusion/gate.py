@@ -72,6 +72,7 @@ class GateDecision:
     glr: float | None = None
     jump_time: float | None = None
     jump: float | None = None
+    crossing_t: float | None = None    # when the line was closest to p_c in the window (s)
 
     @property
     def rejected(self) -> bool:
@@ -160,13 +161,13 @@ class FusionGate:
         if cfg.use_jump_time and jump_time is not None and jump_time <= t:
             start = min(start, jump_time - cfg.time_tolerance_s)
         start = max(start, t - cfg.max_lookback_s)
-        closest = self._closest(start)
+        closest, t_closest = self._closest(start)
         detection = closest is not None and closest <= cfg.distance_px
         self.alarms += 1
         self.detections += int(detection)
         return GateDecision(t, detection, True, dist, near, closest,
                             _finite_or_none(getattr(alarm, "glr", None)), jump_time,
-                            _finite_or_none(getattr(alarm, "jump", None)))
+                            _finite_or_none(getattr(alarm, "jump", None)), t_closest)
 
     def _trim(self, t: float) -> None:
         # Keep one record older than the look-back: it holds the line state at the window start.
@@ -175,26 +176,36 @@ class FusionGate:
         while len(h) > 1 and h[1][0] <= horizon:
             h.popleft()
 
-    def _closest(self, start: float) -> float | None:
-        """Smallest p_c ↔ line distance over [start, now], crossings between updates → 0."""
+    def _closest(self, start: float) -> tuple[float | None, float | None]:
+        """Smallest p_c ↔ line distance over [start, now] and when it was reached; a
+        crossing between two line states counts as distance 0, at the time interpolated
+        between the two states' start times (the line held in between)."""
         recs = self._history
         times = [r[0] for r in recs]
         # The last record at or before `start` holds the line state at `start`.
         k = max(bisect.bisect_right(times, start) - 1, 0)
         best: float | None = None
+        best_t: float | None = None
+        state_t = recs[k][0]  # when the line took the state of the previous record
         for j in range(k, len(recs)):
-            _, dist, signed, inside = recs[j]
+            t_j, dist, signed, inside = recs[j]
+            if j > k and (dist != recs[j - 1][1] or signed != recs[j - 1][2]):
+                prev_state_t, state_t = state_t, t_j
+            else:
+                prev_state_t = None
             if dist is None:
                 continue
-            best = dist if best is None else min(best, dist)
-            if j > k:
+            if best is None or dist < best:
+                best, best_t = dist, state_t
+            if j > k and prev_state_t is not None:
                 _, pdist, psigned, pinside = recs[j - 1]
                 # a crossing between two updates, not a line that turned through horizontal
                 # (where the orientation above flips) or was replaced by a far one
                 if (pdist is not None and pinside and inside and psigned * signed < 0
                         and abs(psigned) + abs(signed) <= self.config.max_crossing_px):
-                    return 0.0
-        return best
+                    a = abs(psigned) / (abs(psigned) + abs(signed))
+                    return 0.0, prev_state_t + a * (t_j - prev_state_t)
+        return best, best_t
 
 
 def _finite_or_none(x) -> float | None:
