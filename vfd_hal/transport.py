@@ -35,6 +35,8 @@ import ipaddress
 import itertools
 import json
 import logging
+import re
+import socket
 import struct
 import threading
 import weakref
@@ -43,16 +45,16 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import zenoh
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, model_validator
 
 from vfd_hal import codec
 from vfd_hal.errors import VfdError
+from vfd_hal.validation import FieldError
 
 log = logging.getLogger(__name__)
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 _ATTACHMENT = struct.Struct("<qQ")
-_LOCAL_PROTOCOLS = ("unixsock-stream", "unixpipe", "vsock")  # never leave the host
 _bus_ids = itertools.count(1)
 
 
@@ -83,68 +85,141 @@ def alive_key(cell: str, node: str) -> str:
 # --------------------------------------------------------------------------- config
 
 
-def _endpoint_is_local(endpoint: str) -> bool:
+# zenoh 1.x link protocols (zenoh-link's ALL_SUPPORTED_LINKS): those with <host>:<port>,
+# those local to the host, and those that reach another machine whatever their address.
+_IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+_HOST_PROTOCOLS = ("unixsock-stream", "unixpipe")
+_LEAVES = {"vsock": "vsock reaches virtual machines (VMADDR_CID_ANY is not loopback)",
+           "serial": "a serial line reaches another machine"}
+_OTHER_PROTOCOLS = tuple(_LEAVES)
+MAX_ENDPOINTS = 16
+
+
+def check_endpoint(endpoint: str, allow_remote: bool = False) -> str:
+    """`endpoint` if it is a well-formed zenoh endpoint this cell may use; else ValueError.
+
+    `<protocol>/<address>[?<metadata>][#<config>]`: the protocol one zenoh knows; for
+    tcp/udp/tls/quic/ws the address is `host:port` with a port in 1–65535 and, without
+    `allow_remote`, a loopback host (127.0.0.0/8, ::1, or `localhost` when it resolves only
+    to those); unixsock-stream and unixpipe name a local path; vsock and serial leave the
+    host, so they need `allow_remote`. Multicast addresses are refused always.
+    """
+    if not isinstance(endpoint, str) or not endpoint or len(endpoint) > 256 or \
+            any(c.isspace() or not c.isprintable() for c in endpoint):
+        raise ValueError(f"endpoint {endpoint!r} must be 1–256 printable characters, no spaces")
     proto, sep, rest = endpoint.partition("/")
-    if not sep or not rest:
+    address = rest.split("#", 1)[0].split("?", 1)[0]
+    if not sep or not address:
         raise ValueError(f"endpoint {endpoint!r} is not <protocol>/<address> "
                          "(e.g. tcp/127.0.0.1:7447)")
-    if proto in _LOCAL_PROTOCOLS:
-        return True
-    address = rest.split("?", 1)[0].split("#", 1)[0]
+    known = _IP_PROTOCOLS + _HOST_PROTOCOLS + _OTHER_PROTOCOLS
+    if proto not in known:
+        raise ValueError(f"endpoint {endpoint!r}: unknown protocol {proto!r} "
+                         f"(zenoh knows {', '.join(known)})")
+    if proto in _HOST_PROTOCOLS:
+        return endpoint
+    if proto in _OTHER_PROTOCOLS:
+        if not allow_remote:
+            raise ValueError(f"endpoint {endpoint!r}: {_LEAVES[proto]}; it needs "
+                             "`allow_remote: true`")
+        return endpoint
     host, colon, port = address.rpartition(":")
-    if not colon or not port.isdigit():
-        raise ValueError(f"endpoint {endpoint!r} has no port (e.g. tcp/127.0.0.1:7447)")
-    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
-    if host == "localhost":
-        return True
+    if not colon or not re.fullmatch(r"[0-9]{1,5}", port) or not host:
+        raise ValueError(f"endpoint {endpoint!r} has no port: {proto} needs <host>:<port> "
+                         "(e.g. tcp/127.0.0.1:7447)")
+    if not 1 <= int(port) <= 65535:
+        raise ValueError(f"endpoint {endpoint!r}: port {port} is not in 1–65535")
+    bracketed = host.startswith("[") and host.endswith("]")
+    host = host[1:-1] if bracketed else host
     try:
-        return ipaddress.ip_address(host).is_loopback
+        ip = ipaddress.ip_address(host)
     except ValueError:
-        return False  # a host name: could be anywhere
+        ip = None
+        if bracketed or not _HOSTNAME.match(host):
+            raise ValueError(f"endpoint {endpoint!r}: {host!r} is not an IP address or a "
+                             "host name") from None
+    else:
+        if ip.version == 6 and not bracketed:
+            raise ValueError(f"endpoint {endpoint!r}: write an IPv6 address in brackets, "
+                             f"e.g. {proto}/[{host}]:{port}")
+        if ip.is_multicast:
+            raise ValueError(f"endpoint {endpoint!r}: multicast addresses are not allowed")
+    if allow_remote:
+        return endpoint
+    if ip is not None and ip.is_loopback:
+        return endpoint
+    if ip is None and host.lower() == "localhost" and _resolves_to_loopback(host):
+        return endpoint
+    why = " (a host name other than localhost may resolve to any host)" if ip is None else ""
+    raise ValueError(f"endpoint {endpoint!r} is not loopback{why}; reaching other hosts "
+                     "needs `allow_remote: true`")
+
+
+_HOSTNAME = re.compile(r"^(?=.{1,253}$)[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?"
+                       r"(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*\.?$")
+
+
+def _resolves_to_loopback(host: str) -> bool:
+    """`localhost` is loopback by RFC 6761, unless /etc/hosts says otherwise."""
+    try:
+        infos = socket.getaddrinfo(host, None, proto=socket.IPPROTO_TCP)
+    except OSError:
+        return False
+    return bool(infos) and all(
+        ipaddress.ip_address(info[4][0].split("%", 1)[0]).is_loopback for info in infos)
 
 
 class TransportConfig(BaseModel):
     """The `transport:` section of a cell config.
 
-    `listen`/`connect` are zenoh endpoints. There is deliberately no key for scouting or
-    gossip: they are always off.
+    `listen`/`connect` are zenoh endpoints (`check_endpoint`). There is deliberately no key
+    for scouting or gossip: they are always off.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     mode: Literal["peer", "client"] = "peer"
-    listen: list[str] = Field(default_factory=list)
-    connect: list[str] = Field(default_factory=list)
-    allow_remote: bool = False
-
-    @field_validator("listen", "connect")
-    @classmethod
-    def _parse(cls, v: list[str]) -> list[str]:
-        for e in v:
-            _endpoint_is_local(e)  # raises on a malformed endpoint
-        return v
+    listen: list[str] = Field(default_factory=list, max_length=MAX_ENDPOINTS)
+    connect: list[str] = Field(default_factory=list, max_length=MAX_ENDPOINTS)
+    allow_remote: StrictBool = False
 
     @model_validator(mode="after")
-    def _loopback_only(self) -> TransportConfig:
-        if not self.allow_remote:
-            for field in ("listen", "connect"):
-                for e in getattr(self, field):
-                    if not _endpoint_is_local(e):
-                        raise ValueError(
-                            f"{field}: endpoint {e!r} is not loopback; reaching other hosts "
-                            "needs `allow_remote: true`")
+    def _check_endpoints(self) -> TransportConfig:
+        for field in ("listen", "connect"):
+            for i, e in enumerate(getattr(self, field)):
+                try:
+                    check_endpoint(e, self.allow_remote)
+                except ValueError as exc:
+                    raise FieldError((field, i), str(exc)) from None
         if self.mode == "client" and not self.connect:
-            raise ValueError("mode client needs at least one `connect` endpoint")
+            raise FieldError(("connect",), "mode client needs at least one `connect` endpoint")
         return self
 
-    def zenoh_config(self) -> zenoh.Config:
-        """The zenoh config: our endpoints, and scouting/gossip forced off."""
+    def zenoh_config(self, *, mode: str | None = None, credential: Any = None,
+                     access_control: dict | None = None) -> zenoh.Config:
+        """The zenoh config: our endpoints, and scouting/gossip forced off.
+
+        `mode` overrides the config's (the supervisor's session is a `router`);
+        `credential` (a `vfd_hal.keys.Credential`) turns on mutual TLS with the cell's CA for
+        `tls/` endpoints, both listening and connecting; `access_control` is a zenoh ACL
+        (see `vfd_hal.runtime.acl`)."""
         c = zenoh.Config()
-        c.insert_json5("mode", json.dumps(self.mode))
+        c.insert_json5("mode", json.dumps(mode or self.mode))
         c.insert_json5("listen/endpoints", json.dumps(self.listen))
         c.insert_json5("connect/endpoints", json.dumps(self.connect))
         c.insert_json5("scouting/multicast/enabled", "false")
         c.insert_json5("scouting/gossip/enabled", "false")
+        if credential is not None:
+            c.insert_json5("transport/link/tls", json.dumps({
+                "root_ca_certificate": str(credential.ca),
+                "listen_certificate": str(credential.cert),
+                "listen_private_key": str(credential.key),
+                "connect_certificate": str(credential.cert),
+                "connect_private_key": str(credential.key),
+                "enable_mtls": True,
+            }))
+        if access_control is not None:
+            c.insert_json5("access_control", json.dumps(access_control))
         return c
 
 
@@ -152,15 +227,16 @@ class TransportError(VfdError):
     """A zenoh session cannot be opened (e.g. a client cannot reach its router/peer)."""
 
 
-def open_session(cfg: TransportConfig | None = None) -> zenoh.Session:
+def open_session(cfg: TransportConfig | None = None, **secure: Any) -> zenoh.Session:
     """Open a zenoh session with the safe defaults; `TransportError` if zenoh refuses.
 
-    A peer whose `connect` endpoints are not up yet opens anyway and keeps retrying in the
-    background; a client fails at once.
+    `secure` passes `mode`, `credential` and `access_control` to
+    `TransportConfig.zenoh_config`. A peer whose `connect` endpoints are not up yet opens
+    anyway and keeps retrying in the background; a client fails at once.
     """
     cfg = cfg or TransportConfig()
     try:
-        return zenoh.open(cfg.zenoh_config())
+        return zenoh.open(cfg.zenoh_config(**secure))
     except zenoh.ZError as exc:
         raise TransportError(f"cannot open a zenoh {cfg.mode} session (listen {cfg.listen}, "
                              f"connect {cfg.connect}): {exc}") from exc
@@ -169,13 +245,45 @@ def open_session(cfg: TransportConfig | None = None) -> zenoh.Session:
 # --------------------------------------------------------------------------- bus
 
 
+DROP_REASONS = ("malformed", "wrong_type", "non_finite", "stale", "future", "out_of_order",
+                "callback_errors")
+
+
 @dataclass(slots=True)
 class KeyStats:
-    """Per received key: messages delivered, malformed payloads, callbacks that raised."""
+    """Per received key: messages delivered, and those dropped by reason.
+
+    malformed: the payload does not decode; wrong_type: its encoding names another type
+    (or none); non_finite: NaN/Inf in a device stream or command; stale / future: stamped
+    more than `max_age_s` before / `max_future_s` after the receiver's clock; out_of_order:
+    stamped before the last accepted message on that key; callback_errors: the subscriber
+    raised."""
 
     received: int = 0
     malformed: int = 0
+    wrong_type: int = 0
+    non_finite: int = 0
+    stale: int = 0
+    future: int = 0
+    out_of_order: int = 0
     callback_errors: int = 0
+
+    def drops(self) -> dict[str, int]:
+        return {r: getattr(self, r) for r in DROP_REASONS if getattr(self, r)}
+
+    @property
+    def arrived(self) -> int:
+        """Every message that reached the subscription, delivered or dropped."""
+        return self.received + sum(getattr(self, r) for r in DROP_REASONS)
+
+
+@dataclass(frozen=True, slots=True)
+class StampPolicy:
+    """Which stamps a subscription accepts, against the receiving node's clock `now()`."""
+
+    now: Callable[[], float]
+    max_age_s: float = 0.25
+    max_future_s: float = 0.05
 
 
 class Publisher:
@@ -213,14 +321,23 @@ class Publisher:
 class Subscription:
     """A decoded subscription; `undeclare()` stops it."""
 
-    def __init__(self, bus: Bus, key_expr: str, msg_type: type | str,
-                 callback: Callable[[Any], None]) -> None:
+    def __init__(self, bus: Bus, key_expr: str, msg_type: type | str | None,
+                 callback: Callable[[Any], None], stamps: StampPolicy | None = None) -> None:
         self.bus, self.key = bus, key_expr
-        self.type_name = codec.type_name(msg_type)
+        self.type_name = codec.type_name(msg_type) if msg_type is not None else None
+        self._encoding = (f"application/cdr;{self.type_name}" if self.type_name is not None
+                          else None)
         self.callback = callback
+        self.stamps = stamps
+        self._last_stamp: dict[str, float] = {}
         self.ke = zenoh.KeyExpr(key_expr)
         self._warned: set[tuple[str, str]] = set()
         self._sub = bus.session.declare_subscriber(self.ke, self._on_sample)
+
+    def _drop(self, k: str, reason: str, detail: str) -> None:
+        self.bus._count(k, reason)
+        self._warn_once(k, reason, f"{k}: dropping a message ({reason}: {detail}); further "
+                        "ones are only counted")
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # Runs on a zenoh thread: nothing may escape from here.
@@ -235,12 +352,26 @@ class Subscription:
                 if len(raw) == _ATTACHMENT.size:
                     seq, origin = _ATTACHMENT.unpack(raw)
                     local = origin == bus.origin
+            if self.type_name is None:  # raw: any payload (e.g. the e-stop)
+                bus._count(k, "received")
+                self.callback(sample)
+                return
+            enc = str(sample.encoding)
+            if enc != self._encoding:
+                # the type travels in the encoding: a Twist payload (same layout as a
+                # Wrench) on a wrench key is not a wrench
+                self._drop(k, "wrong_type", f"encoding {enc!r}, expected {self._encoding!r}")
+                return
             try:
                 msg = codec.decode(self.type_name, sample.payload.to_bytes())
             except codec.CodecError as exc:
-                bus._count(k, "malformed")
-                self._warn_once(k, "malformed", f"{k}: dropping malformed payload ({exc}); "
-                                "further ones are only counted")
+                self._drop(k, "malformed", str(exc))
+                return
+            bad = codec.nonfinite_fields(msg)
+            if bad:
+                self._drop(k, "non_finite", f"NaN/Inf in {', '.join(bad)}")
+                return
+            if self.stamps is not None and not self._stamp_ok(k, msg.header.stamp):
                 return
             msg.header.seq = seq
             bus._count(k, "received")
@@ -257,6 +388,22 @@ class Subscription:
         finally:
             if local:
                 bus._delivered(1)
+
+    def _stamp_ok(self, k: str, stamp: float) -> bool:
+        pol = self.stamps
+        now = pol.now()
+        if stamp < now - pol.max_age_s:
+            self._drop(k, "stale", f"stamped {now - stamp:.3f} s before now")
+            return False
+        if stamp > now + pol.max_future_s:
+            self._drop(k, "future", f"stamped {stamp - now:.3f} s after now")
+            return False
+        last = self._last_stamp.get(k)
+        if last is not None and stamp < last:
+            self._drop(k, "out_of_order", f"stamped {last - stamp:.6f} s before the last one")
+            return False
+        self._last_stamp[k] = stamp
+        return True
 
     def _warn_once(self, k: str, what: str, message: str) -> None:
         if (what, k) not in self._warned:
@@ -292,10 +439,10 @@ class Bus:
     """
 
     def __init__(self, cfg: TransportConfig | None = None, *, cell: str = "cell1",
-                 session: zenoh.Session | None = None) -> None:
+                 session: zenoh.Session | None = None, **secure: Any) -> None:
         self.cell = _segment(cell, "cell")
         self._owns = session is None
-        self.session = open_session(cfg) if session is None else session
+        self.session = open_session(cfg, **secure) if session is None else session
         # Unique per Bus, across processes: the session id is random per session.
         zid = str(self.session.info.zid()).encode()
         digest = hashlib.blake2b(zid + str(next(_bus_ids)).encode(), digest_size=8).digest()
@@ -346,14 +493,19 @@ class Bus:
         self.publishers.append(pub)
         return pub
 
-    def subscribe(self, key_expr: str, msg_type: type | str,
-                  callback: Callable[[Any], None]) -> Subscription:
+    def subscribe(self, key_expr: str, msg_type: type | str | None,
+                  callback: Callable[[Any], None], *,
+                  stamps: StampPolicy | None = None) -> Subscription:
         """Call `callback(msg)` for each message on `key_expr` (wildcards allowed).
 
-        Malformed payloads are counted in `stats()`, logged once per key and dropped;
-        exceptions from `callback` likewise. Neither ever reaches zenoh.
+        Bad input is data, not a fault: a payload whose encoding names another type, that
+        does not decode, that carries NaN/Inf in a device stream or command, or (with
+        `stamps`) whose stamp is stale, in the future or older than the last one on its key
+        is dropped, counted per key and reason (`stats()`, `dropped()`) and logged once;
+        exceptions from `callback` likewise. None of it ever reaches zenoh or the node.
+        `msg_type=None` subscribes raw: `callback(sample)` for any payload.
         """
-        sub = Subscription(self, key_expr, msg_type, callback)
+        sub = Subscription(self, key_expr, msg_type, callback, stamps)
         with self._cv:
             self._subs.append(sub)
         return sub
@@ -381,9 +533,14 @@ class Bus:
 
     def stats(self) -> dict[str, KeyStats]:
         """Per received key: a snapshot of its `KeyStats`."""
+        import copy
+
         with self._stats_lock:
-            return {k: KeyStats(s.received, s.malformed, s.callback_errors)
-                    for k, s in self._stats.items()}
+            return {k: copy.copy(s) for k, s in self._stats.items()}
+
+    def dropped(self) -> dict[str, dict[str, int]]:
+        """Per key with drops: the count of each reason (summary.json `dropped_payloads`)."""
+        return {k: d for k, s in sorted(self.stats().items()) if (d := s.drops())}
 
     def close(self) -> None:
         _OPEN_BUSES.discard(self)

@@ -74,11 +74,11 @@ class PlannerMixin:
         bus.subscribe(key(cell, "camera", "image"), Image, self.image_inbox.put)
         bus.subscribe(key(cell, "camera", "info"), CameraInfo, self.info_inbox.put)
         bus.subscribe(key(cell, "arm", "pose"), Pose, self.pose_inbox.put)
-        self.events_pub = bus.publisher(key(cell, self.name, "events"), RunEvent)
 
     def _report(self, event: RunEvent | None) -> None:
+        """Publish a health event (on `vfd/<cell>/<node>/events`)."""
         if event is not None:
-            self.events_pub.put(event)
+            self.emit(event.header.stamp, event.kind, event.detail, event.severity)
 
     def _update_planner(self, t: float) -> None:
         info: CameraInfo | None = self.info_inbox.latest(t)
