@@ -315,8 +315,11 @@ class DetectorNode(Node, PlannerMixin):
         result = self.light.detect(img.data)
         self.last_image = img.data
         if self.laser_on:
-            self._report(self.health.update("rings", t, bool(result.polylines), {
-                "rings": lambda: f"{len(result.polylines)} ring contour(s) in view",
+            lit = self._ring_pixels(img.data)
+            seen = lit >= 2 * self.light.config.min_contour_px
+            self._report(self.health.update("rings", t, seen, {
+                "rings": lambda: f"{lit} px above the binarisation threshold "
+                                 f"{self.light.last_threshold}",
                 "no_rings": lambda: self._rings_detail(img.data),
                 "rings_lost": lambda: self._rings_detail(img.data)}))
         if result.lines:
@@ -340,13 +343,18 @@ class DetectorNode(Node, PlannerMixin):
             # the paper's prediction (eq. 10): G_k from s_k to the next desired features
             self._predicted = self._move_line(self.line, self.s, traj.s_d(t + self.camera_dt))
 
+    def _ring_pixels(self, gray: np.ndarray) -> int:
+        """Pixels of the frame above the light path's binarisation level (0: no stripes)."""
+        thr = self.light.last_threshold
+        return 0 if thr is None else int(np.count_nonzero(gray > thr))
+
     def _rings_detail(self, gray: np.ndarray) -> str:
         thr = self.light.config.threshold
-        return (f"the laser is on but the image has no ring contour brighter than {thr} "
-                f"(detector.light.threshold) and longer than "
-                f"{self.light.config.min_contour_px} px; its brightest pixel is "
-                f"{int(gray.max())}: check the laser's aim and power, the camera's exposure "
-                f"and the threshold")
+        return (f"the laser is on but fewer than {2 * self.light.config.min_contour_px} "
+                f"pixels are above the binarisation level (detector.light.threshold {thr}, "
+                f"this frame {self.light.last_threshold}); the brightest pixel is "
+                f"{int(gray.max())}, the median {int(np.median(gray))}: check the laser's aim "
+                f"and power, the camera's exposure and the threshold")
 
     def _move_line(self, line, s_from: np.ndarray, s_to: np.ndarray):
         """The line moved by the camera motion that takes the features s_from to s_to."""
