@@ -153,3 +153,25 @@ def test_swapped_line_ends_are_not_a_crossing():
     d = gate.update(1.0, A(), ((150.0, 160.0), (150.0, 60.0)), pc)
     assert d.force_only_alarm and not d.detection
     assert d.window_distance_px > 45
+
+
+def test_a_far_line_replaced_by_one_across_p_c_is_not_a_crossing():
+    """`max_crossing_px`: the tracked line at +30 px, then a newly detected one at −30 px
+    (another line, or the tracker's line replaced by the laser's): the sign of the p_c ↔ line
+    distance flips, but nothing passed p_c, so an alarm then is no detection. The same flip
+    over 30 px (15 px either side, one frame) is a crossing, timed where the line passed p_c."""
+    def jump(far: float):
+        def line(t: float):
+            v = P_C[1] - far if t < 1.0 else P_C[1] + far  # horizontal line above, then below
+            return (np.array([20.0, v]), np.array([300.0, v]))
+        return line
+
+    cfg = GateConfig(distance_px=8.0, time_tolerance_s=0.05, max_crossing_px=40.0)
+    swapped = run(FusionGate(cfg), {1005: Sample(1100.0)}, 1.01, line=jump(30.0))[1005]
+    assert swapped.force_only_alarm and not swapped.detection
+    assert swapped.window_distance_px == pytest.approx(30.0)
+    crossed = run(FusionGate(cfg), {1005: Sample(1100.0)}, 1.01, line=jump(15.0))[1005]
+    assert crossed.detection and crossed.window_distance_px == 0.0
+    # the line held +15 px from the window's start (t ≈ 0.955) and −15 px from t = 1.0: the
+    # interpolated passage is half way between the two states' start times (±1 sample)
+    assert crossed.crossing_t == pytest.approx(0.5 * (0.955 + 1.0), abs=1.5e-3)
