@@ -13,6 +13,11 @@ import numpy as np
 from pydantic import Field
 
 from vfd_drivers.pa10 import model as pa10_model
+from vfd_hal.calibration import (
+    Calibration,
+    CameraCalibration,
+    RigidTransform,
+)
 from vfd_hal.device import Arm, Camera, ForceTorqueSensor, Laser, Params
 from vfd_hal.kinematics import matrix_to_quaternion
 from vfd_hal.types import (
@@ -27,8 +32,17 @@ from vfd_hal.types import (
     Twist,
     Wrench,
 )
-from vfd_sim.render import mock_cell_laser
-from vfd_sim.world import MockCamera3D, shared_world
+from vfd_sim.world import MockCamera3D, Renderer, load_truth, shared_world
+
+ARM_UNITS = {"position": "rad", "velocity": "rad/s", "effort": "N·m", "tool_pose": "m, xyzw"}
+
+
+def pa10_identity(model: str) -> dict:
+    """identity() of the simulated PA-10s: the joints, units and the frame `tool_pose` is
+    reported in (the one PA-10 model's tool tip on the flange)."""
+    tool = RigidTransform.from_matrix(pa10_model.ATTACHMENTS["tool_tip"])
+    return {"model": model, "joints": list(pa10_model.JOINT_NAMES), "units": ARM_UNITS,
+            "tool_frame": {"parent": "flange", **tool.model_dump(exclude_none=True)}}
 
 
 class MockArmParams(Params):
@@ -70,7 +84,7 @@ class MockArm(Arm):
         with w.lock:
             w.advance(self.context.now())
             q, qd = w.q.copy(), w.qdot.copy()
-        T = pa10_model.fk(q)
+            T = w.base_pose("tool")
         t = self.context.now()
         h = Header(t, 0, "base")
         js = JointState(list(pa10_model.JOINT_NAMES), q, qd, np.zeros(7), h)
@@ -80,6 +94,9 @@ class MockArm(Arm):
     def _safe_stop(self) -> None:
         if getattr(self, "world", None) is not None:
             self._set_qdot(np.zeros(7))
+
+    def identity(self) -> dict:
+        return {**super().identity(), **pa10_identity("PA-10-7C, kinematic mock")}
 
 
 class MockFtParams(Params):
@@ -99,6 +116,10 @@ class MockForceTorque(ForceTorqueSensor):
         force, torque = self.world.sensor_wrench(t)
         return Wrench(force, torque, Header(t, 0, "ft_sensor"))
 
+    def identity(self) -> dict:
+        return {**super().identity(), "model": "contact model of the scenario (mock)",
+                "units": {"force": "N", "torque": "N·m"}, "frame": "ft_sensor"}
+
 
 class MockCameraParams(Params):
     width: int = Field(320, ge=16, le=4096, description="image width (px)")
@@ -108,11 +129,38 @@ class MockCameraParams(Params):
     cx: float | None = Field(None, description="principal point u (px); default: image centre")
     cy: float | None = Field(None, description="principal point v (px); default: image centre")
     ring_thickness_deg: float = Field(0.3, gt=0, description="angular width of a ring")
+    truth: str | None = Field(
+        None, description="calibration file (vfd-calibration/1) with the simulated cell's "
+        "true camera intrinsics, hand-eye pose and laser geometry, merged over the nominal "
+        "ones; the camera still reports the intrinsics above")
+    renderer: Renderer = Field(
+        "analytic", description="analytic: rings and marks from the cone/plane geometry "
+        "(fast); reference: per-pixel ray casting (the test oracle)")
 
     def intrinsics(self) -> CameraIntrinsics:
         return CameraIntrinsics(self.width, self.height, self.fx, self.fy,
                                 self.cx if self.cx is not None else (self.width - 1) / 2,
                                 self.cy if self.cy is not None else (self.height - 1) / 2)
+
+
+def camera_identity(model: str, k: CameraIntrinsics) -> dict:
+    return {"model": model, "pixel_format": "mono8", "resolution": [k.width, k.height],
+            "intrinsics_px": {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy},
+            "units": {"image": "mono8 grey levels"}}
+
+
+def cell_truth(params: MockCameraParams, base_dir, backend: str) -> Calibration:
+    """The geometry a simulated cell is built with, in the calibration format
+    (`vfd calibrate truth`): its `truth:` file merged over the nominal mounts, and the
+    camera's own pinhole intrinsics where the truth gives none (no distortion)."""
+    truth = load_truth(params.truth, base_dir)
+    k = params.intrinsics()
+    camera = truth.camera or CameraCalibration(width=k.width, height=k.height, fx=k.fx,
+                                               fy=k.fy, cx=k.cx, cy=k.cy,
+                                               distortion=(0.0,) * 5)
+    return truth.model_copy(update={
+        "camera": camera,
+        "source": {"what": f"true geometry of the simulated cell ({backend} backends)"}})
 
 
 class MockCamera(Camera):
@@ -121,14 +169,24 @@ class MockCamera(Camera):
     Params = MockCameraParams
 
     def _on_configure(self) -> None:
-        self.intrinsics = self.params.intrinsics()
-        laser = mock_cell_laser(self.params.ring_thickness_deg)
-        self.scene = MockCamera3D(shared_world(self.context), self.intrinsics, laser)
+        prm = self.params
+        self.intrinsics = prm.intrinsics()
+        self.scene = MockCamera3D(shared_world(self.context), self.intrinsics,
+                                  prm.ring_thickness_deg,
+                                  load_truth(prm.truth, self.context.base_dir), prm.renderer)
 
     def _read(self) -> Image:
         t = self.context.now()
         self.scene.world.advance(t)
         return Image(self.scene.render(), "mono8", self.intrinsics, Header(t, 0, "camera"))
+
+    def identity(self) -> dict:
+        return {**super().identity(), **camera_identity("pinhole renderer (mock)",
+                                                        self.params.intrinsics())}
+
+    def true_calibration(self) -> Calibration:
+        """The geometry this camera renders with."""
+        return cell_truth(self.params, self.context.base_dir, "mock")
 
 
 class MockLaserParams(Params):
@@ -148,6 +206,11 @@ class MockLaser(Laser):
 
     def _read(self) -> LaserState:
         return LaserState(self.world.laser_on, Header(self.context.now(), 0, "laser"))
+
+    def identity(self) -> dict:
+        on = getattr(self, "world", None) is not None and bool(self.world.laser_on)
+        return {**super().identity(), "model": "on/off flag the simulated camera sees",
+                "status": {"on": on}}
 
     def _safe_stop(self) -> None:
         if getattr(self, "world", None) is not None:

@@ -11,17 +11,27 @@ from __future__ import annotations
 import math
 import threading
 from collections.abc import Callable
+from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
 from vfd_drivers.pa10 import model as pa10_model
-from vfd_hal.calibration import NOMINAL
+from vfd_hal.calibration import NOMINAL, Calibration, load_geometry
+from vfd_hal.errors import ConfigError
 from vfd_hal.scenario import Scenario
 from vfd_hal.task import READY_CLEARANCE_M, Task
 from vfd_hal.types import CameraIntrinsics
-from vfd_sim.render import Mark, RingLaser, SceneRenderer
+from vfd_sim.analytic_render import AnalyticRenderer
+from vfd_sim.render import Mark, SceneRenderer, mock_cell_laser
 
 TIP_RADIUS_M = pa10_model.TIP_RADIUS  # radius of the tool's ball tip (the one model)
+
+
+def _cross(a, b) -> np.ndarray:
+    """3-vector cross product (np.cross costs ~10 µs per call, this ~1 µs)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                     a[0] * b[1] - a[1] * b[0]])
 
 
 def _footprint(r: float, rings: int = 4, per_ring: int = 12):
@@ -51,6 +61,7 @@ class MockWorld:
 
     def __init__(self, scenario: Scenario, seed: int) -> None:
         self.scenario = scenario
+        self.seed = seed
         self.surface = scenario.surface_model()
         self.T_world_base = scenario.base_transform()
         self.q = start_configuration(scenario)
@@ -65,6 +76,9 @@ class MockWorld:
         self.q_source: Callable[[], tuple[np.ndarray, np.ndarray]] | None = None
         # ... and whether the laser emits comes from its (emulated) TTL line
         self.laser_source: Callable[[], bool] | None = None
+        self._kin_key: bytes | None = None
+        self._kin: tuple[np.ndarray, np.ndarray] | None = None
+        self._tool_to: dict[str, np.ndarray] = {}
 
     # -- arm -------------------------------------------------------------------------------
     def advance(self, t: float) -> None:
@@ -81,17 +95,42 @@ class MockWorld:
             self.q = np.clip(q, pa10_model.Q_MIN, pa10_model.Q_MAX)
             self.t = t
 
-    def world_pose(self, frame: str) -> np.ndarray:
+    def _kinematics(self) -> tuple[np.ndarray, np.ndarray]:
+        """Tool-tip pose in the base frame and the tool Jacobian at the current q, computed
+        once per q (the F/T, the arm and the camera all ask at the same instant)."""
+        key = self.q.tobytes()
+        if key != self._kin_key:
+            self._kin = pa10_model.PA10.fk_jacobian(self.q)
+            self._kin_key = key
+        return self._kin
+
+    def base_pose(self, frame: str) -> np.ndarray:
+        """Pose of a frame of the arm in the base frame: 'tool' or a PA-10 attachment or
+        'flange'."""
         with self.lock:
-            if frame == "tool":
-                T = pa10_model.fk(self.q)
-            else:
-                T = pa10_model.PA10.pose(self.q, frame)
-            return self.T_world_base @ T
+            T_tool = self._kinematics()[0]
+        if frame == "tool":
+            return T_tool.copy()
+        return T_tool @ self._from_tool(frame)
+
+    def world_pose(self, frame: str) -> np.ndarray:
+        return self.T_world_base @ self.base_pose(frame)
+
+    def _from_tool(self, frame: str) -> np.ndarray:
+        T = self._tool_to.get(frame)
+        if T is None:
+            att = pa10_model.PA10.attachments
+            if frame != "flange" and frame not in att:
+                raise KeyError(f"unknown frame {frame!r}; frames: tool, flange, "
+                               f"{', '.join(att)}")
+            T_ft = np.linalg.inv(att[pa10_model.PA10.tool])      # tool → flange
+            T = T_ft if frame == "flange" else T_ft @ att[frame]
+            self._tool_to[frame] = T
+        return T
 
     def tip_velocity_world(self) -> np.ndarray:
         with self.lock:
-            return pa10_model.jacobian(self.q)[:3] @ self.qdot
+            return self._kinematics()[1][:3] @ self.qdot
 
     # -- contact ---------------------------------------------------------------------------
     def contact(self, t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -138,27 +177,73 @@ class MockWorld:
             noise_t = self.rng_ft.standard_normal(3) * sc.noise.torque_std_nm
         R = T_s[:3, :3]
         force = R.T @ f_world + np.asarray(sc.noise.bias_n) + noise_f
-        torque = R.T @ np.cross(tip - T_s[:3, 3], f_world) + noise_t
+        torque = R.T @ _cross(tip - T_s[:3, 3], f_world) + noise_t
         return force, torque
 
 
-class MockCamera3D:
-    """The mock camera's renderer, built from the scenario and the mount of pa10_model."""
+Renderer = Literal["analytic", "reference"]
+TRUTH_SECTIONS = ("camera", "hand_eye", "laser")
 
-    def __init__(self, world: MockWorld, intrinsics: CameraIntrinsics, laser: RingLaser,
+
+def load_truth(path: str | Path | None, base_dir: str | Path = ".") -> Calibration:
+    """The simulated cell's true geometry: the nominal one (`vfd_hal.calibration.NOMINAL`)
+    with the sections of the calibration file at `path` (relative to `base_dir`) merged in.
+
+    The simulated cameras render with its `camera` (intrinsics; default: the backend's
+    params), `hand_eye` (T_flange_camera) and `laser` (apex, axis, ring half-angles), so that
+    calibration can be tested against a known truth that differs from nominal. The worlds'
+    kinematics and physics keep the nominal tool and F/T mounts, so a truth that changes them
+    is refused rather than half applied; so is lens distortion (the renderers are pinhole).
+    """
+    if path is None:
+        return NOMINAL
+    p = Path(path).expanduser()
+    if not p.is_absolute():
+        p = Path(base_dir) / p
+    if not p.is_file():
+        raise ConfigError(f"calibration file not found: {p}", key="truth")
+    cal = load_geometry([p])
+    for sec in ("tool", "ft_sensor"):
+        if not np.allclose(getattr(cal, sec).matrix(), getattr(NOMINAL, sec).matrix(),
+                           atol=1e-9):
+            raise ConfigError(f"the simulated worlds model the nominal {sec} mount; a truth "
+                              f"file may change {', '.join(TRUTH_SECTIONS)} only",
+                              file=str(p), key=sec)
+    if cal.camera is not None and cal.camera.distorted:
+        raise ConfigError("the simulated cameras are pinhole cameras; give zero distortion",
+                          file=str(p), key="camera.distortion")
+    return cal
+
+
+class MockCamera3D:
+    """The simulated camera: renders the scenario's surface, marks and the laser's rings
+    from the world's flange pose, through the true geometry (`load_truth`)."""
+
+    def __init__(self, world, intrinsics: CameraIntrinsics, thickness_deg: float = 0.3,
+                 truth: Calibration = NOMINAL, renderer: Renderer = "analytic",
                  mark_shape: str = "disc") -> None:
         sc = world.scenario
         marks = [Mark(center=tuple(p), size_m=sc.marks.size_m, grey=sc.marks.grey,
                       shape=mark_shape) for p in sc.marks_world()]
-        self.renderer = SceneRenderer(intrinsics, world.surface, marks, laser,
-                                      background=sc.surface.shade,
-                                      noise_sigma=sc.image_noise_std)
+        cam = truth.camera
+        render_intr = (cam.scaled_to(intrinsics.width, intrinsics.height).intrinsics()
+                       if cam is not None else intrinsics)
+        cls = AnalyticRenderer if renderer == "analytic" else SceneRenderer
+        self.renderer = cls(render_intr, world.surface, marks,
+                            mock_cell_laser(thickness_deg, truth),
+                            background=sc.surface.shade, noise_sigma=sc.image_noise_std,
+                            **({"noise_seed": world.seed} if renderer == "analytic" else {}))
+        self.T_flange_camera = truth.T_flange_camera()
         self.world = world
+
+    def pose(self) -> np.ndarray:
+        """The camera's true world pose (4×4)."""
+        return self.world.world_pose("flange") @ self.T_flange_camera
 
     def render(self) -> np.ndarray:
         w = self.world
         with w.lock:
-            T = w.world_pose("camera")
+            T = self.pose()
             on = w.laser_on if w.laser_source is None else w.laser_source()
         return self.renderer.render(T, laser_on=on, rng=w.rng_cam)
 

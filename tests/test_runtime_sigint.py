@@ -37,3 +37,31 @@ def test_ctrl_c_stops_the_arm_and_switches_the_laser_off(tmp_path):
     assert summary["status"] == "interrupted"
     assert 0 < summary["duration_s"] < 60
     assert summary["shutdown"] == {"arm_stopped": True, "laser_off": True, "errors": []}
+
+
+def test_ctrl_c_in_process_really_stops_the_arm_and_the_laser():
+    """The same, reading the devices themselves (the mock world), not the summary's flags."""
+    import os
+    import threading
+
+    import numpy as np
+
+    from tests.runcell import mock_cell, world
+
+    cell = mock_cell(duration_s=60.0, small_camera=True)
+    seen: dict = {}
+
+    def press_ctrl_c() -> None:
+        while cell.scheduler is None or cell.clock.now() < 1.0:
+            time.sleep(0.01)
+        w = world(cell)
+        seen["moving"], seen["laser"] = bool(np.any(w.qdot)), w.laser_on
+        os.kill(os.getpid(), signal.SIGINT)
+
+    threading.Thread(target=press_ctrl_c, daemon=True).start()
+    s = cell.run()
+    assert seen == {"moving": True, "laser": True}  # it was running, laser on, arm moving
+    assert s["status"] == "interrupted" and s["exit_code"] == 130
+    assert s["duration_s"] < 10.0
+    w = world(cell)
+    assert not np.any(w.qdot) and w.laser_on is False

@@ -30,6 +30,7 @@ from __future__ import annotations
 import math
 import struct
 from collections.abc import Callable
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -188,28 +189,67 @@ class _Writer:
         return bytes(self.buf)
 
 
+# -- the stamped fixed-size messages (WrenchStamped, TwistStamped, PoseStamped): their
+# whole layout is one struct per frame_id length, packed and unpacked in one call (the bus's
+# 1 kHz path); same bytes as the generic writer (tests cross-check both with rosbags)
+
+
+@lru_cache(maxsize=128)
+def _stamped_layout(frame_len: int, n: int) -> struct.Struct:
+    """Encapsulation, Time (sec, nanosec), string length (with NUL), frame, NUL, padding to
+    8 relative to the body, `n` float64."""
+    pad = -(12 + frame_len + 1) % 8
+    return struct.Struct(f"<4siII{frame_len}sx{pad}x{n}d")
+
+
+def _stamp_parts(h: Header) -> tuple[int, int]:
+    stamp = h.stamp
+    if not math.isfinite(stamp):
+        raise CodecError(f"header.stamp must be finite, got {stamp!r}")
+    sec, nsec = divmod(round(stamp * 1e9), 1_000_000_000)
+    if not -(2**31) <= sec < 2**31:
+        raise CodecError(f"header.stamp {stamp!r} s does not fit builtin_interfaces/Time")
+    return sec, nsec
+
+
+def _enc_stamped(h: Header, values: list[float]) -> bytes:
+    sec, nsec = _stamp_parts(h)
+    frame = h.frame_id.encode("utf-8")
+    return _stamped_layout(len(frame), len(values)).pack(
+        ENCAPSULATION, sec, nsec, len(frame) + 1, frame, *values)
+
+
+def _dec_stamped(payload, n: int) -> tuple[Header, tuple] | None:
+    """(header, values) of a well-formed stamped message, or None: then the generic
+    reader decodes it, or says exactly what is wrong."""
+    try:
+        if payload[:2] != ENCAPSULATION[:2]:
+            return None
+        (length,) = _U32.unpack_from(payload, 12)
+        if not 0 < length <= len(payload):
+            return None
+        st = _stamped_layout(length - 1, n)
+        extra = len(payload) - st.size
+        if not 0 <= extra < 8 or payload[15 + length] != 0:
+            return None
+        _, sec, nsec, _, frame, *values = st.unpack_from(payload)
+        if nsec >= 1_000_000_000:
+            return None
+        return Header(stamp=sec + nsec / 1e9, frame_id=frame.decode("utf-8")), values
+    except (struct.error, IndexError, UnicodeDecodeError):
+        return None
+
+
 def _enc_wrench(m: Wrench) -> bytes:
-    w = _Writer()
-    w.header(m.header)
-    w.align(8)
-    w.buf += _V6.pack(*m.force, *m.torque)
-    return w.result()
+    return _enc_stamped(m.header, m.force.tolist() + m.torque.tolist())
 
 
 def _enc_twist(m: Twist) -> bytes:
-    w = _Writer()
-    w.header(m.header)
-    w.align(8)
-    w.buf += _V6.pack(*m.linear, *m.angular)
-    return w.result()
+    return _enc_stamped(m.header, m.linear.tolist() + m.angular.tolist())
 
 
 def _enc_pose(m: Pose) -> bytes:
-    w = _Writer()
-    w.header(m.header)
-    w.align(8)
-    w.buf += _V7.pack(*m.position, *m.orientation)
-    return w.result()
+    return _enc_stamped(m.header, m.position.tolist() + m.orientation.tolist())
 
 
 def _enc_joint_state(m: JointState) -> bytes:
@@ -431,6 +471,13 @@ class _Reader:
                       f"{self.pos - _BASE} (wrong message type?)")
 
 
+_FAST_DECODERS: dict[type, tuple[int, Callable[[Header, tuple], Any]]] = {
+    Wrench: (6, lambda h, v: Wrench(np.array(v[:3]), np.array(v[3:]), h)),
+    Twist: (6, lambda h, v: Twist(np.array(v[:3]), np.array(v[3:]), h)),
+    Pose: (7, lambda h, v: Pose(np.array(v[:3]), np.array(v[3:]), h)),
+}
+
+
 def _dec_wrench(r: _Reader) -> Wrench:
     h = r.header()
     v = r.unpack(_V6, 8, "wrench")
@@ -648,7 +695,13 @@ def decode(msg_type: type | str, payload: bytes | bytearray | memoryview) -> Any
     Raises `CodecError` (and nothing else) on a malformed payload. An `Image`'s data is a
     view on `payload`, which must therefore stay alive and unmodified while it is used.
     """
-    name, dec = _DECODERS[message_class(msg_type)]
+    cls = message_class(msg_type)
+    fast = _FAST_DECODERS.get(cls)
+    if fast is not None:
+        got = _dec_stamped(payload, fast[0])
+        if got is not None:
+            return fast[1](*got)
+    name, dec = _DECODERS[cls]
     try:
         r = _Reader(payload, name)
         msg = dec(r)

@@ -264,6 +264,17 @@ class Device(ABC):
         """The device's prefix in messages: ``kind:backend``."""
         return f"{self.kind}:{getattr(self, 'backend_name', type(self).__name__)}"
 
+    def identity(self) -> dict[str, Any]:
+        """What the device says about itself, for `vfd probe` and logs (JSON-able values).
+
+        Backends override it and add what they know, under these keys where they apply:
+        `model`, `serial`, `firmware`, `calibration` (index or name), `units` ({quantity:
+        unit}), `status` (the latest status and fault bits the device reported). Called
+        after configure, it reports the device's own answers; it reads nothing new from
+        the device and never raises DeviceFault.
+        """
+        return {"backend": self.describe()}
+
     # -- helpers ---------------------------------------------------------------------------
     def _why(self) -> str:
         return f" ({self._fault_reason})" if self._fault_reason else ""

@@ -196,13 +196,14 @@ class TransportConfig(BaseModel):
         return self
 
     def zenoh_config(self, *, mode: str | None = None, credential: Any = None,
-                     access_control: dict | None = None) -> zenoh.Config:
+                     access_control: dict | None = None,
+                     lease_ms: int | None = None) -> zenoh.Config:
         """The zenoh config: our endpoints, and scouting/gossip forced off.
 
         `mode` overrides the config's (the supervisor's session is a `router`);
         `credential` (a `vfd_hal.keys.Credential`) turns on mutual TLS with the cell's CA for
         `tls/` endpoints, both listening and connecting; `access_control` is a zenoh ACL
-        (see `vfd_hal.runtime.acl`)."""
+        (see `vfd_hal.runtime.acl`); `lease_ms` bounds how long a silent link stays up."""
         c = zenoh.Config()
         c.insert_json5("mode", json.dumps(mode or self.mode))
         c.insert_json5("listen/endpoints", json.dumps(self.listen))
@@ -220,6 +221,11 @@ class TransportConfig(BaseModel):
             }))
         if access_control is not None:
             c.insert_json5("access_control", json.dumps(access_control))
+        if lease_ms is not None:
+            # how long a silent link (a cut cable: no FIN, no RST) takes to be declared dead,
+            # and with it every liveliness token that came over it
+            c.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+            c.insert_json5("transport/link/tx/keep_alive", "4")
         return c
 
 
@@ -299,18 +305,35 @@ class Publisher:
             congestion_control=zenoh.CongestionControl.BLOCK,  # never drop: lockstep
             express=True)  # no batching: latency over throughput
         self.count = 0  # messages put (lets a lockstep peer check it received them all)
+        self._local: tuple[int, int] = (-1, 0)  # (the bus's subscription version, matches)
+
+    def _local_matches(self) -> int:
+        """Local subscriptions this key reaches (recounted only when they change)."""
+        bus = self.bus
+        version, n = self._local
+        if version != bus._subs_version:
+            with bus._cv:
+                n = sum(1 for s in bus._subs if s.ke.intersects(self._ke))
+                self._local = (bus._subs_version, n)
+        return n
 
     def put(self, msg: Any) -> None:
         if type(msg) is not self._cls:
             raise codec.CodecError(f"{self.key}: publisher of {self.type_name} got "
                                    f"{type(msg).__name__}")
         payload = codec.encode(msg)
-        attachment = _ATTACHMENT.pack(msg.header.seq, self.bus.origin)
-        n = self.bus._expect(self._ke)
+        bus = self.bus
+        attachment = _ATTACHMENT.pack(msg.header.seq, bus.origin)
+        if not bus.accounting:
+            self._pub.put(payload, attachment=attachment)
+            self.count += 1
+            return
+        n = self._local_matches()
+        bus._expect(n)
         try:
             self._pub.put(payload, attachment=attachment)
         except BaseException:
-            self.bus._delivered(n)
+            bus._delivered(n)
             raise
         self.count += 1
 
@@ -327,6 +350,8 @@ class Subscription:
         self.type_name = codec.type_name(msg_type) if msg_type is not None else None
         self._encoding = (f"application/cdr;{self.type_name}" if self.type_name is not None
                           else None)
+        self._encoding_obj = (zenoh.Encoding(self._encoding) if self._encoding is not None
+                              else None)
         self.callback = callback
         self.stamps = stamps
         self._last_stamp: dict[str, float] = {}
@@ -356,8 +381,8 @@ class Subscription:
                 bus._count(k, "received")
                 self.callback(sample)
                 return
-            enc = str(sample.encoding)
-            if enc != self._encoding:
+            enc = sample.encoding
+            if enc != self._encoding_obj and str(enc) != self._encoding:
                 # the type travels in the encoding: a Twist payload (same layout as a
                 # Wrench) on a wrench key is not a wrench
                 self._drop(k, "wrong_type", f"encoding {enc!r}, expected {self._encoding!r}")
@@ -374,7 +399,7 @@ class Subscription:
             if self.stamps is not None and not self._stamp_ok(k, msg.header.stamp):
                 return
             msg.header.seq = seq
-            bus._count(k, "received")
+            bus._received(k)
             try:
                 self.callback(msg)
             except Exception:
@@ -386,7 +411,7 @@ class Subscription:
         except Exception:  # a bug in this wrapper itself: log, never raise into zenoh
             log.exception("%s: subscription wrapper failed", self.key)
         finally:
-            if local:
+            if local and bus.accounting:
                 bus._delivered(1)
 
     def _stamp_ok(self, k: str, stamp: float) -> bool:
@@ -439,7 +464,8 @@ class Bus:
     """
 
     def __init__(self, cfg: TransportConfig | None = None, *, cell: str = "cell1",
-                 session: zenoh.Session | None = None, **secure: Any) -> None:
+                 session: zenoh.Session | None = None, accounting: bool = True,
+                 **secure: Any) -> None:
         self.cell = _segment(cell, "cell")
         self._owns = session is None
         self.session = open_session(cfg, **secure) if session is None else session
@@ -448,6 +474,9 @@ class Bus:
         digest = hashlib.blake2b(zid + str(next(_bus_ids)).encode(), digest_size=8).digest()
         self.origin = int.from_bytes(digest, "little")
         self._subs: list[Subscription] = []
+        self._subs_version = 0
+        # the lockstep barrier's delivery accounting; wall-clock runs need none of it
+        self.accounting = accounting
         self._stats: dict[str, KeyStats] = {}
         self._pending = 0
         self._cv = threading.Condition()
@@ -457,11 +486,10 @@ class Bus:
         _OPEN_BUSES.add(self)  # closed at interpreter exit if the owner forgets
 
     # -- accounting (called by Publisher / Subscription)
-    def _expect(self, ke: zenoh.KeyExpr) -> int:
-        with self._cv:
-            n = sum(1 for s in self._subs if s.ke.intersects(ke))
-            self._pending += n
-            return n
+    def _expect(self, n: int) -> None:
+        if n:
+            with self._cv:
+                self._pending += n
 
     def _delivered(self, n: int) -> None:
         if n:
@@ -478,10 +506,18 @@ class Bus:
                 st = self._stats[k] = KeyStats()
             setattr(st, what, getattr(st, what) + 1)
 
+    def _received(self, k: str) -> None:
+        with self._stats_lock:
+            st = self._stats.get(k)
+            if st is None:
+                st = self._stats[k] = KeyStats()
+            st.received += 1
+
     def _forget(self, sub: Subscription) -> None:
         with self._cv:
             if sub in self._subs:
                 self._subs.remove(sub)
+                self._subs_version += 1
 
     # -- public API
     def key(self, device: str, stream: str) -> str:
@@ -508,6 +544,7 @@ class Bus:
         sub = Subscription(self, key_expr, msg_type, callback, stamps)
         with self._cv:
             self._subs.append(sub)
+            self._subs_version += 1
         return sub
 
     def declare_alive(self, node: str) -> Any:

@@ -38,12 +38,13 @@ def run(args) -> int:
     if args.json:
         print(json.dumps({"backends": rows, "rejected_plugins": rejected}, indent=2))
         return 0
+    width = max([22] + [len(r["origin"]) for r in rows])
     for kind in KINDS:
         print(f"{kind}:")
         for r in (r for r in rows if r["kind"] == kind):
             status = "ok " if r["loads"] else "n/a"
             needs = f" needs {', '.join(r['needs'])}" if r["needs"] else ""
-            print(f"  {r['backend']:14s} {status} {r['origin']:22s} {r['summary']}{needs}")
+            print(f"  {r['backend']:14s} {status} {r['origin']:{width}s} {r['summary']}{needs}")
             if not r["loads"]:
                 print(f"  {'':14s}     {r['error']}")
     if rejected:

@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from vfd_hal.calibration import Calibration
+from vfd_hal.calibration import Calibration, Undistorter
 from vfd_hal.config import HealthConfig
 from vfd_hal.control.features import dark_blobs, extract_marks
 from vfd_hal.control.trajectory import ImageTrajectory
@@ -65,6 +65,7 @@ class PlannerMixin:
         self.T_tool_cam = geometry.T_tool_camera()
         self.trajectory: ImageTrajectory | None = None
         self.image_size: tuple[int, int] | None = None
+        self.undistort: Undistorter | None = None  # with a distorted camera's calibration
         self.info_inbox = Inbox()
         self.image_inbox, self.wrench_inbox, self.pose_inbox = Inbox(), Inbox(), Inbox()
         self.health = HealthMonitor(self.name, health or HealthConfig())
@@ -85,9 +86,18 @@ class PlannerMixin:
         if info is not None and self.trajectory is None:
             cam = self.geometry.camera  # a calibration beats what the camera reports
             w, h = info.intrinsics.width, info.intrinsics.height
-            K = cam.scaled_to(w, h).matrix() if cam is not None else info.intrinsics.matrix()
+            if cam is not None:
+                cam = cam.scaled_to(w, h)
+                if cam.distorted:  # everything that uses K works in ideal pinhole pixels
+                    self.undistort = Undistorter(cam)
+            K = cam.matrix() if cam is not None else info.intrinsics.matrix()
             self.trajectory = self.task.trajectory(K, self.T_tool_cam)
             self.image_size = (w, h)
+
+    def _marks(self, data: np.ndarray, threshold: int, reference: np.ndarray):
+        """The four mark centroids, in ideal pinhole pixels."""
+        s = extract_marks(data, threshold, reference=reference)
+        return self.undistort.points(s) if s is not None and self.undistort else s
 
 
 class ControllerNode(Node, PlannerMixin):
@@ -148,8 +158,8 @@ class ControllerNode(Node, PlannerMixin):
         s_d = traj.s_d(t)
         if img is not None:
             self._last_gray = img.data
-            s = extract_marks(img.data, self.cfg.feature_threshold,
-                              reference=self.s if self.s is not None else s_d)
+            s = self._marks(img.data, self.cfg.feature_threshold,
+                            self.s if self.s is not None else s_d)
             if s is not None:  # marks not all seen: keep the last features
                 self.s = s
             self._report(self.health.update("features", t, s is not None, {
@@ -310,25 +320,28 @@ class DetectorNode(Node, PlannerMixin):
         t = img.header.stamp
         traj = self.trajectory
         prev_s = self.s
-        s = extract_marks(img.data, self.feature_threshold,
-                          reference=prev_s if prev_s is not None else traj.s_d(t))
-        result = self.light.detect(img.data)
-        self.last_image = img.data
+        s = self._marks(img.data, self.feature_threshold,
+                        prev_s if prev_s is not None else traj.s_d(t))
+        # the light path on the undistorted image: its lines (and the crease stage's rays)
+        # come out in the ideal pixels the tracker, p_c and the gate use
+        data = self.undistort.image(img.data) if self.undistort else img.data
+        result = self.light.detect(data)
+        self.last_image = data
         if self.laser_on:
-            lit = self._ring_pixels(img.data)
+            lit = self._ring_pixels(data)
             seen = lit >= 2 * self.light.config.min_contour_px
             self._report(self.health.update("rings", t, seen, {
                 "rings": lambda: f"{lit} px above the binarisation threshold "
                                  f"{self.light.last_threshold}",
-                "no_rings": lambda: self._rings_detail(img.data),
-                "rings_lost": lambda: self._rings_detail(img.data)}))
+                "no_rings": lambda: self._rings_detail(data),
+                "rings_lost": lambda: self._rings_detail(data)}))
         if result.lines:
             best = max(result.lines, key=lambda ln: ln.n_points)
             self.line = (np.asarray(best.p1, float), np.asarray(best.p2, float))
             self._line_confirmed = False  # a line the laser sees is ahead of p_c: a new one
             self.line_pub.put(LineObservation(self.line[0], self.line[1], "detected", True,
                                               float(best.residual_px), self.header(t)))
-            self.last_detection_frame = (img.data.copy(), result)
+            self.last_detection_frame = (data.copy(), result)
         elif self.line is not None:
             if self.cfg.tracking == "measured":
                 if prev_s is not None and s is not None:

@@ -11,6 +11,7 @@ import math
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 from vfd_hal.messages import DetectionEvent, GlrSample, LineObservation, RunEvent
 from vfd_hal.transport import Bus, key
@@ -35,6 +36,7 @@ class Recorder:
     run_events: list[dict] = field(default_factory=list)
     laser: list[tuple[float, bool]] = field(default_factory=list)  # t, on
     lock: threading.Lock = field(default_factory=threading.Lock)
+    csv: Any = None  # a recording.CsvStream: wrench.csv written as the samples come
     on_fatal: Callable[[RunEvent], None] | None = None
 
     @property
@@ -52,8 +54,11 @@ class Recorder:
                 self.glr.append((m.header.stamp, m.glr, m.alarm))
 
         def on_wrench(m: Wrench) -> None:
+            row = (m.header.stamp, *m.force.tolist(), *m.torque.tolist())
             with self.lock:
-                self.wrench.append((m.header.stamp, *m.force.tolist(), *m.torque.tolist()))
+                self.wrench.append(row)
+            if self.csv is not None:
+                self.csv.write(row)
 
         def on_pose(m: Pose) -> None:
             with self.lock:

@@ -111,6 +111,17 @@ def plan(loaded: LoadedConfig) -> list[tuple[str, tuple[str, ...]]]:
     return out
 
 
+def _is_loopback(host: str) -> bool:
+    import ipaddress
+
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -135,6 +146,8 @@ class Supervisor:
         self.record_path = record
         self.recorder = Recorder()
         self.nodes: dict = {}
+        self.on_built: list = []  # as CellRun.on_built: called once the bus is up
+        self._attached: list = []
         self.procs: list[Proc] = []
         self.lost: list[str] = []
         self.failure: str | None = None
@@ -161,19 +174,38 @@ class Supervisor:
         if keys.ensure_keys(self.keys_dir, cell):
             print(f"vfd: created the cell's credentials in {self.keys_dir} "
                   "(vfd keys init)", file=sys.stderr)
-        listen = self.cfg.supervisor.listen
+        sup = self.cfg.supervisor
+        listen = sup.listen
         proto, _, rest = listen.partition("/")
         host, _, port = rest.rpartition(":")
+        host = host.strip("[]")
         if port == "0":
-            listen = f"{proto}/{host}:{free_port()}"
-        self.endpoint = listen
-        self.bus = Bus(TransportConfig(listen=[listen]), cell=cell, mode="router",
+            listen = f"{proto}/{rest.rpartition(':')[0]}:{free_port()}"
+        self.endpoint = listen  # for nodes on other hosts (`vfd node`)
+        # the node processes started here connect over loopback, whatever the listen
+        # address: a link to another host going down must not cut them off too
+        self.local_endpoint = listen if _is_loopback(host) else f"tls/127.0.0.1:{free_port()}"
+        if keys.ensure_server_name(self.keys_dir, cell, host):
+            print(f"vfd: the supervisor's certificate now also names {host}", file=sys.stderr)
+        endpoints = sorted({listen, self.local_endpoint})
+        self.bus = Bus(TransportConfig(listen=endpoints, allow_remote=sup.allow_remote),
+                       cell=cell, mode="router", accounting=False, lease_ms=sup.link_lease_ms,
                        credential=keys.credential(self.keys_dir, "supervisor"),
                        access_control=access_control(cell, self.cfg.safety.estop_key))
         self._time = serve_time(self.bus.session, cell)
         self.bus.declare_alive("supervisor")
         self.recorder.on_fatal = lambda m: self._fatal_seen.set()
         self.recorder.attach(self.bus, cell)
+        self._reports: dict[str, dict] = {}
+
+        def on_report(sample) -> None:
+            try:
+                rep = json.loads(bytes(sample.payload.to_bytes()))
+                self._reports[rep["identity"]] = rep
+            except (ValueError, KeyError, TypeError):
+                pass
+
+        self.bus.subscribe(f"vfd/{cell}/*/report", None, on_report)
         self._alive_sub = self.bus.session.liveliness().declare_subscriber(
             f"vfd/{cell}/alive/*", self._on_token, history=True)
         self._start_pub = self.bus.session.declare_publisher(start_key(cell))
@@ -185,7 +217,7 @@ class Supervisor:
         if self.record_path is not None:
             from vfd_hal.recording import BagRecorder
 
-            self.bag = BagRecorder(self.bus.session, cell, self.record_path)
+            self.bag = BagRecorder(self.bus.session, cell, self.record_path, config=self.loaded)
 
     def _on_token(self, sample) -> None:
         import zenoh
@@ -225,7 +257,7 @@ class Supervisor:
         proc = Proc(identity, nodes, d / f"{identity}.spec.json", d / f"{identity}.report.json",
                     d / f"{identity}.log")
         spec = {"config": str(self.loaded.path), "nodes": list(nodes), "identity": identity,
-                "connect": self.endpoint, "keys_dir": str(self.keys_dir),
+                "connect": self.local_endpoint, "keys_dir": str(self.keys_dir),
                 "report": str(proc.report_path), "duration_s": self.duration_s}
         proc.spec_path.write_text(json.dumps(spec))
         log = proc.log_path.open("wb")
@@ -238,6 +270,17 @@ class Supervisor:
         self.procs.append(proc)
         return proc
 
+    def _external(self, identity: str, nodes: tuple[str, ...]) -> Proc:
+        """A node process started elsewhere (`vfd node`, another host): only waited for."""
+        d = self.work_dir
+        proc = Proc(identity, nodes, d / f"{identity}.spec.json", d / f"{identity}.report.json",
+                    d / f"{identity}.log")
+        print(f"vfd: waiting for node(s) {', '.join(nodes)}: start them with `vfd node "
+              f"{self.loaded.path} {' '.join(nodes)} --connect {self.endpoint}`",
+              file=sys.stderr)
+        self.procs.append(proc)
+        return proc
+
     def _wait_ready(self, proc: Proc) -> None:
         deadline = time.monotonic() + self.cfg.supervisor.start_timeout_s
         while True:
@@ -245,7 +288,7 @@ class Supervisor:
                 ready = all(self._alive.get(n) == "alive" for n in proc.nodes)
             if ready:
                 return
-            code = proc.popen.poll()
+            code = proc.popen.poll() if proc.popen is not None else None
             if code is not None or time.monotonic() > deadline or self._stop.is_set():
                 rep = proc.read_report()
                 why = rep.get("reason") or (
@@ -270,7 +313,8 @@ class Supervisor:
                 if any(e["source"] == "arm" and e["kind"] in ("estop", "node_lost")
                        for e in self.recorder.run_events):
                     return
-            if all(p.popen.poll() is not None for p in self.procs if "arm" in p.nodes):
+            if all(p.popen is not None and p.popen.poll() is not None
+                   for p in self.procs if "arm" in p.nodes):
                 return  # the arm's process is gone: its controller's own watchdog brakes
             time.sleep(0.005)
 
@@ -308,28 +352,42 @@ class Supervisor:
             self._stop.set()
 
         self._open_bus()
+        for hook in self.on_built:
+            if (attached := hook(self)) is not None:
+                self._attached.append(attached)
         try:
             previous = _install_signals(on_signal)
             try:
+                external = set(self.cfg.supervisor.external)
                 for identity, nodes in plan(self.loaded):
-                    self._wait_ready(self._spawn(identity, nodes))
+                    if external & set(nodes):
+                        if not external >= set(nodes):
+                            raise _StartFailed("config", f"nodes {', '.join(nodes)} share one "
+                                               "process: make all of them external or none")
+                        self._wait_ready(self._external(identity, nodes))
+                    else:
+                        self._wait_ready(self._spawn(identity, nodes))
             except _StartFailed as exc:
                 self.failure = exc.reason
                 self._start_status = exc.status
             else:
                 self._t0_ns = time.monotonic_ns() + int(START_MARGIN_S * 1e9)
                 self._end_ns = self._t0_ns + int(self.duration_s * 1e9)
-                self._start_pub.put(START.pack(self._t0_ns))
+                self._start_pub.put(START.pack(self._t0_ns, int(self.duration_s * 1e9)))
                 self._watch()
         finally:
             self._stop_all()
             _restore_signals(previous)
             self.progress.done()
+        time.sleep(0.2 if any(p.popen is None for p in self.procs) else 0.0)
         for p in self.procs:
-            p.read_report()
+            if not p.read_report() and p.identity in self._reports:
+                p.report = self._reports[p.identity]  # an external node's, over the bus
         wall = time.perf_counter() - wall0
         if self.bag is not None:
             self.bag.close()
+        for a in self._attached:
+            a.close()
         summary = self.summary(wall, interrupted)
         self.bus.close()
         return summary
@@ -340,12 +398,13 @@ class Supervisor:
             now = time.monotonic_ns()
             if now >= end + int(self.cfg.supervisor.stop_timeout_s * 1e9):
                 break  # every node should have ended by itself at `end`
-            if now >= end and all(p.popen.poll() is not None for p in self.procs):
+            if now >= end and all(p.popen is None or p.popen.poll() is not None
+                                  for p in self.procs):
                 break
             if self._fatal_seen.is_set():
                 break
             for p in self.procs:
-                code = p.popen.poll()
+                code = p.popen.poll() if p.popen is not None else None
                 if code is not None and now < end and p.identity not in self._exited:
                     self._exited.add(p.identity)
                     rep = p.read_report()
