@@ -30,6 +30,7 @@ nav:
   - Getting started: getting-started.md
   - Bringing up a real cell: bring-up.md
   - Cell configs and scenarios: config.md
+  - A new cell layout (task, health): task.md
   - Config limits: config-limits.md
   - Calibration: calibration.md
   - Architecture: architecture.md
