@@ -121,6 +121,15 @@ class CameraCalibration(_Model):
     distortion: tuple[Annotated[float, Field(ge=-1e4, le=1e4)], ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
     reprojection_error_px: float | None = Field(None, ge=0, le=1000.0)
 
+    @field_validator("width", "height", mode="before")
+    @classmethod
+    def _no_boolean(cls, v):
+        # pydantic reads `true` as 1: the principal-point check below would then blame cx/cy
+        # before the strict-scalar check (vfd_hal.yamlio.validate) names the boolean
+        if isinstance(v, bool):
+            raise ValueError(f"the boolean {str(v).lower()} is not an image size (pixels)")
+        return v
+
     @model_validator(mode="after")
     def _check(self) -> CameraCalibration:
         _finite((self.fx, self.fy, self.cx, self.cy, *self.distortion), "intrinsics")
