@@ -58,7 +58,8 @@ devices:
       active_low: false
 detector:
   rate_hz: 1000
-  force: {threshold: 1000, window: 100, model: velocity, refractory_s: 0.5}  # U = 1000 (paper)
+  # U = 1000 (paper); all three axes: a crease tilts the contact force along the path
+  force: {threshold: 1000, window: 100, model: velocity, axes: xyz, refractory_s: 0.5}
   light: {threshold: 70, laser_side: [0.0, 1.0], crease_check_breaks: true,
           min_ring_extent_px: 30}  # luminance 70
   # for 660 nm; the laser is on image +v; its mount (for creases) comes from pa10_model

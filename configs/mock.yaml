@@ -11,8 +11,10 @@ devices:
 detector:
   rate_hz: 1000
   # constant-velocity Kalman model: the GLR sees slope changes (creases) as well as steps;
-  # alone it raises many false alarms, which fusion removes (paper §III, §V)
-  force: {threshold: 1000, window: 100, model: velocity, refractory_s: 0.5}
+  # all three force axes: at a crease the contact normal tilts, so the force along the path
+  # changes by about F_d·sin(angle) where f_z changes by only v·tan(angle)/lambda_f; alone
+  # the GLR raises many false alarms (friction), which fusion removes (paper §III, §V)
+  force: {threshold: 1000, window: 100, model: velocity, axes: xyz, refractory_s: 0.5}
   # the laser sits on the image's +v side of the camera (pa10_model: flange +y): where a step
   # face casts a shadow, the line is the row of ring ends on the laser's side (the top edge);
   # creases are found by triangulating the rings (the laser's mount comes from pa10_model);

@@ -262,8 +262,10 @@ def test_every_number_of_the_sub_sections_has_a_bound():
     from vfd_hal.fusion.force import ForceDetectorConfig
     from vfd_hal.fusion.gate import GateConfig
     from vfd_hal.fusion.light import LightConfig
+    from vfd_hal.fusion.tracking import LineMapConfig
 
     for model, bounds in ((ControlConfig, config.CONTROL_BOUNDS),
+                          (LineMapConfig, config.LINE_MAP_BOUNDS),
                           (ForceDetectorConfig, config.FORCE_BOUNDS),
                           (GateConfig, config.GATE_BOUNDS), (LightConfig, config.LIGHT_BOUNDS)):
         numeric = {n for n, f in model.model_fields.items() if _numeric(f.annotation)}

@@ -198,3 +198,71 @@ def test_bad_input_is_rejected():
         # Point order scrambled: no physical camera motion explains the correspondences.
         G = homography_between(s, s[[1, 0, 2, 3]], K)
         decompose(G, K, pixels_to_normalised(s, K))
+
+
+# -- LineMap: the laser's lines pooled on the work plane ---------------------------------------
+def _look_down(x: float, y: float, h: float = 0.2):
+    """A camera at (x, y, h) looking straight down: u along world +x, v along world −y."""
+    def px(p):
+        p = np.asarray(p, dtype=np.float64).reshape(-1, 3)
+        return np.column_stack([160.0 + 400.0 * (p[:, 0] - x) / (h - p[:, 2]),
+                                120.0 - 400.0 * (p[:, 1] - y) / (h - p[:, 2])])
+    return px
+
+
+def test_line_map_pools_the_true_line_and_ignores_scattered_ones():
+    from vfd_hal.fusion.tracking import LineMap, LineMapConfig
+
+    marks = MARKS[:, :2] + [0.04, 0.0]
+    # the discontinuity: through (0.01, 0.002), 20° off perpendicular to the path (world +x)
+    a = np.radians(90.0 + 20.0)
+    true_pt, true_dir = np.array([0.01, 0.002]), np.array([np.cos(a), np.sin(a)])
+    lm = LineMap(marks, [-0.05, 0.002], [0.03, 0.002], LineMapConfig(min_support=3))
+    rng = np.random.default_rng(5)
+    for k, x in enumerate(np.linspace(-0.05, -0.02, 30)):   # the camera 3 cm ahead of the tool
+        cam = _look_down(x + 0.03, 0.0)
+        H = lm.homography(cam(np.c_[marks, np.zeros(4)]))
+        lm.new_frame()
+        ends = np.c_[true_pt + np.outer([-0.01, 0.01], true_dir), np.zeros(2)]
+        if k % 3 == 0:  # the laser sees the line in a third of the frames, 1 px of noise
+            p1, p2 = cam(ends) + rng.normal(0.0, 1.0, (2, 2))
+            lm.add(H, p1, p2)
+        for _ in range(2):  # and two spurious lines in every frame, anywhere in the image
+            p1, p2 = rng.uniform([0, 0], [320, 240], (2, 2))
+            lm.add(H, p1, p2)
+    best = lm.best()
+    # where the line crosses the path (y = 0.002) and its angle to the path: by hand
+    assert best.s_m == pytest.approx(0.06, abs=0.0015)
+    assert best.angle_deg == pytest.approx(110.0 - 180.0, abs=3.0)  # a line has no sign
+    assert best.support >= 8
+    # projected into another view, it is where that camera sees the true line
+    cam = _look_down(0.0, 0.0)
+    H = lm.homography(cam(np.c_[marks, np.zeros(4)]))
+    p1, p2 = LineMap.image_line(best, H)
+    ends = cam(np.c_[true_pt + np.outer([-0.02, 0.02], true_dir), np.zeros(2)])
+    n = np.array([-(ends[1] - ends[0])[1], (ends[1] - ends[0])[0]])
+    n /= np.linalg.norm(n)
+    assert abs((p1 - ends[0]) @ n) < 1.5 and abs((p2 - ends[0]) @ n) < 1.5   # px
+    # once the tool is more than `behind_m` past it, the line is done
+    assert lm.best(tool_s_m=0.06 + 0.011) is None
+    # the tool's signed distance to it: negative before, positive after (along the path)
+    d = lm.signed_distance(best, np.array([[0.0, 0.002], [0.02, 0.002]]))
+    assert d[0] < 0 < d[1]
+
+
+def test_line_map_needs_support_and_crossing_lines():
+    from vfd_hal.fusion.tracking import LineMap, LineMapConfig
+
+    marks = MARKS[:, :2]
+    lm = LineMap(marks, [-0.05, 0.0], [0.03, 0.0], LineMapConfig(min_support=3))
+    cam = _look_down(0.0, 0.0)
+    H = lm.homography(cam(np.c_[marks, np.zeros(4)]))
+    along = cam(np.array([[-0.02, 0.01, 0.0], [0.02, 0.011, 0.0]]))  # ~parallel to the path
+    assert not lm.add(H, *along)
+    across = cam(np.array([[0.0, -0.02, 0.0], [0.001, 0.02, 0.0]]))
+    assert lm.add(H, *across) and lm.add(H, *across) and lm.best() is None  # one frame
+    lm.new_frame()
+    assert lm.add(H, *across) and lm.best() is None                          # 2 frames < 3
+    lm.new_frame()
+    assert lm.add(H, *across) and lm.best().s_m == pytest.approx(0.05, abs=1e-3)
+    assert lm.best().support == 3

@@ -23,6 +23,7 @@ from vfd_hal.errors import BackendError, ConfigError
 from vfd_hal.fusion.force import ForceDetectorConfig
 from vfd_hal.fusion.gate import GateConfig
 from vfd_hal.fusion.light import LightConfig
+from vfd_hal.fusion.tracking import LineMapConfig
 from vfd_hal.runtime.realtime import RealtimeConfig
 from vfd_hal.task import READY_CLEARANCE_M, TaskConfig
 from vfd_hal.transport import TransportConfig, check_endpoint
@@ -68,6 +69,11 @@ FORCE_BOUNDS: Bounds = {
     "noise_floor": (0.0, FORCE_LIMIT_N),
     "rearm_fraction": (0.0, 1.0),
     "refractory_s": (0.0, MAX_DURATION_S),
+}
+LINE_MAP_BOUNDS: Bounds = {
+    "along_tol_m": (0.0, 1.0), "angle_tol_deg": (0.0, 90.0), "min_support": (1, 10_000),
+    "min_crossing_deg": (0.0, 90.0), "behind_m": (0.0, 10.0), "keep": (10, 100_000),
+    "confirm_within_s": (0.0, 60.0),
 }
 GATE_BOUNDS: Bounds = {
     "distance_px": _PX, "segment_margin_px": _PX, "max_crossing_px": _PX,
@@ -126,6 +132,7 @@ class DetectorConfig(_Model):
     force: ForceDetectorConfig = ForceDetectorConfig()
     light: LightConfig = LightConfig()
     gate: GateConfig = GateConfig()
+    line_map: LineMapConfig = LineMapConfig()
     contact_point_px: tuple[_Pixel, _Pixel] | None = Field(
         None, description="p_c; default: the tool tip projected by the camera mount")
     tracking: Literal["measured", "desired"] = Field(
@@ -139,6 +146,7 @@ class DetectorConfig(_Model):
         check_bounds(self.force, FORCE_BOUNDS, ("force",))
         check_bounds(self.light, LIGHT_BOUNDS, ("light",))
         check_bounds(self.gate, GATE_BOUNDS, ("gate",))
+        check_bounds(self.line_map, LINE_MAP_BOUNDS, ("line_map",))
         return self
 
 

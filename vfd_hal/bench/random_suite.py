@@ -12,7 +12,9 @@ follow from two draws: the distance from the start to the line, and where along 
 the line lies. The four marks are then placed at random where they fit the camera's view,
 whole, from the ready pose and all along the path (`Task.view_problems` with the cell's
 camera and mounts): the camera rides on the tool, so a long path and a large mark square
-cannot both fit, and a draw whose marks fit nowhere is drawn again (`MAX_TRIES`).
+cannot both fit, and a draw whose marks fit nowhere is drawn again (`MAX_TRIES`). No mark
+lies across the discontinuity line (its edge at least `MARK_LINE_CLEARANCE_M` from it): a
+step's face would split it into two blobs, which no cell would use as a visual feature.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from vfd_hal.task import Task
 
 MAX_TRIES = 200        # whole re-draws of one scenario before giving up
 MARK_CANDIDATES = 60   # random mark centres tried per draw
+MARK_LINE_CLEARANCE_M = 0.002  # a mark's edge stays this far from the discontinuity line
 
 
 @dataclass(frozen=True)
@@ -140,6 +143,11 @@ def _place_marks(rng: np.random.Generator, doc: dict, K, width: int, height: int
              _r(y0 + _u(rng, (-0.02, 0.02))))
         marks = {"center_m": list(c), "spacing_m": _r(side), "size_m": ranges.mark_size_m}
         sc = Scenario.model_validate({**body, "marks": marks})
+        if sc.surface.discontinuity.kind != "flat":
+            # a mark across the line is two blobs (a step's face splits it), not a mark
+            gap = np.abs(sc.surface_model().signed_distance_to_line(*sc.mark_centers().T))
+            if np.any(gap < ranges.mark_size_m / 2 + MARK_LINE_CLEARANCE_M):
+                continue
         task = Task.from_scenario(sc)
         if task.marks_fit(K, width, height, T_tool_cam):
             return marks

@@ -42,11 +42,13 @@ homography (points by G, lines by G⁻ᵀ), which `map_points`/`map_line_coeffic
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from itertools import combinations
 
 import cv2
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
 from vfd_hal.control.interaction import (
     as_points,
@@ -272,3 +274,165 @@ class LineTracker:
         self._line = propagate_points(self._line, self._motion, self.K)
         self.last_homography = G
         return self.line
+
+
+# -- lines in the work plane -------------------------------------------------------------------
+class LineMapConfig(BaseModel):
+    """How detected lines are pooled in the work plane (`LineMap`). Units in the names."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    enabled: bool = Field(True, description="pool the laser's lines in the work plane; off: "
+                          "keep the newest detection and move it by the homography (§V)")
+    along_tol_m: float = Field(0.002, gt=0, description="two detections are the same line "
+                               "if they cross the path this close ...")
+    angle_tol_deg: float = Field(6.0, gt=0, description="... and this close in direction")
+    min_support: int = Field(8, ge=1, description="frames a line must be seen in before it "
+                             "counts")
+    min_crossing_deg: float = Field(
+        20.0, ge=0, le=90, description="lines closer than this to the path's direction do not "
+        "cross it: not a discontinuity the tool can meet")
+    behind_m: float = Field(0.01, ge=0, description="a line this far behind the tool is done")
+    keep: int = Field(300, ge=10, description="detections kept (the oldest go first)")
+    confirm_within_s: float = Field(
+        1.0, ge=0, description="a fused alarm that came before the tool crossed the line is "
+        "placed at the crossing if it happens within this time, else at the GLR's jump time")
+
+
+@dataclass(frozen=True, slots=True)
+class PlaneLine:
+    """A line in the work plane: where it crosses the path (`s_m` from the path's start,
+    `point` in world x, y), its unit direction, and how many detections support it."""
+
+    s_m: float
+    angle_deg: float      # from the path's direction, in (−90, 90]
+    point: np.ndarray
+    direction: np.ndarray
+    support: int
+
+
+class LineMap:
+    """The laser's discontinuity lines, pooled where they lie: on the work surface.
+
+    The four marks are known in the world (the task) and seen in every image, so the plane
+    homography H (image → world x, y; Hartley & Zisserman §4.1, four points) maps each
+    detected image line onto the surface, where a real discontinuity stays put while the
+    camera moves and a spurious line (a ring's noise, a fit across the wrong arcs) lands
+    somewhere else each frame. A line counts once `min_support` detections agree on where it
+    crosses the planned path and at what angle; the best supported line ahead of the tool is
+    then projected back into the current image for the fusion gate (the paper's §V moves
+    the line by the homography between consecutive views; this keeps every view's evidence).
+    Parallax: H is exact on the marks' plane; a step's edge `h` above it lands off by about
+    h·b/Z (b the camera's offset from the point, Z the depth), 0.3 mm for 2 mm at 0.2 m.
+    """
+
+    def __init__(self, marks_xy, path_start_xy, path_end_xy,
+                 config: LineMapConfig | None = None) -> None:
+        self.config = config or LineMapConfig()
+        self.marks_xy = np.asarray(marks_xy, dtype=np.float64).reshape(4, 2)
+        self.start = np.asarray(path_start_xy, dtype=np.float64)[:2]
+        d = np.asarray(path_end_xy, dtype=np.float64)[:2] - self.start
+        self.length_m = float(np.hypot(*d))
+        if self.length_m < 1e-9:
+            raise ValueError("LineMap: the path has no length")
+        self.dir = d / self.length_m
+        self.normal = np.array([-self.dir[1], self.dir[0]])
+        self._s: list[float] = []
+        self._a: list[float] = []
+        self._frame: list[int] = []
+        self.frames = 0  # `new_frame` calls: detections of one frame vote once
+        self._best: PlaneLine | None = None
+        self._dirty = False
+
+    def homography(self, s_px) -> np.ndarray | None:
+        """H: image px → world x, y (m) from the four marks (None if degenerate)."""
+        s = np.asarray(s_px, dtype=np.float64).reshape(4, 2)
+        H, _ = cv2.findHomography(s, self.marks_xy, 0)
+        return H if H is not None and np.all(np.isfinite(H)) else None
+
+    def to_plane(self, H: np.ndarray, p1_px, p2_px) -> tuple[float, float] | None:
+        """(s_m, angle_deg) of an image line on the plane, or None if it does not cross the
+        path at a usable angle."""
+        pts = map_points(np.array([p1_px, p2_px], dtype=np.float64), H)
+        d = pts[1] - pts[0]
+        n = float(np.hypot(*d))
+        if n < 1e-9:
+            return None
+        d = d / n
+        along, across = float(d @ self.dir), float(d @ self.normal)
+        angle = math.degrees(math.atan2(across, along))
+        angle = (angle + 90.0) % 180.0 - 90.0           # (−90, 90]: a line has no sign
+        if abs(angle) < self.config.min_crossing_deg:
+            return None
+        # where the line crosses the path: pts[0] + u·d on start + s·dir
+        A = np.column_stack([self.dir, -d])
+        s, _ = np.linalg.solve(A, pts[0] - self.start)
+        return float(s), angle
+
+    def new_frame(self) -> None:
+        """The lines added from now on come from another image."""
+        self.frames += 1
+
+    def add(self, H: np.ndarray, p1_px, p2_px) -> bool:
+        got = self.to_plane(H, p1_px, p2_px)
+        if got is None:
+            return False
+        self._s.append(got[0])
+        self._a.append(got[1])
+        self._frame.append(self.frames)
+        if len(self._s) > self.config.keep:
+            del self._s[0], self._a[0], self._frame[0]
+        self._dirty = True
+        return True
+
+    @property
+    def detections(self) -> int:
+        return len(self._s)
+
+    def best(self, tool_s_m: float = -math.inf) -> PlaneLine | None:
+        """The best supported line not yet `behind_m` behind the tool (None: none counts)."""
+        c = self.config
+        if self._dirty:
+            self._best = self._consensus(tool_s_m)
+            self._dirty = False
+        b = self._best
+        if b is not None and b.s_m < tool_s_m - c.behind_m:
+            self._best = b = self._consensus(tool_s_m)
+        return b
+
+    def _consensus(self, tool_s_m: float) -> PlaneLine | None:
+        c = self.config
+        s, a, f = np.asarray(self._s), np.asarray(self._a), np.asarray(self._frame)
+        keep = s >= tool_s_m - c.behind_m
+        s, a, f = s[keep], a[keep], f[keep]
+        if len(s) < c.min_support:
+            return None
+        da = np.abs((a[:, None] - a[None, :] + 90.0) % 180.0 - 90.0)
+        near = (np.abs(s[:, None] - s[None, :]) <= c.along_tol_m) & (da <= c.angle_tol_deg)
+        # votes: the frames that saw a line there (several lines of one frame vote once)
+        votes = np.array([len(np.unique(f[row])) for row in near])
+        i = int(np.argmax(votes))
+        if votes[i] < c.min_support:
+            return None
+        members = near[i]
+        s0 = float(np.median(s[members]))
+        a0 = float(a[i] + np.median((a[members] - a[i] + 90.0) % 180.0 - 90.0))
+        r = math.radians(a0)
+        direction = math.cos(r) * self.dir + math.sin(r) * self.normal
+        return PlaneLine(s0, a0, self.start + s0 * self.dir, direction, int(votes[i]))
+
+    @staticmethod
+    def image_line(line: PlaneLine, H: np.ndarray, half_length_m: float = 0.02) -> Line:
+        """The plane line in the image through the inverse homography (two pixel points)."""
+        pts = np.array([line.point - half_length_m * line.direction,
+                        line.point + half_length_m * line.direction])
+        uv = map_points(pts, np.linalg.inv(H))
+        return uv[0], uv[1]
+
+    def signed_distance(self, line: PlaneLine, xy) -> np.ndarray:
+        """Signed distance (m) of world points to the plane line (positive: ahead along the
+        path)."""
+        n = np.array([-line.direction[1], line.direction[0]])
+        if n @ self.dir < 0:
+            n = -n
+        return (np.asarray(xy, dtype=np.float64)[..., :2] - line.point) @ n

@@ -24,7 +24,7 @@ from vfd_hal.control.visual_force import VisualForceController
 from vfd_hal.fusion.force import ForceJumpDetector
 from vfd_hal.fusion.gate import FusionGate
 from vfd_hal.fusion.light import LightConfig, StructuredLightDetector
-from vfd_hal.fusion.tracking import LineTracker
+from vfd_hal.fusion.tracking import LineMap, LineTracker
 from vfd_hal.health import HealthMonitor
 from vfd_hal.messages import CameraInfo, DetectionEvent, GlrSample, LineObservation, RunEvent
 from vfd_hal.runtime.node import Inbox, Node
@@ -268,6 +268,13 @@ class DetectorNode(Node, PlannerMixin):
         self.light = StructuredLightDetector(cell_light_config(cfg.light, geometry))
         self.gate = FusionGate(cfg.gate)
         self.tracker: LineTracker | None = None
+        lm = cfg.line_map
+        self.line_map = (LineMap(task.marks_world[:, :2], task.start_m, task.end_m, lm)
+                         if lm.enabled else None)
+        self.plane_line = None
+        self._H: np.ndarray | None = None
+        self._pending: tuple | None = None  # a fused detection waiting for its crossing
+        self._last_t: float | None = None
         self.p_c: np.ndarray | None = None
         self.line: tuple[np.ndarray, np.ndarray] | None = None  # for the current frame
         self._predicted: tuple[np.ndarray, np.ndarray] | None = None  # for the next frame
@@ -314,6 +321,9 @@ class DetectorNode(Node, PlannerMixin):
             self._image(img)
         for w in self.wrench_inbox.drain(t):
             self._wrench(w)
+        if self._pending is not None:
+            self._settle_pending(t)
+        self._last_t = t
 
     # -- light path ------------------------------------------------------------------------
     def _image(self, img: Image) -> None:
@@ -335,7 +345,9 @@ class DetectorNode(Node, PlannerMixin):
                                  f"{self.light.last_threshold}",
                 "no_rings": lambda: self._rings_detail(data),
                 "rings_lost": lambda: self._rings_detail(data)}))
-        if result.lines:
+        if self.line_map is not None:
+            self._map_lines(t, s, result, data)
+        elif result.lines:
             best = max(result.lines, key=lambda ln: ln.n_points)
             self.line = (np.asarray(best.p1, float), np.asarray(best.p2, float))
             self._line_confirmed = False  # a line the laser sees is ahead of p_c: a new one
@@ -355,6 +367,58 @@ class DetectorNode(Node, PlannerMixin):
         if self.cfg.tracking == "desired" and self.line is not None and self.s is not None:
             # the paper's prediction (eq. 10): G_k from s_k to the next desired features
             self._predicted = self._move_line(self.line, self.s, traj.s_d(t + self.camera_dt))
+
+    def _map_lines(self, t: float, s: np.ndarray | None, result, data: np.ndarray) -> None:
+        """Pool the frame's lines in the work plane; the gate's line is the best supported
+        one ahead of the tool, projected into this frame (`LineMap`)."""
+        H = self.line_map.homography(s) if s is not None else None
+        if H is not None:
+            self._H = H
+        if self._H is None:
+            return
+        self.line_map.new_frame()
+        added = [ln for ln in result.lines
+                 if self.line_map.add(self._H, np.asarray(ln.p1, float), np.asarray(ln.p2, float))]
+        if added:
+            self.last_detection_frame = (data.copy(), result)
+        best = self.line_map.best(self._tool_s())
+        if best is None:
+            self.line, self.plane_line = None, None
+            return
+        if self.plane_line is None or abs(best.s_m - self.plane_line.s_m) > \
+                self.line_map.config.along_tol_m:
+            self._line_confirmed = False  # another line than the one a detection used
+        self.plane_line = best
+        self.line = LineMap.image_line(best, self._H)
+        kind = "detected" if added else "tracked"
+        residual = float(min(ln.residual_px for ln in added)) if added else 0.0
+        self.line_pub.put(LineObservation(self.line[0], self.line[1], kind, True, residual,
+                                          self.header(t)))
+
+    def _tool_s(self) -> float:
+        """The tool's measured progress along the planned path (m), −inf before any pose."""
+        if not self._pose_p:
+            return -math.inf
+        p = self._pose_p[-1][:2] - self.line_map.start
+        return float(p @ self.line_map.dir)
+
+    def _crossing_time(self, t_from: float, t_to: float) -> float | None:
+        """When the tool (measured poses) crossed the pooled line within [t_from, t_to]: the
+        last sign change of its signed distance, interpolated; None if it did not."""
+        if self.plane_line is None or not self._pose_t:
+            return None
+        i0 = max(bisect.bisect_left(self._pose_t, t_from) - 1, 0)
+        i1 = bisect.bisect_right(self._pose_t, t_to)
+        if i1 - i0 < 2:
+            return None
+        ts = np.asarray(self._pose_t[i0:i1])
+        d = self.line_map.signed_distance(self.plane_line, np.asarray(self._pose_p[i0:i1]))
+        flips = np.flatnonzero((d[:-1] < 0) & (d[1:] >= 0))
+        if len(flips) == 0:
+            return None
+        j = int(flips[-1])
+        a = d[j] / (d[j] - d[j + 1]) if d[j] != d[j + 1] else 0.0
+        return float(ts[j] + a * (ts[j + 1] - ts[j]))
 
     def _ring_pixels(self, gray: np.ndarray) -> int:
         """Pixels of the frame above the light path's binarisation level (0: no stripes)."""
@@ -386,20 +450,67 @@ class DetectorNode(Node, PlannerMixin):
         if self.p_c is None:
             return
         decision = self.gate.update(t, g, self.line, self.p_c)
+        t_jump = g.jump_time if math.isfinite(g.jump_time) else t
         if not decision.force_only_alarm:
+            # The paper's zone rule (§V): the GLR test counts where p_c meets the line. A GLR
+            # that stays above U (friction on a patch at the line, a busy lateral axis) makes
+            # no new alarm there, and is a detection all the same.
+            if (decision.near_line and g.glr > self.force.config.threshold
+                    and not self._line_confirmed and self.plane_line is not None):
+                self._line_confirmed = True
+                self._fused(t, t_jump, (g.glr, np.atleast_1d(g.jump_vector),
+                                        float(decision.distance_px)), w.header.seq)
             return
-        t_event = g.jump_time if math.isfinite(g.jump_time) else t
-        position = self._position_at(t_event)
         dist = decision.window_distance_px
         # One discontinuity, one detection: once an alarm has confirmed the tracked line,
         # later alarms on it (the force loop settling after the step) stay force-only.
         fused = decision.detection and not self._line_confirmed
         self._line_confirmed |= fused
-        kinds = ["force_only"] + (["fused"] if fused else [])
-        for kind in kinds:
-            self.event_pub.put(DetectionEvent(
-                kind, t_event, g.glr, np.atleast_1d(g.jump_vector), position,
-                float("nan") if dist is None else dist, Header(t, w.header.seq, "world")))
+        event = (g.glr, np.atleast_1d(g.jump_vector), float("nan") if dist is None else dist)
+        self._emit_detection("force_only", t_jump, event, t, w.header.seq)
+        if fused:
+            self._fused(t, t_jump, event, w.header.seq)
+
+    def _fused(self, t: float, t_jump: float, event, seq: int) -> None:
+        """Report a fused detection where the laser put the discontinuity: the moment the
+        tool crossed the pooled line (the force only confirms that it is real). One before the
+        crossing (the ball meets a step's face first, a patch just before the line) waits for
+        it a while."""
+        if self.plane_line is None:
+            self._emit_detection("fused", t_jump, event, t, seq)
+            return
+        crossed = self._crossing_time(t - self.gate.config.max_lookback_s, t)
+        if crossed is not None:
+            self._emit_detection("fused", crossed, event, t, seq)
+        else:
+            self._pending = (t_jump, event, t + self.line_map.config.confirm_within_s, seq)
+
+    def _settle_pending(self, t: float) -> None:
+        """A fused detection waiting for the tool to cross its line: at the crossing, or at
+        the deadline with the GLR's jump time (a tool that never gets there: a step up)."""
+        t_jump, event, deadline, seq = self._pending
+        crossed = self._crossing_time(t_jump - self.gate.config.time_tolerance_s, t)
+        if crossed is not None:
+            self._emit_detection("fused", crossed, event, t, seq)
+        elif t >= deadline:
+            self._emit_detection("fused", t_jump, event, t, seq)
+        else:
+            return
+        self._pending = None
+
+    def shutdown(self) -> None:
+        """A fused detection still waiting for its crossing is reported now (the run ended
+        first: a tool stopped at a step's face, a protective stop)."""
+        if self._pending is not None and self._last_t is not None:
+            t_jump, event, _, seq = self._pending
+            self._pending = None
+            self._emit_detection("fused", t_jump, event, self._last_t, seq)
+        super().shutdown()
+
+    def _emit_detection(self, kind: str, t_event: float, event, t: float, seq: int) -> None:
+        glr, jump, dist = event
+        self.event_pub.put(DetectionEvent(kind, t_event, glr, jump, self._position_at(t_event),
+                                          dist, Header(t, seq, "world")))
 
     def _position_at(self, t: float) -> np.ndarray:
         """Tool position (world) at time t, interpolated in the recorded poses."""
