@@ -505,6 +505,9 @@ class DetectorNode(Node, PlannerMixin):
             t_jump, event, _, seq = self._pending
             self._pending = None
             self._emit_detection("fused", t_jump, event, self._last_t, seq)
+            wait = getattr(self.bus, "wait_delivered", None)
+            if wait is not None:  # the summary is assembled next: let it arrive first
+                wait(1.0)
         super().shutdown()
 
     def _emit_detection(self, kind: str, t_event: float, event, t: float, seq: int) -> None:
