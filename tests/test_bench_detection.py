@@ -193,3 +193,75 @@ def test_bad_suite_folder_is_a_usage_error(tmp_path, capsys):
     rc = vfd_main(["bench", "detection", "--suite", str(tmp_path / "nope")])
     assert rc == 2
     assert "suite folder not found" in capsys.readouterr().err
+
+
+# -- randomised suites -------------------------------------------------------------------------
+def test_random_scenarios_are_within_the_documented_ranges_and_in_view():
+    from vfd_hal.bench import random_suite as rs
+    from vfd_hal.scenario import Scenario
+    from vfd_hal.task import Task
+
+    R = rs.RANGES
+    kinds = set()
+    for i in range(30):
+        doc = rs.draw_scenario(3, i, K, W, H, NOMINAL.T_tool_camera())
+        sc = Scenario.model_validate({k: v for k, v in doc.items() if not k.startswith("_")})
+        d = sc.surface.discontinuity
+        kinds.add(d.kind)
+        assert R.speed_mps[0] <= sc.path.speed_mps <= R.speed_mps[1]
+        assert R.noise_n[0] <= sc.noise.std_n <= R.noise_n[1]
+        assert R.stiffness_n_per_m[0] <= sc.surface.stiffness_n_per_m <= R.stiffness_n_per_m[1]
+        assert R.contact_force_n[0] <= sc.contact_force_n <= R.contact_force_n[1]
+        assert R.mark_square_m[0] <= sc.marks.spacing_m <= R.mark_square_m[1]
+        assert len(sc.surface.patches) <= R.patches[1]
+        assert abs(sc.path.start_m[1]) <= R.path_offset_m and sc.path.end_m[0] > sc.path.start_m[0]
+        # the marks fit the view, whole, from the ready pose and all along the path
+        assert Task.from_scenario(sc).view_problems(K, W, H, NOMINAL.T_tool_camera()) == []
+        if d.kind == "flat":
+            assert sc.ground_truth() == []
+            continue
+        if d.kind == "step":
+            assert R.step_mm[0] <= abs(d.height_mm) <= R.step_mm[1]
+        else:
+            assert R.crease_deg[0] <= abs(d.angle_deg) <= R.crease_deg[1]
+        # the line ±30° from perpendicular to the path (world +x)
+        off = (d.direction_deg - 90.0) % 180.0
+        assert min(off, 180.0 - off) <= R.line_off_perpendicular_deg + 1e-9
+        (g,) = sc.ground_truth()
+        before = math.dist(g["position_m"][:2], sc.path.start_m)
+        assert R.before_line_m[0] - 1e-4 <= before <= R.before_line_m[1] + 1e-4
+        assert before >= sc.path_length_m / 2 - 1e-4                   # the path's second half
+        assert sc.path_length_m - before >= R.after_line_min_m - 1e-4  # the tool crosses it
+        # no mark lies across the line
+        gap = np.abs(sc.surface_model().signed_distance_to_line(*sc.mark_centers().T))
+        assert np.all(gap >= sc.marks.size_m / 2)
+    assert kinds == {"step", "crease", "flat"}
+
+
+def test_random_suites_are_reproducible_and_independent_of_n(tmp_path):
+    from vfd_hal.bench import random_suite as rs
+
+    a = rs.write_suite(tmp_path / "a", 2, 9, K, W, H, NOMINAL.T_tool_camera())
+    b = rs.write_suite(tmp_path / "b", 4, 9, K, W, H, NOMINAL.T_tool_camera())
+    assert [p.read_text() for p in a] == [p.read_text() for p in b[:2]]
+    other = rs.write_suite(tmp_path / "c", 2, 10, K, W, H, NOMINAL.T_tool_camera())
+    assert [p.read_text() for p in a] != [p.read_text() for p in other]
+    for p in b:  # each file is a valid scenario with its intent on the first line
+        assert p.read_text().startswith("# Random scenario ")
+        load_scenario(p)
+
+
+def test_bench_random_runs_the_drawn_scenarios_and_keeps_them(tmp_path, capsys):
+    out = tmp_path / "drawn"
+    rc = vfd_main(["bench", "detection", "--random", "1", "--seed", "4", "--write", str(out),
+                   "--json"])
+    doc = json.loads(capsys.readouterr().out)
+    files = sorted(out.glob("*.yaml"))
+    assert [f.name for f in files] == ["random4_000.yaml"]
+    assert doc["random"] == {"n": 1, "seed": 4, "written": str(out)}
+    (entry,) = doc["scenarios"]
+    assert entry["file"] == str(files[0])
+    assert rc == (0 if entry["status"] == "ok" else 1)
+    assert entry["fused"] is not None and entry["ground_truth"] in (0, 1)
+    assert vfd_main(["bench", "detection", "--write", str(out)]) == 2   # --write needs --random
+    assert "--write needs --random" in capsys.readouterr().err

@@ -10,7 +10,8 @@ force-only alarms side by side:
 * precision = TP / (TP + FP), recall = TP / (TP + FN); null where the denominator is 0
   (e.g. recall on the flat scenario, which has no ground truth);
 * localisation error (mm) of the TPs: median and max; detection delay (ms, detection time
-  minus the planned crossing time) of the TPs: median.
+  minus the moment the tool tip actually crossed the line, from the arm's measured poses)
+  and alarm delay (when the cell knew, minus the same moment) of the TPs: medians.
 
 The overall row pools the counts (micro-average) and the TPs' errors and delays of every
 scenario that produced a summary (status ok or fault); a scenario that could not run at all
@@ -285,19 +286,21 @@ def _cells(name: str, kind: str, m: dict[str, Any]) -> list[str]:
     for p in PATHS:
         q = m.get(p)
         if q is None:
-            cells += ["-"] * 4
+            cells += ["-"] * 5
             continue
+        alarm = q.get("alarm_delay_ms", {}).get("median")
         cells += [f"{_f(q['precision'])}/{_f(q['recall'])}",
                   f"{q['tp']}/{q['fp']}/{q['fn']}",
                   f"{_f(q['localization_error_mm']['median'], '{:.1f}')}/"
                   f"{_f(q['localization_error_mm']['max'], '{:.1f}')}",
-                  _f(q["delay_ms"]["median"], "{:.0f}")]
+                  _f(q["delay_ms"]["median"], "{:.0f}"), _f(alarm, "{:.0f}")]
     return cells
 
 
 def format_table(doc: dict[str, Any]) -> str:
     head = ["scenario", "kind", "fused P/R", "TP/FP/FN", "loc mm med/max", "delay ms",
-            "force P/R", "TP/FP/FN", "loc mm med/max", "delay ms", "status"]
+            "alarm ms", "force P/R", "TP/FP/FN", "loc mm med/max", "delay ms", "alarm ms",
+            "status"]
     body = [_cells(e["name"], e["kind"], e) + [e["status"]] for e in doc["scenarios"]]
     o = doc["overall"]
     body.append(_cells("OVERALL", f"{o['pooled']} runs", o) + [f"{o['ok']}/{o['scenarios']} ok"])
