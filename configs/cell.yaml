@@ -66,7 +66,8 @@ detector:
   gate: {distance_px: 8}
 controller:
   rate_hz: 100
-  control: {lambda_v: 1.0, lambda_f: 0.002, max_linear_mps: 0.02}  # F_d: the task's
+  # F_d: the task's contact force; out of contact the tool approaches at 10 mm/s at least
+  control: {lambda_v: 1.0, lambda_f: 0.002, max_linear_mps: 0.02, approach_mps: 0.01}
 safety:
   watchdog_ms: 50           # no fresh twist for 50 ms: zero velocity, hold
   max_linear_mps: 0.02

@@ -23,5 +23,7 @@ detector:
   gate: {distance_px: 8}
 controller:
   rate_hz: 100
-  control: {lambda_v: 1.0, lambda_f: 0.002}   # F_d: the task's contact force
+  # F_d: the task's contact force; out of contact (a deep step down, a steep convex crease)
+  # the tool approaches at 20 mm/s at least, not only lambda_f·F_d
+  control: {lambda_v: 1.0, lambda_f: 0.002, approach_mps: 0.02}
 safety: {watchdog_ms: 50, force_warn_n: 30, force_stop_n: 60}

@@ -227,3 +227,23 @@ def test_bad_inputs_raise_clear_errors():
         ctl.compute(s, s, force_n=3.0, normal_cam=[0.0, 0.0, 0.0])
     with pytest.raises(ValueError, match="K"):
         VisualForceController(ControlConfig(), np.eye(2))
+
+
+def test_out_of_contact_the_tool_approaches_at_least_at_approach_mps():
+    cfg = ControlConfig(lambda_f=0.002, approach_mps=0.02, approach_below_fraction=0.2,
+                        max_linear_mps=1.0, max_angular_rps=10.0)
+    ctl = VisualForceController(cfg, K, force_desired_n=5.0)
+    s_d = Camera(DOWN, [0.0, 0.0, 0.3]).project(MARKS)[0]
+    n = np.array([0.0, 0.0, 1.0])
+    # F = 0: eq. 3 gives 0.002·5 = 10 mm/s towards the surface; the guarded approach 20 mm/s
+    out = ctl.compute_detailed(s_d, s_d, force_n=0.0, normal_cam=n)
+    np.testing.assert_allclose(out.force, [0.0, 0.0, 0.02], atol=1e-12)
+    # F = 0.9 N < 0.2·F_d = 1 N: still out of contact, still 20 mm/s
+    assert ctl.compute_detailed(s_d, s_d, force_n=0.9, normal_cam=n).force[2] == 0.02
+    # in contact (F ≥ 1 N) eq. 3 alone: 0.002·(5 − 3) = 4 mm/s
+    out = ctl.compute_detailed(s_d, s_d, force_n=3.0, normal_cam=n)
+    np.testing.assert_allclose(out.force, [0.0, 0.0, 0.004], atol=1e-12)
+    # and the paper's law by default (approach_mps 0): 10 mm/s at F = 0
+    plain = VisualForceController(ControlConfig(max_linear_mps=1.0), K, force_desired_n=5.0)
+    np.testing.assert_allclose(plain.compute_detailed(s_d, s_d, force_n=0.0, normal_cam=n)
+                               .force, [0.0, 0.0, 0.01], atol=1e-12)
