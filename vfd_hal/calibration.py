@@ -112,23 +112,16 @@ class RigidTransform(_Model):
 class CameraCalibration(_Model):
     """Pinhole intrinsics (px) and OpenCV plumb-bob distortion (k1, k2, p1, p2, k3)."""
 
-    width: int = Field(gt=0, le=65535)
-    height: int = Field(gt=0, le=65535)
+    # strict: pydantic would read `true` as 1 and '12' as 12, and the principal-point check
+    # below would then blame cx/cy before the strict-scalar check names the real culprit
+    width: int = Field(gt=0, le=65535, strict=True)
+    height: int = Field(gt=0, le=65535, strict=True)
     fx: float = Field(gt=0, le=1e6)
     fy: float = Field(gt=0, le=1e6)
     cx: float
     cy: float
     distortion: tuple[Annotated[float, Field(ge=-1e4, le=1e4)], ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
     reprojection_error_px: float | None = Field(None, ge=0, le=1000.0)
-
-    @field_validator("width", "height", mode="before")
-    @classmethod
-    def _no_boolean(cls, v):
-        # pydantic reads `true` as 1: the principal-point check below would then blame cx/cy
-        # before the strict-scalar check (vfd_hal.yamlio.validate) names the boolean
-        if isinstance(v, bool):
-            raise ValueError(f"the boolean {str(v).lower()} is not an image size (pixels)")
-        return v
 
     @model_validator(mode="after")
     def _check(self) -> CameraCalibration:
