@@ -230,9 +230,13 @@ class CellRun:
                            accounting=isinstance(self.clock, SimClock))  # lockstep barrier
         if self.split:
             self._remote_state()
-        if self.scenario is not None and any(getattr(self.loaded.device_params.get(n), "emulate",
-                                                     False) for n in self.hosted):
-            # the emulators of the real drivers are fed by the scenario's models
+        if (self.scenario is not None and any(n in DEVICE_NODES for n in self.hosted)
+                and any(getattr(p, "emulate", False)
+                        for p in self.loaded.device_params.values())):
+            # the emulators of the real drivers are fed by the scenario's models; a process
+            # hosting only the (mock) camera needs the plant too: it wires the mock world to
+            # the arm's joints and the laser's state from the bus (else it renders a frozen
+            # scene without rings)
             registry.load_plant("hil")(self.context, self.loaded.device_params)
         c = cfg.cell
         devs = cfg.devices
