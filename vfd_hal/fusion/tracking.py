@@ -409,8 +409,10 @@ class LineMap:
             return None
         da = np.abs((a[:, None] - a[None, :] + 90.0) % 180.0 - 90.0)
         near = (np.abs(s[:, None] - s[None, :]) <= c.along_tol_m) & (da <= c.angle_tol_deg)
-        # votes: the frames that saw a line there (several lines of one frame vote once)
-        votes = np.array([len(np.unique(f[row])) for row in near])
+        # votes: the frames that saw a line there (several lines of one frame vote once);
+        # detections are kept in frame order, so a frame is one run of columns
+        starts = np.flatnonzero(np.r_[True, f[1:] != f[:-1]])
+        votes = np.logical_or.reduceat(near, starts, axis=1).sum(axis=1)
         i = int(np.argmax(votes))
         if votes[i] < c.min_support:
             return None
