@@ -493,7 +493,7 @@ class DetectorNode(Node, PlannerMixin):
         if crossed is not None:
             self._emit_detection("fused", crossed, event, t, seq)
         elif t >= deadline:
-            self._emit_detection("fused", t_jump, event, t, seq)
+            self._emit_detection("fused", t_jump, event, t, seq, self._ahead_on_line(t_jump))
         else:
             return
         self._pending = None
@@ -504,16 +504,37 @@ class DetectorNode(Node, PlannerMixin):
         if self._pending is not None and self._last_t is not None:
             t_jump, event, _, seq = self._pending
             self._pending = None
-            self._emit_detection("fused", t_jump, event, self._last_t, seq)
+            self._emit_detection("fused", t_jump, event, self._last_t, seq,
+                                 self._ahead_on_line(t_jump))
             wait = getattr(self.bus, "wait_delivered", None)
             if wait is not None:  # the summary is assembled next: let it arrive first
                 wait(1.0)
         super().shutdown()
 
-    def _emit_detection(self, kind: str, t_event: float, event, t: float, seq: int) -> None:
+    def _emit_detection(self, kind: str, t_event: float, event, t: float, seq: int,
+                        position: np.ndarray | None = None) -> None:
         glr, jump, dist = event
-        self.event_pub.put(DetectionEvent(kind, t_event, glr, jump, self._position_at(t_event),
-                                          dist, Header(t, seq, "world")))
+        if position is None:
+            position = self._position_at(t_event)
+        self.event_pub.put(DetectionEvent(kind, t_event, glr, jump, position, dist,
+                                          Header(t, seq, "world")))
+
+    def _ahead_on_line(self, t: float) -> np.ndarray | None:
+        """Where the tool's path meets the pooled line, seen from the tool at time t (a tool
+        stopped before it, e.g. at a step's face: the force felt the discontinuity there, the
+        laser says where it is); None without a line."""
+        p = self._position_at(t)
+        if self.plane_line is None or not np.all(np.isfinite(p)):
+            return None
+        d = self.line_map.signed_distance(self.plane_line, p[:2])
+        rate = float(self.line_map.signed_distance(self.plane_line, self.line_map.start
+                                                   + self.line_map.dir)
+                     - self.line_map.signed_distance(self.plane_line, self.line_map.start))
+        if abs(rate) < 1e-9:
+            return None
+        out = p.copy()
+        out[:2] = p[:2] - d / rate * self.line_map.dir
+        return out
 
     def _position_at(self, t: float) -> np.ndarray:
         """Tool position (world) at time t, interpolated in the recorded poses."""
