@@ -1,12 +1,17 @@
 """The controller node (visual-force control) and the detector node (fusion).
 
-Both get everything through the bus. The controller: camera image → four mark centroids s;
-desired s_d(t) from the planned path; the wrench → the contact force; the arm pose → the
-camera-to-base rotation; out goes the tool twist (`arm/cmd/twist`, base frame).
-The detector: every wrench sample → Kalman + GLR (`detector/glr`); every image → the
-structured-light line (`detector/line`, kind "detected") or, where the rings no longer see
-it, the line moved by the homography (kind "tracked"); every GLR alarm → the fusion gate →
+Both get everything through the bus, and the task (`vfd_hal.task`: marks, path, F_d) from the
+runner. The controller: camera image → four mark centroids s; desired s_d(t) from the task's
+planned path; the wrench → the contact force; the arm pose → the camera-to-base rotation;
+out goes the tool twist (`arm/cmd/twist`, base frame). The detector: every wrench sample →
+Kalman + GLR (`detector/glr`); every image → the structured-light lines, pooled in the work
+plane (`LineMap`), the best one projected into the frame (`detector/line`, kind "detected"
+when this frame saw it, "tracked" otherwise); every GLR alarm → the fusion gate →
 `detector/event` ("fused" or "force_only").
+
+Both report the run's health (`vfd_hal.health`) as RunEvents on `vfd/<cell>/<node>/events`:
+the controller the pre-flight view check, the marks, contact and the path; the detector the
+laser's rings.
 """
 
 from __future__ import annotations
