@@ -57,14 +57,16 @@ devices:
       active_low: false
 detector:
   rate_hz: 1000
-  force: {threshold: 1000, window: 100, model: velocity, refractory_s: 0.5}  # U = 1000 (paper)
+  # U = 1000 (paper); all three axes: a crease tilts the contact force along the path
+  force: {threshold: 1000, window: 100, model: velocity, axes: xyz, refractory_s: 0.5}
   light: {threshold: 70, laser_side: [0.0, 1.0], crease_check_breaks: true,
           min_ring_extent_px: 30}  # luminance 70
   # for 660 nm; the laser is on image +v; its mount (for creases) comes from pa10_model
   gate: {distance_px: 8}
 controller:
   rate_hz: 100
-  control: {lambda_v: 1.0, lambda_f: 0.002, force_desired_n: 10, max_linear_mps: 0.02}
+  # F_d: the task's contact force; out of contact the tool approaches at 10 mm/s at least
+  control: {lambda_v: 1.0, lambda_f: 0.002, max_linear_mps: 0.02, approach_mps: 0.01}
 safety:
   watchdog_ms: 50           # no fresh twist for 50 ms: zero velocity, hold
   max_linear_mps: 0.02

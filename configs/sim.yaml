@@ -12,8 +12,10 @@ devices:
 detector:
   rate_hz: 1000
   # constant-velocity Kalman model: the GLR sees slope changes (creases) as well as steps;
-  # alone it raises many false alarms, which fusion removes (paper §III, §V)
-  force: {threshold: 1000, window: 100, model: velocity, refractory_s: 0.5}
+  # all three force axes: at a crease the contact normal tilts, so the force along the path
+  # changes by about F_d·sin(angle) where f_z changes by only v·tan(angle)/lambda_f; alone
+  # the GLR raises many false alarms (friction), which fusion removes (paper §III, §V)
+  force: {threshold: 1000, window: 100, model: velocity, axes: xyz, refractory_s: 0.5}
   # the laser sits on the image's +v side of the camera (pa10_model: flange +y): where a step
   # face casts a shadow, the line is the row of ring ends on the laser's side (the top edge);
   # creases are found by triangulating the rings (the laser's mount comes from pa10_model);
@@ -22,5 +24,7 @@ detector:
   gate: {distance_px: 8}
 controller:
   rate_hz: 100
-  control: {lambda_v: 1.0, lambda_f: 0.002, force_desired_n: 10}
+  # F_d: the task's contact force; out of contact (a deep step down, a steep convex crease)
+  # the tool approaches at 20 mm/s at least, not only lambda_f·F_d
+  control: {lambda_v: 1.0, lambda_f: 0.002, approach_mps: 0.02}
 safety: {watchdog_ms: 50, force_warn_n: 30, force_stop_n: 60}

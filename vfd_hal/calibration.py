@@ -112,8 +112,10 @@ class RigidTransform(_Model):
 class CameraCalibration(_Model):
     """Pinhole intrinsics (px) and OpenCV plumb-bob distortion (k1, k2, p1, p2, k3)."""
 
-    width: int = Field(gt=0, le=65535)
-    height: int = Field(gt=0, le=65535)
+    # strict: pydantic would read `true` as 1 and '12' as 12, and the principal-point check
+    # below would then blame cx/cy before the strict-scalar check names the real culprit
+    width: int = Field(gt=0, le=65535, strict=True)
+    height: int = Field(gt=0, le=65535, strict=True)
     fx: float = Field(gt=0, le=1e6)
     fy: float = Field(gt=0, le=1e6)
     cx: float

@@ -23,7 +23,9 @@ from vfd_hal.errors import BackendError, ConfigError
 from vfd_hal.fusion.force import ForceDetectorConfig
 from vfd_hal.fusion.gate import GateConfig
 from vfd_hal.fusion.light import LightConfig
+from vfd_hal.fusion.tracking import LineMapConfig
 from vfd_hal.runtime.realtime import RealtimeConfig
+from vfd_hal.task import READY_CLEARANCE_M, TaskConfig
 from vfd_hal.transport import TransportConfig, check_endpoint
 from vfd_hal.validation import (
     FINITE,
@@ -53,6 +55,8 @@ CONTROL_BOUNDS: Bounds = {
     "max_angular_rps": (0.0, math.pi),
     "feature_depth_m": (0.01, 10.0),
     "align_gain": (0.0, 100.0),
+    "approach_mps": (0.0, 1.0),
+    "approach_below_fraction": (0.0, 1.0),
 }
 FORCE_BOUNDS: Bounds = {
     "rate_hz": (RATE_HZ["ge"], RATE_HZ["le"]),
@@ -65,6 +69,11 @@ FORCE_BOUNDS: Bounds = {
     "noise_floor": (0.0, FORCE_LIMIT_N),
     "rearm_fraction": (0.0, 1.0),
     "refractory_s": (0.0, MAX_DURATION_S),
+}
+LINE_MAP_BOUNDS: Bounds = {
+    "along_tol_m": (0.0, 1.0), "angle_tol_deg": (0.0, 90.0), "min_support": (1, 10_000),
+    "min_crossing_deg": (0.0, 90.0), "behind_m": (0.0, 10.0), "keep": (10, 100_000),
+    "confirm_within_s": (0.0, 60.0),
 }
 GATE_BOUNDS: Bounds = {
     "distance_px": _PX, "segment_margin_px": _PX, "max_crossing_px": _PX,
@@ -115,6 +124,7 @@ class DevicesConfig(_Model):
 
 
 _Pixel = Annotated[float, Field(ge=-65535.0, le=65535.0)]
+_SECONDS = {"gt": 0, "le": MAX_DURATION_S}
 
 
 class DetectorConfig(_Model):
@@ -122,6 +132,7 @@ class DetectorConfig(_Model):
     force: ForceDetectorConfig = ForceDetectorConfig()
     light: LightConfig = LightConfig()
     gate: GateConfig = GateConfig()
+    line_map: LineMapConfig = LineMapConfig()
     contact_point_px: tuple[_Pixel, _Pixel] | None = Field(
         None, description="p_c; default: the tool tip projected by the camera mount")
     tracking: Literal["measured", "desired"] = Field(
@@ -135,6 +146,7 @@ class DetectorConfig(_Model):
         check_bounds(self.force, FORCE_BOUNDS, ("force",))
         check_bounds(self.light, LIGHT_BOUNDS, ("light",))
         check_bounds(self.gate, GATE_BOUNDS, ("gate",))
+        check_bounds(self.line_map, LINE_MAP_BOUNDS, ("line_map",))
         return self
 
 
@@ -216,6 +228,58 @@ class SafetyConfig(_Model):
         return v
 
 
+class HealthConfig(_Model):
+    """Pre-flight and run-time health checks (`vfd_hal.health`): how long a run may go
+    without what it needs before it is reported, and when it is given up. Times in s,
+    forces as a fraction of the task's contact force F_d."""
+
+    view_margin_px: float = Field(
+        2.0, ge=0, le=1000.0, description="pre-flight: every mark must lie this far inside "
+        "the image, whole, from the ready pose and all along the planned path")
+    ready_clearance_m: float = Field(
+        READY_CLEARANCE_M, ge=0, le=1.0, description="the ready pose holds the tool tip this "
+        "far above the path's start (the simulated arms start at the default)")
+    features_timeout_s: float = Field(
+        1.0, **_SECONDS, description="the four marks must be seen within this time of the "
+        "first image, else `no_features`")
+    features_lost_warn_s: float = Field(
+        0.2, **_SECONDS, description="marks not all seen for this long: a `features_lost` "
+        "warning")
+    features_lost_fatal_s: float = Field(
+        1.0, **_SECONDS, description="... for this long: the run ends `features_lost`")
+    contact_timeout_s: float = Field(
+        2.0, **_SECONDS, description="contact must be reached within this time of the first "
+        "command, else `no_contact`")
+    contact_fraction: float = Field(
+        0.5, gt=0, le=1, description="in contact when the force reaches this fraction of F_d")
+    contact_lost_fraction: float = Field(
+        0.2, ge=0, lt=1, description="contact lost when the force falls below this fraction "
+        "of F_d (below `contact_fraction`: a hysteresis)")
+    contact_lost_warn_s: float = Field(
+        0.2, **_SECONDS, description="contact lost for this long: a `contact_lost` warning")
+    contact_lost_fatal_s: float = Field(
+        2.0, **_SECONDS, description="... for this long: the run ends `contact_lost`")
+    rings_timeout_s: float = Field(
+        1.0, **_SECONDS, description="with the laser on, its rings must be seen within this "
+        "time, else `no_rings`")
+    path_error_m: float = Field(
+        0.01, gt=0, le=10.0, description="the tool farther than this from its planned "
+        "position ...")
+    path_error_s: float = Field(
+        1.0, **_SECONDS, description="... for this long: the arm cannot follow the path, "
+        "`unreachable`")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> HealthConfig:
+        if self.features_lost_fatal_s < self.features_lost_warn_s:
+            raise ValueError("features_lost_fatal_s must be ≥ features_lost_warn_s")
+        if self.contact_lost_fatal_s < self.contact_lost_warn_s:
+            raise ValueError("contact_lost_fatal_s must be ≥ contact_lost_warn_s")
+        if self.contact_lost_fraction >= self.contact_fraction:
+            raise ValueError("contact_lost_fraction must be < contact_fraction")
+        return self
+
+
 class CellConfig(_Model):
     cell: str = Field("cell1", description="zenoh keys are vfd/<cell>/…: one key segment")
     clock: Literal["sim", "wall"] = "sim"
@@ -243,6 +307,10 @@ class CellConfig(_Model):
     controller: ControllerConfig = ControllerConfig()
     safety: SafetyConfig = SafetyConfig()
     supervisor: SupervisorConfig = SupervisorConfig()
+    health: HealthConfig = HealthConfig()
+    task: TaskConfig | None = Field(
+        None, description="the marks, path and contact force (base frame) for a cell "
+        "without a scenario; with both, this one is used (vfd_hal.task)")
 
     @model_validator(mode="after")
     def _watchdog_above_command_period(self) -> CellConfig:

@@ -190,12 +190,13 @@ class ReplayRun(CellRun):
         player = BagPlayer(c, self.bag_path, self.info, self.player_rate_hz, self.offset_ns,
                            lead=not self.realtime)
         made: dict[str, Node] = {"player": player}
-        made["detector"] = DetectorNode(c, cfg.detector, self._trajectory_factory(),
-                                        cfg.devices.camera.rate_hz, self._base_to_world(),
-                                        cfg.controller.feature_threshold, self.loaded.geometry)
+        made["detector"] = DetectorNode(c, cfg.detector, self._task(),
+                                        cfg.devices.camera.rate_hz,
+                                        cfg.controller.feature_threshold, self.loaded.geometry,
+                                        cfg.health)
         if self.with_controller:
-            made["controller"] = ControllerNode(c, cfg.controller, self._trajectory_factory(),
-                                                self.loaded.geometry)
+            made["controller"] = ControllerNode(c, cfg.controller, self._task(),
+                                                self.loaded.geometry, cfg.health)
         self.nodes = made
         self.player = player
         for node in made.values():

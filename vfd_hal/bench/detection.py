@@ -10,7 +10,8 @@ force-only alarms side by side:
 * precision = TP / (TP + FP), recall = TP / (TP + FN); null where the denominator is 0
   (e.g. recall on the flat scenario, which has no ground truth);
 * localisation error (mm) of the TPs: median and max; detection delay (ms, detection time
-  minus the planned crossing time) of the TPs: median.
+  minus the moment the tool tip actually crossed the line, from the arm's measured poses)
+  and alarm delay (when the cell knew, minus the same moment) of the TPs: medians.
 
 The overall row pools the counts (micro-average) and the TPs' errors and delays of every
 scenario that produced a summary (status ok or fault); a scenario that could not run at all
@@ -25,6 +26,7 @@ import dataclasses
 import json
 import statistics
 import sys
+import tempfile
 import time
 import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -43,8 +45,18 @@ PATHS = ("fused", "force_only")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--suite", type=Path, default=DEFAULT_SUITE,
-                   help="folder of scenario YAML files (default: configs/scenarios/suite)")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--suite", type=Path, default=None,
+                     help="folder of scenario YAML files (default: configs/scenarios/suite)")
+    src.add_argument("--random", type=int, default=None, metavar="N",
+                     help="draw N scenarios from the documented ranges instead "
+                          "(vfd_hal.bench.random_suite; docs/benchmarks.md)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="with --random: the suite's seed (scenario i of a seed is the same "
+                        "whatever N)")
+    p.add_argument("--write", type=Path, default=None, metavar="DIR",
+                   help="with --random: write the drawn scenario files here (default: a "
+                        "temporary folder), to re-run one by hand with `vfd run` or --suite")
     p.add_argument("--backend", choices=sorted(BACKEND_CONFIGS), default="mock",
                    help="mock → configs/mock.yaml, pybullet → configs/sim.yaml")
     p.add_argument("--config", type=Path, default=None,
@@ -93,13 +105,24 @@ def run_scenario(config_path: str, scenario_path: str, index: int = 0) -> dict[s
         loaded = load_config(config_path)
         # a cell name of its own keeps concurrent runs apart should the transport connect
         loaded = with_scenario(loaded, scenario_path, cell=f"{loaded.model.cell}-bench{index}")
-        summary = CellRun(loaded, progress=False).run()
+        cell = CellRun(loaded, progress=False)
+        summary = cell.run()
     except Exception as exc:  # noqa: BLE001 - one broken scenario must not stop the suite
         row.update(kind=row.get("kind", "?"), status="error", fault=f"{type(exc).__name__}: "
                    f"{exc}", traceback=traceback.format_exc(limit=3), summary=None,
                    wall_time_s=round(time.perf_counter() - t0, 3))
         return row
-    row.update(status=summary["status"], fault=summary["fault"], summary=summary,
+    events = summary.get("events")
+    if events is None:  # a runner that does not list the nodes' health events yet
+        events = [{"t_s": round(e.header.stamp, 6), "source": e.source, "kind": e.kind,
+                   "severity": e.severity, "detail": e.detail}
+                  for n in ("controller", "detector") if n in cell.nodes
+                  for e in cell.nodes[n].health.events]
+    status, fault = summary["status"], summary["fault"]
+    fatal = next((e for e in events if e["severity"] == "fatal"), None)
+    if status == "ok" and fatal is not None:  # a run that could not work is never ok
+        status, fault = fatal["kind"], fatal["detail"]
+    row.update(status=status, fault=fault, summary=summary, events=events,
                wall_time_s=round(time.perf_counter() - t0, 3))
     return row
 
@@ -200,12 +223,14 @@ def metrics(ev: dict) -> dict[str, Any]:
     ({tp, fp, fn, localization_error_mm, delay_ms}, as in the runner's summary)."""
     tp, fp, fn = int(ev["tp"]), int(ev["fp"]), int(ev["fn"])
     err, delay = list(ev["localization_error_mm"]), list(ev["delay_ms"])
+    alarm = list(ev.get("alarm_delay_ms", []))
     return {"tp": tp, "fp": fp, "fn": fn,
             "precision": _ratio(tp, tp + fp), "recall": _ratio(tp, tp + fn),
             "localization_error_mm": {"median": _median(err),
                                       "max": round(max(err), 3) if err else None,
                                       "values": err},
-            "delay_ms": {"median": _median(delay), "values": delay}}
+            "delay_ms": {"median": _median(delay), "values": delay},
+            "alarm_delay_ms": {"median": _median(alarm), "values": alarm}}
 
 
 def score(row: dict) -> dict[str, Any]:
@@ -231,13 +256,14 @@ def overall(entries: list[dict]) -> dict[str, Any]:
         "failed": [e["name"] for e in entries if e["status"] != "ok"],
         "pooled": len(scored)}
     for p in PATHS:
-        ev = {"tp": 0, "fp": 0, "fn": 0, "localization_error_mm": [], "delay_ms": []}
+        ev = {"tp": 0, "fp": 0, "fn": 0, "localization_error_mm": [], "delay_ms": [],
+              "alarm_delay_ms": []}
         for e in scored:
             m = e[p]
             for k in ("tp", "fp", "fn"):
                 ev[k] += m[k]
-            ev["localization_error_mm"] += m["localization_error_mm"]["values"]
-            ev["delay_ms"] += m["delay_ms"]["values"]
+            for k in ("localization_error_mm", "delay_ms", "alarm_delay_ms"):
+                ev[k] += m[k]["values"]
         out[p] = metrics(ev)
     return out
 
@@ -260,19 +286,21 @@ def _cells(name: str, kind: str, m: dict[str, Any]) -> list[str]:
     for p in PATHS:
         q = m.get(p)
         if q is None:
-            cells += ["-"] * 4
+            cells += ["-"] * 5
             continue
+        alarm = q.get("alarm_delay_ms", {}).get("median")
         cells += [f"{_f(q['precision'])}/{_f(q['recall'])}",
                   f"{q['tp']}/{q['fp']}/{q['fn']}",
                   f"{_f(q['localization_error_mm']['median'], '{:.1f}')}/"
                   f"{_f(q['localization_error_mm']['max'], '{:.1f}')}",
-                  _f(q["delay_ms"]["median"], "{:.0f}")]
+                  _f(q["delay_ms"]["median"], "{:.0f}"), _f(alarm, "{:.0f}")]
     return cells
 
 
 def format_table(doc: dict[str, Any]) -> str:
     head = ["scenario", "kind", "fused P/R", "TP/FP/FN", "loc mm med/max", "delay ms",
-            "force P/R", "TP/FP/FN", "loc mm med/max", "delay ms", "status"]
+            "alarm ms", "force P/R", "TP/FP/FN", "loc mm med/max", "delay ms", "alarm ms",
+            "status"]
     body = [_cells(e["name"], e["kind"], e) + [e["status"]] for e in doc["scenarios"]]
     o = doc["overall"]
     body.append(_cells("OVERALL", f"{o['pooled']} runs", o) + [f"{o['ok']}/{o['scenarios']} ok"])
@@ -298,18 +326,46 @@ def run(args: argparse.Namespace) -> int:
     if args.jobs < 1:
         print("vfd bench detection: --jobs must be ≥ 1", file=sys.stderr)
         return 2
+    if args.random is not None and args.random < 1:
+        print("vfd bench detection: --random must be ≥ 1", file=sys.stderr)
+        return 2
+    if args.random is None and args.write is not None:
+        print("vfd bench detection: --write needs --random", file=sys.stderr)
+        return 2
+    tmp = None
     try:
-        files = suite_files(args.suite)
-        load_config(config)  # fail early on a broken cell config, before any run
+        loaded = load_config(config)  # fail early on a broken cell config, before any run
+        if args.random is not None:
+            from vfd_hal.bench import random_suite
+
+            folder = args.write
+            if folder is None:
+                tmp = tempfile.TemporaryDirectory(prefix="vfd-random-")
+                folder = Path(tmp.name)
+            K, w, h = random_suite.cell_camera(loaded)
+            files = random_suite.write_suite(folder, args.random, args.seed, K, w, h,
+                                             loaded.geometry.T_tool_camera())
+            suite, source = folder, (f"random suite seed {args.seed} ("
+                                     f"{random_suite.describe_ranges()})")
+        else:
+            suite = args.suite or DEFAULT_SUITE
+            files, source = suite_files(suite), str(suite)
     except Exception as exc:  # noqa: BLE001 - a usage error, reported in one line
         print(f"vfd bench detection: {exc}", file=sys.stderr)
         return 2
-    print(f"vfd bench detection: {len(files)} scenarios from {args.suite}, backend "
+    print(f"vfd bench detection: {len(files)} scenarios from {source}, backend "
           f"{args.backend}, {args.jobs} job(s)", file=sys.stderr)
     t0 = time.perf_counter()
-    rows = run_suite(config, files, args.jobs, ProgressBar(len(files)))
-    doc = report(rows, backend=args.backend, config=config, suite=args.suite, jobs=args.jobs,
+    try:
+        rows = run_suite(config, files, args.jobs, ProgressBar(len(files)))
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    doc = report(rows, backend=args.backend, config=config, suite=suite, jobs=args.jobs,
                  wall_s=time.perf_counter() - t0)
+    if args.random is not None:
+        doc["random"] = {"n": args.random, "seed": args.seed,
+                         "written": str(args.write) if args.write is not None else None}
     if args.summaries is not None:
         args.summaries.mkdir(parents=True, exist_ok=True)
         for f, r in zip(files, rows, strict=True):

@@ -12,6 +12,11 @@ Force loop (eq. 3, first line)::
 
     v_F = −λ_F·(F − F_d)·n
 
+Out of contact (F < `approach_below_fraction`·F_d) the force term moves the tool towards the
+surface at no less than `approach_mps` (0 by default: eq. 3 alone): a guarded approach, so
+that a surface falling away faster than λ_F·F_d (a deep step down, a steep convex crease at
+speed) is caught up with instead of lost.
+
 Fusion (eq. 3, second line): the paper keeps the two visual translational components
 (vx, vy) and lifts them onto the tracked plane p = (p1, p2, −1, p4) with [[1,0],[0,1],[p1,p2]],
 i.e. vz = p1·vx + p2·vy: an oblique projection along the optical axis onto the tangent plane.
@@ -60,7 +65,8 @@ class ControlConfig(BaseModel):
 
     lambda_v: float = Field(1.0, gt=0, description="visual gain λ_V (1/s)")
     lambda_f: float = Field(0.002, ge=0, description="force gain λ_F (m/s per N)")
-    force_desired_n: float = Field(10.0, description="desired contact force F_d (N)")
+    force_desired_n: float | None = Field(
+        None, gt=0, description="desired contact force F_d (N); None: the task's")
     max_linear_mps: float = Field(0.1, gt=0, description="limit on |v| (m/s)")
     max_angular_rps: float = Field(0.5, gt=0, description="limit on |ω| (rad/s)")
     feature_depth_m: float = Field(0.3, gt=0, description="depth estimate Z when none is given")
@@ -70,6 +76,10 @@ class ControlConfig(BaseModel):
     tangent_projection: Literal["orthogonal", "optical_axis"] = "orthogonal"
     rotation: Literal["visual", "none"] = "visual"
     align_gain: float = Field(0.0, ge=0, description="gain turning the optical axis onto n (1/s)")
+    approach_mps: float = Field(
+        0.0, ge=0, description="out of contact (F below approach_below_fraction·F_d) the tool "
+        "moves towards the surface at least this fast (m/s); 0: eq. 3 alone")
+    approach_below_fraction: float = Field(0.2, gt=0, le=1, description="see approach_mps")
 
 
 @dataclass(frozen=True, slots=True)
@@ -87,11 +97,15 @@ class ControlOutput:
 class VisualForceController:
     """Eqs. 1–3 of the paper for N ≥ 4 point features (the paper uses four grey marks)."""
 
-    def __init__(self, config: ControlConfig | None = None, K=None) -> None:
+    def __init__(self, config: ControlConfig | None = None, K=None,
+                 force_desired_n: float | None = None) -> None:
         if K is None:
             raise ValueError("VisualForceController: camera matrix K is required")
         self.config = config or ControlConfig()
         self.K = check_intrinsics(K)
+        # F_d: the config's if it sets one, else the task's (the contact force it asks for)
+        self.force_desired_n = (self.config.force_desired_n
+                                if self.config.force_desired_n is not None else force_desired_n)
 
     def compute(self, s_px, s_d_px, ds_d_dt_px=None, Z=None, force_n: float | None = None,
                 normal_cam=None) -> np.ndarray:
@@ -144,11 +158,18 @@ class VisualForceController:
             raise ValueError("compute: give both normal_cam and force_n (contact) or neither "
                              f"(free motion); got normal_cam={normal_cam}, force_n={force_n}")
         else:
+            if self.force_desired_n is None:
+                raise ValueError("compute: no desired force F_d (give force_desired_n in the "
+                                 "config or to the controller)")
             n = self._unit_normal(normal_cam)
             f = float(force_n)
             if not np.isfinite(f):
                 raise ValueError(f"force_n: not finite ({force_n})")
-            v_force = -cfg.lambda_f * (f - cfg.force_desired_n) * n     # eq. 3, v_F
+            v_force = -cfg.lambda_f * (f - self.force_desired_n) * n     # eq. 3, v_F
+            if cfg.approach_mps > 0 and f < cfg.approach_below_fraction * self.force_desired_n:
+                # a guarded approach: where the surface falls away (a step down, a convex
+                # crease) the P law alone closes the gap at only λ_F·F_d
+                v_force = max(float(v_force @ n), cfg.approach_mps) * n
             lin = self._tangential(v_vis[:3], n) + v_force               # eq. 3, v_I + v_F
             ang = v_vis[3:].copy() if cfg.rotation == "visual" else np.zeros(3)
             if cfg.align_gain > 0:

@@ -1,12 +1,17 @@
 """The controller node (visual-force control) and the detector node (fusion).
 
-Both get everything through the bus. The controller: camera image → four mark centroids s;
-desired s_d(t) from the planned path; the wrench → the contact force; the arm pose → the
-camera-to-base rotation; out goes the tool twist (`arm/cmd/twist`, base frame).
-The detector: every wrench sample → Kalman + GLR (`detector/glr`); every image → the
-structured-light line (`detector/line`, kind "detected") or, where the rings no longer see
-it, the line moved by the homography (kind "tracked"); every GLR alarm → the fusion gate →
+Both get everything through the bus, and the task (`vfd_hal.task`: marks, path, F_d) from the
+runner. The controller: camera image → four mark centroids s; desired s_d(t) from the task's
+planned path; the wrench → the contact force; the arm pose → the camera-to-base rotation;
+out goes the tool twist (`arm/cmd/twist`, base frame). The detector: every wrench sample →
+Kalman + GLR (`detector/glr`); every image → the structured-light lines, pooled in the work
+plane (`LineMap`), the best one projected into the frame (`detector/line`, kind "detected"
+when this frame saw it, "tracked" otherwise); every GLR alarm → the fusion gate →
 `detector/event` ("fused" or "force_only").
+
+Both report the run's health (`vfd_hal.health`) as RunEvents on `vfd/<cell>/<node>/events`:
+the controller the pre-flight view check, the marks, contact and the path; the detector the
+laser's rings.
 """
 
 from __future__ import annotations
@@ -17,17 +22,20 @@ import math
 import numpy as np
 
 from vfd_hal.calibration import Calibration, Undistorter
-from vfd_hal.control.features import extract_marks
+from vfd_hal.config import HealthConfig
+from vfd_hal.control.features import dark_blobs, extract_marks
 from vfd_hal.control.trajectory import ImageTrajectory
 from vfd_hal.control.visual_force import VisualForceController
 from vfd_hal.fusion.force import ForceJumpDetector
 from vfd_hal.fusion.gate import FusionGate
 from vfd_hal.fusion.light import LightConfig, StructuredLightDetector
-from vfd_hal.fusion.tracking import LineTracker
-from vfd_hal.messages import CameraInfo, DetectionEvent, GlrSample, LineObservation
+from vfd_hal.fusion.tracking import LineMap, LineTracker
+from vfd_hal.health import HealthMonitor
+from vfd_hal.messages import CameraInfo, DetectionEvent, GlrSample, LineObservation, RunEvent
 from vfd_hal.runtime.node import Inbox, Node
+from vfd_hal.task import Task
 from vfd_hal.transport import key
-from vfd_hal.types import Header, Image, Pose, Twist, Wrench
+from vfd_hal.types import Header, Image, LaserState, Pose, Twist, Wrench
 
 
 def cell_light_config(cfg: LightConfig, geometry: Calibration) -> LightConfig:
@@ -46,18 +54,26 @@ def contact_force(w: Wrench) -> float:
     return -float(w.force[2])
 
 
-class PlannerMixin:
-    """What the controller and the detector share: the camera, wrench and pose inputs, and
-    s_d(t), built lazily once the camera intrinsics are known (from `camera/info`)."""
+def _px(points) -> str:
+    """Pixel points for a message: (u, v) rounded."""
+    return ", ".join(f"({p[0]:.0f}, {p[1]:.0f})" for p in np.asarray(points).reshape(-1, 2))
 
-    def _init_planner(self, make_trajectory, geometry: Calibration) -> None:
-        self._make_trajectory = make_trajectory
+
+class PlannerMixin:
+    """What the controller and the detector share: the camera, wrench and pose inputs, the
+    task, and s_d(t), built once the camera intrinsics are known (from `camera/info`)."""
+
+    def _init_planner(self, task: Task, geometry: Calibration,
+                      health: HealthConfig | None) -> None:
+        self.task = task
         self.geometry = geometry
         self.T_tool_cam = geometry.T_tool_camera()
         self.trajectory: ImageTrajectory | None = None
+        self.image_size: tuple[int, int] | None = None
         self.undistort: Undistorter | None = None  # with a distorted camera's calibration
         self.info_inbox = Inbox()
         self.image_inbox, self.wrench_inbox, self.pose_inbox = Inbox(), Inbox(), Inbox()
+        self.health = HealthMonitor(self.name, health or HealthConfig())
 
     def _subscribe_inputs(self, bus, cell: str) -> None:
         bus.subscribe(key(cell, "ft", "wrench"), Wrench, self.wrench_inbox.put)
@@ -65,16 +81,23 @@ class PlannerMixin:
         bus.subscribe(key(cell, "camera", "info"), CameraInfo, self.info_inbox.put)
         bus.subscribe(key(cell, "arm", "pose"), Pose, self.pose_inbox.put)
 
+    def _report(self, event: RunEvent | None) -> None:
+        """Publish a health event (on `vfd/<cell>/<node>/events`)."""
+        if event is not None:
+            self.emit(event.header.stamp, event.kind, event.detail, event.severity)
+
     def _update_planner(self, t: float) -> None:
         info: CameraInfo | None = self.info_inbox.latest(t)
         if info is not None and self.trajectory is None:
             cam = self.geometry.camera  # a calibration beats what the camera reports
+            w, h = info.intrinsics.width, info.intrinsics.height
             if cam is not None:
-                cam = cam.scaled_to(info.intrinsics.width, info.intrinsics.height)
+                cam = cam.scaled_to(w, h)
                 if cam.distorted:  # everything that uses K works in ideal pinhole pixels
                     self.undistort = Undistorter(cam)
             K = cam.matrix() if cam is not None else info.intrinsics.matrix()
-            self.trajectory = self._make_trajectory(K)
+            self.trajectory = self.task.trajectory(K, self.T_tool_cam)
+            self.image_size = (w, h)
 
     def _marks(self, data: np.ndarray, threshold: int, reference: np.ndarray):
         """The four mark centroids, in ideal pinhole pixels."""
@@ -83,21 +106,32 @@ class PlannerMixin:
 
 
 class ControllerNode(Node, PlannerMixin):
+    """The visual-force loop, and the health of the run as the loop needs it: the marks in
+    view (pre-flight: they fit the image all along the path; then they are seen), contact
+    reached and kept, the tool on its path (`vfd_hal.health`)."""
+
     name = "controller"
 
-    def __init__(self, cell: str, cfg, make_trajectory, geometry: Calibration) -> None:
+    def __init__(self, cell: str, cfg, task: Task, geometry: Calibration,
+                 health: HealthConfig | None = None) -> None:
         super().__init__(cfg.rate_hz)
         self.cell, self.cfg = cell, cfg
-        self._init_planner(make_trajectory, geometry)
+        self._init_planner(task, geometry, health)
         # the force loop pushes along the tool axis, expressed in the camera frame
         self.normal_cam = self.T_tool_cam[:3, :3].T @ np.array([0.0, 0.0, 1.0])
         self.law: VisualForceController | None = None
         self.s: np.ndarray | None = None
         self.pose: Pose | None = None
         self.force_n = 0.0
+        self.max_force_n = 0.0
+        self._view_checked = False
+        self._last_gray: np.ndarray | None = None
         self._seq = 0
-        self._contact = False
-        self.law_force_desired = float(cfg.control.force_desired_n)
+
+    @property
+    def force_desired_n(self) -> float:
+        f = self.cfg.control.force_desired_n
+        return float(f if f is not None else self.task.contact_force_n)
 
     def setup(self, bus, clock) -> None:
         super().setup(bus, clock)
@@ -112,25 +146,38 @@ class ControllerNode(Node, PlannerMixin):
         wrenches = self.wrench_inbox.drain(t)
         if wrenches:  # mean over the samples since the last step: less noise in the loop
             self.force_n = float(np.mean([contact_force(w) for w in wrenches]))
-        if not self._contact and self.force_n >= 0.5 * self.law_force_desired:
-            self._contact = True
-            self.emit(t, "contact", f"contact force {self.force_n:.1f} N")
+            self.max_force_n = max(self.max_force_n, self.force_n)
         img = self.image_inbox.latest(t)
         traj = self.trajectory
+        if self.health.failed:
+            return self._hold(t)
         if traj is None or self.pose is None:
             return  # nothing to command yet: the arm's watchdog holds it
+        if not self._view_checked:
+            self._view_checked = True
+            self._check_view(t, traj)
+            if self.health.failed:
+                return self._hold(t)
         if self.law is None:
-            self.law = VisualForceController(self.cfg.control, traj.K)
+            self.law = VisualForceController(self.cfg.control, traj.K, self.force_desired_n)
         s_d = traj.s_d(t)
         if img is not None:
+            self._last_gray = img.data
             s = self._marks(img.data, self.cfg.feature_threshold,
                             self.s if self.s is not None else s_d)
             if s is not None:  # marks not all seen: keep the last features
-                if self.s is None:
-                    self.emit(t, "features", "the four marks are in view")
                 self.s = s
-        if self.s is None:
+            self._report(self.health.update("features", t, s is not None, {
+                "features": lambda: f"four marks at {_px(self.s)} px",
+                "no_features": lambda: self._features_detail(s_d),
+                "features_lost": lambda: self._features_detail(s_d)}))
+        if self.health.failed:
+            return self._hold(t)
+        if self.s is None or not self.health.watch("features").acquired:
             return
+        self._watch_contact_and_path(t)
+        if self.health.failed:
+            return self._hold(t)
         R_base_tool = self.pose.rotation_matrix()
         twist = self.law.compute(self.s, s_d, traj.ds_d(t), traj.depths(t), self.force_n,
                                  self.normal_cam)
@@ -141,23 +188,98 @@ class ControllerNode(Node, PlannerMixin):
         self._seq += 1
         self.pub.put(Twist(v_tip, w_cam, Header(t, self._seq, "base")))
 
+    def _hold(self, t: float) -> None:
+        """After a fatal event: command zero velocity (the arm stops now, not at its
+        watchdog) until the runner ends the run."""
+        self._seq += 1
+        self.pub.put(Twist(np.zeros(3), np.zeros(3), Header(t, self._seq, "base")))
+
+    # -- health ----------------------------------------------------------------------------
+    def _check_view(self, t: float, traj: ImageTrajectory) -> None:
+        """Pre-flight: the marks must fit the image, whole, from the ready pose and all along
+        the planned path; a layout that does not cannot work."""
+        w, h = self.image_size
+        hc = self.health.config
+        problems = self.task.view_problems(traj.K, w, h, self.T_tool_cam,
+                                           hc.ready_clearance_m, hc.view_margin_px)
+        if problems:
+            self._report(self.health.emit(
+                t, "no_features", "pre-flight: the marks do not fit the camera's view "
+                f"(fx {traj.K[0, 0]:.0f} px, {w}×{h}) for the task's {self.task.describe()}: "
+                + "; ".join(problems) + ". Move the marks or the path, or use a shorter path "
+                "(the camera rides on the tool).", "fatal"))
+
+    def _features_detail(self, s_d: np.ndarray) -> str:
+        thr = self.cfg.feature_threshold
+        seen = "no image"
+        if self._last_gray is not None:
+            blobs = dark_blobs(self._last_gray, thr)
+            seen = (f"the last image has {len(blobs)} dark blob(s)"
+                    + (f" at {_px([c for _, c in blobs[:6]])} px (areas "
+                       f"{', '.join(str(a) for a, _ in blobs[:6])} px)" if blobs else "")
+                    + f", its darkest pixel is {int(self._last_gray.min())}")
+        return (f"expected four dark marks (grey < {thr}, controller.feature_threshold) near "
+                f"{_px(s_d)} px; {seen}")
+
+    def _tool_world(self) -> np.ndarray:
+        T = self.task.T_world_base
+        return T[:3, :3] @ self.pose.position + T[:3, 3]
+
+    def _watch_contact_and_path(self, t: float) -> None:
+        hc, F_d = self.health.config, self.force_desired_n
+        watch = self.health.watch("contact")
+        frac = hc.contact_lost_fraction if watch.acquired else hc.contact_fraction
+        p = self._tool_world()
+
+        def where() -> str:
+            return f"tool at ({p[0]:.4f}, {p[1]:.4f}, {p[2]:.4f}) m (world)"
+
+        self._report(self.health.update("contact", t, self.force_n >= frac * F_d, {
+            "contact": lambda: f"{self.force_n:.1f} N (F_d = {F_d:g} N), {where()}",
+            "no_contact": lambda: (
+                f"the force stayed below {frac * F_d:.1f} N ({frac:g} × F_d = {F_d:g} N; "
+                f"largest {self.max_force_n:.2f} N) while the loop pushed from the ready pose; "
+                f"{where()}, the path starts at ({self.task.start_m[0]:.4f}, "
+                f"{self.task.start_m[1]:.4f}, {self.task.start_m[2]:.4f}) m: is the surface "
+                f"there, within reach, and the F/T sensor reading?"),
+            "contact_lost": lambda: (
+                f"the force is {self.force_n:.2f} N < {frac * F_d:.1f} N ({frac:g} × F_d), "
+                f"{where()}")}))
+        plan = self.task.tip(t)
+        err = float(np.hypot(*(p[:2] - plan[:2])))
+        self._report(self.health.path_error(t, err, lambda: (
+            f"the tool stayed more than {1e3 * hc.path_error_m:g} mm from its planned "
+            f"position for {hc.path_error_s:g} s: {1e3 * err:.1f} mm at t = {t:.2f} s, "
+            f"{where()}, planned ({plan[0]:.4f}, {plan[1]:.4f}) m; the arm cannot follow the "
+            f"path (out of reach or at a joint limit?)")))
+
 
 class DetectorNode(Node, PlannerMixin):
+    """Fusion (paper §III–V), and the rings' health: with the laser on they must be seen
+    (`no_rings` otherwise)."""
+
     name = "detector"
 
-    def __init__(self, cell: str, cfg, make_trajectory, camera_rate_hz: float,
-                 base_to_world: np.ndarray, feature_threshold: int,
-                 geometry: Calibration) -> None:
+    def __init__(self, cell: str, cfg, task: Task, camera_rate_hz: float,
+                 feature_threshold: int, geometry: Calibration,
+                 health: HealthConfig | None = None) -> None:
         super().__init__(cfg.rate_hz)
         self.feature_threshold = feature_threshold
         self.cell, self.cfg = cell, cfg
-        self._init_planner(make_trajectory, geometry)
+        self._init_planner(task, geometry, health)
         self.camera_dt = 1.0 / camera_rate_hz
-        self.base_to_world = base_to_world
+        self.base_to_world = task.T_world_base
         self.force = ForceJumpDetector(cfg.force)
         self.light = StructuredLightDetector(cell_light_config(cfg.light, geometry))
         self.gate = FusionGate(cfg.gate)
         self.tracker: LineTracker | None = None
+        lm = cfg.line_map
+        self.line_map = (LineMap(task.marks_world[:, :2], task.start_m, task.end_m, lm)
+                         if lm.enabled else None)
+        self.plane_line = None
+        self._H: np.ndarray | None = None
+        self._pending: tuple | None = None  # a fused detection waiting for its crossing
+        self._last_t: float | None = None
         self.p_c: np.ndarray | None = None
         self.line: tuple[np.ndarray, np.ndarray] | None = None  # for the current frame
         self._predicted: tuple[np.ndarray, np.ndarray] | None = None  # for the next frame
@@ -165,6 +287,8 @@ class DetectorNode(Node, PlannerMixin):
         self.s: np.ndarray | None = None
         self._pose_t: list[float] = []
         self._pose_p: list[np.ndarray] = []
+        self.laser_inbox = Inbox()
+        self.laser_on = False
         self.last_image: np.ndarray | None = None
         self.last_detection_frame: tuple[np.ndarray, object] | None = None
         self._seq = 0
@@ -173,6 +297,7 @@ class DetectorNode(Node, PlannerMixin):
         super().setup(bus, clock)
         c = self.cell
         self._subscribe_inputs(bus, c)
+        bus.subscribe(key(c, "laser", "state"), LaserState, self.laser_inbox.put)
         self.glr_pub = bus.publisher(key(c, "detector", "glr"), GlrSample)
         self.line_pub = bus.publisher(key(c, "detector", "line"), LineObservation)
         self.event_pub = bus.publisher(key(c, "detector", "event"), DetectionEvent)
@@ -189,6 +314,9 @@ class DetectorNode(Node, PlannerMixin):
                         else self.trajectory.contact_point_px())
             self.tracker = LineTracker(self.trajectory.K)
             self.light.set_camera(self.trajectory.K)
+        laser = self.laser_inbox.latest(t)
+        if laser is not None:
+            self.laser_on = bool(laser.on)
         for pose in self.pose_inbox.drain(t):
             p = self.base_to_world[:3, :3] @ pose.position + self.base_to_world[:3, 3]
             self._pose_t.append(pose.header.stamp)
@@ -198,6 +326,9 @@ class DetectorNode(Node, PlannerMixin):
             self._image(img)
         for w in self.wrench_inbox.drain(t):
             self._wrench(w)
+        if self._pending is not None:
+            self._settle_pending(t)
+        self._last_t = t
 
     # -- light path ------------------------------------------------------------------------
     def _image(self, img: Image) -> None:
@@ -211,7 +342,17 @@ class DetectorNode(Node, PlannerMixin):
         data = self.undistort.image(img.data) if self.undistort else img.data
         result = self.light.detect(data)
         self.last_image = data
-        if result.lines:
+        if self.laser_on:
+            lit = self._ring_pixels(data)
+            seen = lit >= 2 * self.light.config.min_contour_px
+            self._report(self.health.update("rings", t, seen, {
+                "rings": lambda: f"{lit} px above the binarisation threshold "
+                                 f"{self.light.last_threshold}",
+                "no_rings": lambda: self._rings_detail(data),
+                "rings_lost": lambda: self._rings_detail(data)}))
+        if self.line_map is not None:
+            self._map_lines(t, s, result, data)
+        elif result.lines:
             best = max(result.lines, key=lambda ln: ln.n_points)
             self.line = (np.asarray(best.p1, float), np.asarray(best.p2, float))
             self._line_confirmed = False  # a line the laser sees is ahead of p_c: a new one
@@ -232,6 +373,71 @@ class DetectorNode(Node, PlannerMixin):
             # the paper's prediction (eq. 10): G_k from s_k to the next desired features
             self._predicted = self._move_line(self.line, self.s, traj.s_d(t + self.camera_dt))
 
+    def _map_lines(self, t: float, s: np.ndarray | None, result, data: np.ndarray) -> None:
+        """Pool the frame's lines in the work plane; the gate's line is the best supported
+        one ahead of the tool, projected into this frame (`LineMap`)."""
+        H = self.line_map.homography(s) if s is not None else None
+        if H is not None:
+            self._H = H
+        if self._H is None:
+            return
+        self.line_map.new_frame()
+        added = [ln for ln in result.lines
+                 if self.line_map.add(self._H, np.asarray(ln.p1, float), np.asarray(ln.p2, float))]
+        if added:
+            self.last_detection_frame = (data.copy(), result)
+        best = self.line_map.best(self._tool_s())
+        if best is None:
+            self.line, self.plane_line = None, None
+            return
+        if self.plane_line is None or abs(best.s_m - self.plane_line.s_m) > \
+                self.line_map.config.along_tol_m:
+            self._line_confirmed = False  # another line than the one a detection used
+        self.plane_line = best
+        self.line = LineMap.image_line(best, self._H)
+        kind = "detected" if added else "tracked"
+        residual = float(min(ln.residual_px for ln in added)) if added else 0.0
+        self.line_pub.put(LineObservation(self.line[0], self.line[1], kind, True, residual,
+                                          self.header(t)))
+
+    def _tool_s(self) -> float:
+        """The tool's measured progress along the planned path (m), −inf before any pose."""
+        if not self._pose_p:
+            return -math.inf
+        p = self._pose_p[-1][:2] - self.line_map.start
+        return float(p @ self.line_map.dir)
+
+    def _crossing_time(self, t_from: float, t_to: float) -> float | None:
+        """When the tool (measured poses) crossed the pooled line within [t_from, t_to]: the
+        last sign change of its signed distance, interpolated; None if it did not."""
+        if self.plane_line is None or not self._pose_t:
+            return None
+        i0 = max(bisect.bisect_left(self._pose_t, t_from) - 1, 0)
+        i1 = bisect.bisect_right(self._pose_t, t_to)
+        if i1 - i0 < 2:
+            return None
+        ts = np.asarray(self._pose_t[i0:i1])
+        d = self.line_map.signed_distance(self.plane_line, np.asarray(self._pose_p[i0:i1]))
+        flips = np.flatnonzero((d[:-1] < 0) & (d[1:] >= 0))
+        if len(flips) == 0:
+            return None
+        j = int(flips[-1])
+        a = d[j] / (d[j] - d[j + 1]) if d[j] != d[j + 1] else 0.0
+        return float(ts[j] + a * (ts[j + 1] - ts[j]))
+
+    def _ring_pixels(self, gray: np.ndarray) -> int:
+        """Pixels of the frame above the light path's binarisation level (0: no stripes)."""
+        thr = self.light.last_threshold
+        return 0 if thr is None else int(np.count_nonzero(gray > thr))
+
+    def _rings_detail(self, gray: np.ndarray) -> str:
+        thr = self.light.config.threshold
+        return (f"the laser is on but fewer than {2 * self.light.config.min_contour_px} "
+                f"pixels are above the binarisation level (detector.light.threshold {thr}, "
+                f"this frame {self.light.last_threshold}); the brightest pixel is "
+                f"{int(gray.max())}, the median {int(np.median(gray))}: check the laser's aim "
+                f"and power, the camera's exposure and the threshold")
+
     def _move_line(self, line, s_from: np.ndarray, s_to: np.ndarray):
         """The line moved by the camera motion that takes the features s_from to s_to."""
         try:
@@ -249,20 +455,91 @@ class DetectorNode(Node, PlannerMixin):
         if self.p_c is None:
             return
         decision = self.gate.update(t, g, self.line, self.p_c)
+        t_jump = g.jump_time if math.isfinite(g.jump_time) else t
         if not decision.force_only_alarm:
+            # The paper's zone rule (§V): the GLR test counts where p_c meets the line. A GLR
+            # that stays above U (friction on a patch at the line, a busy lateral axis) makes
+            # no new alarm there, and is a detection all the same.
+            if (decision.near_line and g.glr > self.force.config.threshold
+                    and not self._line_confirmed and self.plane_line is not None):
+                self._line_confirmed = True
+                self._fused(t, t_jump, (g.glr, np.atleast_1d(g.jump_vector),
+                                        float(decision.distance_px)), w.header.seq)
             return
-        t_event = g.jump_time if math.isfinite(g.jump_time) else t
-        position = self._position_at(t_event)
         dist = decision.window_distance_px
         # One discontinuity, one detection: once an alarm has confirmed the tracked line,
         # later alarms on it (the force loop settling after the step) stay force-only.
         fused = decision.detection and not self._line_confirmed
         self._line_confirmed |= fused
-        kinds = ["force_only"] + (["fused"] if fused else [])
-        for kind in kinds:
-            self.event_pub.put(DetectionEvent(
-                kind, t_event, g.glr, np.atleast_1d(g.jump_vector), position,
-                float("nan") if dist is None else dist, Header(t, w.header.seq, "world")))
+        event = (g.glr, np.atleast_1d(g.jump_vector), float("nan") if dist is None else dist)
+        self._emit_detection("force_only", t_jump, event, t, w.header.seq)
+        if fused:
+            self._fused(t, t_jump, event, w.header.seq)
+
+    def _fused(self, t: float, t_jump: float, event, seq: int) -> None:
+        """Report a fused detection where the laser put the discontinuity: the moment the
+        tool crossed the pooled line (the force only confirms that it is real). One before the
+        crossing (the ball meets a step's face first, a patch just before the line) waits for
+        it a while."""
+        if self.plane_line is None:
+            self._emit_detection("fused", t_jump, event, t, seq)
+            return
+        crossed = self._crossing_time(t - self.gate.config.max_lookback_s, t)
+        if crossed is not None:
+            self._emit_detection("fused", crossed, event, t, seq)
+        else:
+            self._pending = (t_jump, event, t + self.line_map.config.confirm_within_s, seq)
+
+    def _settle_pending(self, t: float) -> None:
+        """A fused detection waiting for the tool to cross its line: at the crossing, or at
+        the deadline with the GLR's jump time (a tool that never gets there: a step up)."""
+        t_jump, event, deadline, seq = self._pending
+        crossed = self._crossing_time(t_jump - self.gate.config.time_tolerance_s, t)
+        if crossed is not None:
+            self._emit_detection("fused", crossed, event, t, seq)
+        elif t >= deadline:
+            self._emit_detection("fused", t_jump, event, t, seq, self._ahead_on_line(t_jump))
+        else:
+            return
+        self._pending = None
+
+    def shutdown(self) -> None:
+        """A fused detection still waiting for its crossing is reported now (the run ended
+        first: a tool stopped at a step's face, a protective stop)."""
+        if self._pending is not None and self._last_t is not None:
+            t_jump, event, _, seq = self._pending
+            self._pending = None
+            self._emit_detection("fused", t_jump, event, self._last_t, seq,
+                                 self._ahead_on_line(t_jump))
+            wait = getattr(self.bus, "wait_delivered", None)
+            if wait is not None:  # the summary is assembled next: let it arrive first
+                wait(1.0)
+        super().shutdown()
+
+    def _emit_detection(self, kind: str, t_event: float, event, t: float, seq: int,
+                        position: np.ndarray | None = None) -> None:
+        glr, jump, dist = event
+        if position is None:
+            position = self._position_at(t_event)
+        self.event_pub.put(DetectionEvent(kind, t_event, glr, jump, position, dist,
+                                          Header(t, seq, "world")))
+
+    def _ahead_on_line(self, t: float) -> np.ndarray | None:
+        """Where the tool's path meets the pooled line, seen from the tool at time t (a tool
+        stopped before it, e.g. at a step's face: the force felt the discontinuity there, the
+        laser says where it is); None without a line."""
+        p = self._position_at(t)
+        if self.plane_line is None or not np.all(np.isfinite(p)):
+            return None
+        d = self.line_map.signed_distance(self.plane_line, p[:2])
+        rate = float(self.line_map.signed_distance(self.plane_line, self.line_map.start
+                                                   + self.line_map.dir)
+                     - self.line_map.signed_distance(self.plane_line, self.line_map.start))
+        if abs(rate) < 1e-9:
+            return None
+        out = p.copy()
+        out[:2] = p[:2] - d / rate * self.line_map.dir
+        return out
 
     def _position_at(self, t: float) -> np.ndarray:
         """Tool position (world) at time t, interpolated in the recorded poses."""

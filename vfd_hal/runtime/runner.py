@@ -29,7 +29,6 @@ from pydantic import ValidationError
 
 from vfd_hal import registry
 from vfd_hal.config import LoadedConfig
-from vfd_hal.control.trajectory import ImageTrajectory
 from vfd_hal.device import DeviceContext
 from vfd_hal.errors import ConfigError
 from vfd_hal.runtime.app_nodes import ControllerNode, DetectorNode
@@ -85,14 +84,17 @@ class Progress:
 
 
 def run_duration(loaded: LoadedConfig, scenario, duration_s: float | None) -> float:
-    """--duration, else the config's duration_s, else the scenario's path plus 0.5 s."""
+    """--duration, else the config's duration_s, else the task's (or scenario's) path plus
+    0.5 s."""
     if duration_s is None:
         duration_s = loaded.model.duration_s
     if duration_s is None:
-        if scenario is None:
-            raise ConfigError("no duration: give --duration or `duration_s:`, or a scenario",
-                              file=str(loaded.path))
-        duration_s = round(scenario.path_duration_s + 0.5, 3)
+        task = loaded.model.task
+        if task is None and scenario is None:
+            raise ConfigError("no duration: give --duration or `duration_s:`, a scenario "
+                              "or a task", file=str(loaded.path))
+        duration_s = round((task.task().duration_s if task is not None
+                            else scenario.path_duration_s) + 0.5, 3)
     return float(duration_s)
 
 
@@ -196,19 +198,15 @@ class CellRun:
             raise ConfigError(f"{option}: {err['msg'].removeprefix('Value error, ')}",
                               file=str(self.loaded.path)) from None
 
-    def _trajectory_factory(self):
-        sc = self.scenario
-        if sc is None:
+    def _task(self):
+        from vfd_hal.task import task_of
+
+        task = task_of(self.loaded)
+        if task is None:
             raise ConfigError("the controller and detector need the task's marks and path: "
-                              "name a scenario file in the config (`scenario:`)",
+                              "name a scenario file (`scenario:`) or give a `task:` section",
                               file=str(self.loaded.path))
-        marks = sc.marks_world()
-        T_tool_cam = self.loaded.geometry.T_tool_camera()
-
-        def make(K: np.ndarray) -> ImageTrajectory:
-            return ImageTrajectory(K, marks, sc.tool_xy, T_tool_cam)
-
-        return make
+        return task
 
     def _base_to_world(self) -> np.ndarray:
         T = np.eye(4)
@@ -232,9 +230,13 @@ class CellRun:
                            accounting=isinstance(self.clock, SimClock))  # lockstep barrier
         if self.split:
             self._remote_state()
-        if self.scenario is not None and any(getattr(self.loaded.device_params.get(n), "emulate",
-                                                     False) for n in self.hosted):
-            # the emulators of the real drivers are fed by the scenario's models
+        if (self.scenario is not None and any(n in DEVICE_NODES for n in self.hosted)
+                and any(getattr(p, "emulate", False)
+                        for p in self.loaded.device_params.values())):
+            # the emulators of the real drivers are fed by the scenario's models; a process
+            # hosting only the (mock) camera needs the plant too: it wires the mock world to
+            # the arm's joints and the laser's state from the bus (else it renders a frozen
+            # scene without rings)
             registry.load_plant("hil")(self.context, self.loaded.device_params)
         c = cfg.cell
         devs = cfg.devices
@@ -256,13 +258,12 @@ class CellRun:
                                      safety=ArmSafety.from_config(cfg.safety),
                                      estop_stream=cfg.safety.estop_key)
         if "detector" in self.hosted:
-            made["detector"] = DetectorNode(c, cfg.detector, self._trajectory_factory(),
-                                            devs.camera.rate_hz, self._base_to_world(),
+            made["detector"] = DetectorNode(c, cfg.detector, self._task(), devs.camera.rate_hz,
                                             cfg.controller.feature_threshold,
-                                            self.loaded.geometry)
+                                            self.loaded.geometry, cfg.health)
         if "controller" in self.hosted:
-            made["controller"] = ControllerNode(c, cfg.controller, self._trajectory_factory(),
-                                                self.loaded.geometry)
+            made["controller"] = ControllerNode(c, cfg.controller, self._task(),
+                                                self.loaded.geometry, cfg.health)
         self.nodes = {n: made[n] for n in NODE_ORDER if n in made}
         for node in self.nodes.values():
             node.setup(self.bus, self.clock)

@@ -13,13 +13,13 @@ from pathlib import Path
 from typing import Any
 
 from vfd_hal.recording import write_json_atomic
-from vfd_hal.runtime.evaluation import evaluate
+from vfd_hal.runtime.evaluation import actual_crossings, evaluate
 from vfd_hal.runtime.recorder import Recorder
 from vfd_hal.runtime.status import decide, exit_code
 
 
 def _events(rec: Recorder, kind: str) -> list[dict]:
-    return [{"t_s": round(e.t_s, 6),
+    return [{"t_s": round(e.t_s, 6), "alarm_t_s": round(e.header.stamp, 6),
              "position_m": [round(float(x), 6) for x in e.position],
              "glr": round(e.glr, 3),
              "jump_n": round(float(e.jump[-1]), 4) if len(e.jump) else None,
@@ -37,6 +37,10 @@ def assemble(*, config: str, cfg, scenario, rec: Recorder, duration_s: float, wa
     fused, force_only = _events(rec, "fused"), _events(rec, "force_only")
     match_mm = scenario.match_distance_mm if scenario is not None else 10.0
     with rec.lock:
+        path = list(rec.path)
+    crossings = (actual_crossings(scenario, path, scenario.base_transform())
+                 if scenario is not None else None)
+    with rec.lock:
         run_events = sorted(rec.run_events, key=lambda e: (e["t_s"] is None, e["t_s"] or 0.0))
     fatal = [e for e in run_events if e["severity"] == "fatal"]
     status, reason = decide(failure=failure, lost=lost, fatal=fatal, interrupted=interrupted,
@@ -52,8 +56,9 @@ def assemble(*, config: str, cfg, scenario, rec: Recorder, duration_s: float, wa
         "force_only_alarms": force_only,
         "evaluation": {
             "match_distance_mm": match_mm,
-            "fused": evaluate(fused, truth, match_mm),
-            "force_only": evaluate(force_only, truth, match_mm),
+            "crossing_t_s": crossings,
+            "fused": evaluate(fused, truth, match_mm, crossings),
+            "force_only": evaluate(force_only, truth, match_mm, crossings),
         },
         "lines": {"detected": sum(1 for m in rec.lines if m.kind == "detected"),
                   "tracked": sum(1 for m in rec.lines if m.kind == "tracked")},

@@ -94,8 +94,7 @@ class ViewContext:
         det = run.nodes.get("detector")
         arm = run.nodes.get("arm")
         # a supervised run hosts no nodes here: its context comes from the config alone
-        fallback = cls.from_config(run.loaded, run if hasattr(run, "_trajectory_factory")
-                                   else None)
+        fallback = cls.from_config(run.loaded, run if hasattr(run, "_task") else None)
         return cls(light=cell_light_config(run.cfg.detector.light, run.loaded.geometry),
                    p_c=(lambda K: det.p_c) if det is not None else fallback.p_c,
                    base_to_world=run._base_to_world(),
@@ -112,7 +111,11 @@ class ViewContext:
         cfg = loaded.model
         if run is None:  # not built: only for its scenario, trajectory and base frame
             run = CellRun(loaded, duration_s=1.0, progress=False)
-        make = run._trajectory_factory() if run.scenario is not None else None
+        from vfd_hal.task import task_of
+
+        task = task_of(loaded)
+        make = ((lambda K: task.trajectory(K, loaded.geometry.T_tool_camera()))
+                if task is not None else None)
         fixed = cfg.detector.contact_point_px
 
         def p_c(K: np.ndarray | None) -> np.ndarray | None:
