@@ -362,6 +362,45 @@ def draw_case(rng: np.random.Generator, kind: str, renderer: str = "synth") -> L
                      tuple(map(float, sc.axis)), tuple(map(float, sc.half_deg)), params)
 
 
+def cell_case(kind: str, seed: int, edge_deg: float = 90.0, offset_m: float = 0.0,
+              height_m: float = 0.005, crease_deg: float = 30.0, noise: float = 2.0,
+              K: np.ndarray | None = None, size: tuple[int, int] = (320, 240),
+              apex=(0.0, 0.1, 0.0), axis=(0.0, -0.4472136, 0.89442719),
+              standoff_m: float = 0.2, renderer: str = "synth") -> LightCase:
+    """One image of a fixed geometry (default: the mock cell's, f = 400 px at 320×240, the
+    laser 0.10 m along image +y, standoff 0.20 m), a line through the ring centre's foot
+    point moved `offset_m` along its normal, at `edge_deg` in the world (x, y) plane;
+    rendered by `renderer` (seeded). Other conditions: a clean 200-grey ring, background 40."""
+    w, h = size
+    if K is None:
+        f = 400.0 * w / 320.0
+        K = np.array([[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]])
+    apex = np.asarray(apex, dtype=np.float64)
+    ax = np.asarray(axis, dtype=np.float64)
+    ax = ax / np.linalg.norm(ax)
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])
+    T[:3, 3] = [0.0, 0.0, standoff_m]
+    o_w, a_w = T[:3, :3] @ apex + T[:3, 3], T[:3, :3] @ ax
+    c_w = o_w + a_w * (-o_w[2] / a_w[2])
+    e = np.deg2rad(edge_deg)
+    d = np.array([np.cos(e), np.sin(e)])
+    sc = _Scene(w, h, np.asarray(K, dtype=np.float64), T, apex, ax,
+                np.asarray(paper_half_angles()), kind, c_w[:2] + offset_m * np.array([-d[1], d[0]]),
+                d, noise=noise, intensity=200.0, background=40.0)
+    if kind == "step":
+        sc.height_m = height_m
+    elif kind == "crease":
+        sc.crease_rad = np.deg2rad(crease_deg)
+    rng = np.random.default_rng(seed)
+    img = synthesize(sc, rng) if renderer == "synth" else render_scene(sc, rng)
+    return LightCase(kind, renderer, img, truth_line(sc), sc.K, tuple(map(float, apex)),
+                     tuple(map(float, ax)), tuple(map(float, sc.half_deg)),
+                     {"edge_deg": edge_deg, "offset_mm": offset_m * 1e3,
+                      "step_mm": sc.height_m * 1e3, "crease_deg": crease_deg
+                      if kind == "crease" else 0.0})
+
+
 def cases(n: int, seed: int, kinds=KINDS, renderers=("synth", "scene")):
     """n cases per kind and renderer, from one seed (case i of a kind and renderer is the same
     whatever n and the other kinds and renderers asked for)."""
