@@ -49,6 +49,8 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
+from vfd_hal.fusion import ring_kernels as rk
+
 
 @dataclass(frozen=True, slots=True)
 class RingLaserCalibration:
@@ -150,12 +152,10 @@ def ring_centre(binary: np.ndarray, contours: tuple | None = None) -> np.ndarray
 @lru_cache(maxsize=8)
 def _ray_tables(n_rays: int, step: float, max_radius: float) -> tuple[np.ndarray, ...]:
     """Angles of the rays, their cos and sin, cos·r and sin·r for the longest ray (sliced
-    per frame: the same values as computing them for the frame's length) and flat sample
-    indices."""
+    per frame: the same values as computing them for the frame's length)."""
     phi = np.arange(n_rays) * (2 * np.pi / n_rays)
     r = np.arange(0.0, max_radius, step)
-    tabs = (phi, np.cos(phi), np.sin(phi), np.outer(np.cos(phi), r), np.outer(np.sin(phi), r),
-            np.arange(n_rays * len(r), dtype=np.float64))
+    tabs = (phi, np.cos(phi), np.sin(phi), np.outer(np.cos(phi), r), np.outer(np.sin(phi), r))
     for t in tabs:
         t.flags.writeable = False              # shared between calls
     return tabs
@@ -186,7 +186,7 @@ def ring_crossings(smooth: np.ndarray, binary: np.ndarray, n_rings: int,
     if centre is None:
         return None
     h, w = smooth.shape
-    phi, cos_phi, sin_phi, cos_r, sin_r, flat_idx = _ray_tables(p.n_rays, p.ray_step_px,
+    phi, cos_phi, sin_phi, cos_r, sin_r = _ray_tables(p.n_rays, p.ray_step_px,
                                                                  p.max_radius_px)
     # rays only as long as the stripes reach (bounding box of the binary image)
     bx, by, bw, bh = cv2.boundingRect(binary)
@@ -197,27 +197,10 @@ def ring_crossings(smooth: np.ndarray, binary: np.ndarray, n_rings: int,
     my = (centre[1] + sin_r[:, :n_r]).astype(np.float32)
     prof = cv2.remap(smooth, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                      borderValue=0)
-    on = prof > p.threshold
-    on[:, 0] = False                                  # start in the hole
-    on[:, -1] = False                                 # every run ends on the ray
-    # runs above threshold, found on the flattened rays (each ray starts and ends off, so
-    # no run spans two rays): the changes alternate start, end (exclusive)
-    flat = on.ravel()
-    chg = np.flatnonzero(flat[1:] != flat[:-1]) + 1
-    ri = chg[0::2] // n_r
-    fj = chg[1::2] - ri * n_r
-    # a run touching the image border may be cut: its ray is unusable
-    fc = np.minimum(fj, n_r - 1)
-    ex, ey = mx[ri, fc], my[ri, fc]
-    cut = ~((ex >= 1) & (ey >= 1) & (ex <= w - 2) & (ey <= h - 2))
-    # intensity-weighted centroid along the ray of the samples above threshold: per-run
-    # sums of (I − thr) and (I − thr)·(flat index) (for 8-bit images integers, so the sums
-    # are exact whatever their order); reduceat over [start, end, start, ...] sums the runs
-    # at the even slots
-    wgt = prof.ravel().astype(np.float64) - p.threshold
-    W = np.add.reduceat(wgt, chg)[0::2] if chg.size else np.zeros(0)
-    WK = np.add.reduceat(wgt * flat_idx[:wgt.size], chg)[0::2] if chg.size else np.zeros(0)
-    rad = ((WK - (ri * n_r) * W) * p.ray_step_px) / np.maximum(W, 1e-9)
+    # runs above threshold on each ray (the first sample is in the hole, the last ends
+    # every run), at their intensity-weighted centroids; a run whose end touches the image
+    # border may be cut: its ray is unusable
+    ri, rad, cut = rk.scan_rays(prof, float(p.threshold), float(p.ray_step_px), mx, my, w, h)
     count = np.bincount(ri, minlength=p.n_rays)
     bad_ray = np.zeros(p.n_rays, dtype=bool)
     bad_ray[ri[cut]] = True
@@ -269,43 +252,23 @@ def triangulate(K: np.ndarray, uv: np.ndarray, ring: np.ndarray, laser: RingLase
                 s_hint: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """3-D points (N, 3) in the camera frame of pixels `uv` on rings `ring` (0-based), and a
     validity mask (a real root in front of camera and laser)."""
-    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
-    Kinv = np.linalg.inv(K)
-    d = np.column_stack([uv, np.ones(len(uv))]) @ Kinv.T
-    o, a = laser.offset_m, laser.axis
-    c2 = np.cos(laser.half_angles_rad[ring]) ** 2
-    da, oa = d @ a, float(o @ a)
-    # |d|² written out: a sum over a length-3 axis costs more than the products
-    dd, do, oo = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2], d @ o, float(o @ o)
-    qa = da * da - c2 * dd
-    qb = -2.0 * (da * oa - c2 * do)
-    qc = oa * oa - c2 * oo
-    disc = qb * qb - 4.0 * qa * qc
-    valid = (disc >= 0) & (np.abs(qa) > 1e-15)
-    sq = np.sqrt(np.maximum(disc, 0.0))
-    qa_safe = np.where(np.abs(qa) > 1e-15, qa, 1.0)
-    s1 = (-qb - sq) / (2 * qa_safe)
-    s2 = (-qb + sq) / (2 * qa_safe)
-    s = np.where(np.abs(s1 - s_hint) <= np.abs(s2 - s_hint), s1, s2)
-    X = s[:, None] * d
-    valid &= (s > 0) & ((X - o) @ a > 0)
-    return X, valid
+    uv = np.ascontiguousarray(uv, dtype=np.float64).reshape(-1, 2)
+    hint = np.broadcast_to(np.asarray(s_hint, dtype=np.float64), (len(uv),)).copy()
+    c2 = np.cos(laser.half_angles_rad[np.asarray(ring)]) ** 2
+    return rk.cone_points(np.linalg.inv(K), uv, c2, laser.offset_m, laser.axis, hint)
 
 
 def fit_plane(X: np.ndarray, g: np.ndarray | None = None) -> tuple[np.ndarray, float]:
     """Least-squares plane n·x = c through points (N ≥ 3, 3), n unit; with `g` (per-point
     depth sensitivity, m/px) the residuals are weighted by 1/g² (pixel units)."""
+    X = np.ascontiguousarray(X, dtype=np.float64)
     return _fit_plane_w(X, np.ones(len(X)) if g is None else 1.0 / (g * g))
 
 
 def _fit_plane_w(X: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, float]:
     """`fit_plane` with the weights 1/g² given (the callers fit many subsets)."""
-    w = w / w.sum()
-    m = w @ X
-    D = X - m
-    _, v = np.linalg.eigh((D * w[:, None]).T @ D)
-    n = v[:, 0]
-    return n, float(n @ m)
+    n, c = rk.fit_plane_w(X, w)
+    return n, float(c)
 
 
 _RNG = threading.local()
@@ -344,25 +307,8 @@ def ransac_plane(X: np.ndarray, g: np.ndarray, tol_px: float, iters: int,
     if w is None:
         w = 1.0 / (g * g)
     idx = rng.integers(0, n, size=(iters, 3))
-    a, b, c = X[idx[:, 0]], X[idx[:, 1]], X[idx[:, 2]]
-    nr = _cross(b - a, c - a)
-    ln = np.sqrt(nr[:, 0] * nr[:, 0] + nr[:, 1] * nr[:, 1] + nr[:, 2] * nr[:, 2])   # |nr|
-    ok = ln > 1e-12
-    if not ok.any():
-        return np.zeros(n, dtype=bool)
-    nr, a = nr[ok] / ln[ok, None], a[ok]
-    tol = tol_px * g
-    # score the hypotheses on an evenly strided subsample (the refit below uses all points)
-    sub = slice(None, None, max(1, n // max_score_points))
-    dist = np.abs(X[sub] @ nr.T - (nr * a).sum(1))           # (n_sub, H)
-    h = int(np.argmax(np.add.reduce(dist <= tol[sub, None], axis=0)))
-    best = np.abs(X @ nr[h] - nr[h] @ a[h]) <= tol
-    for _ in range(2):
-        if np.count_nonzero(best) < 3:
-            break
-        nn, cc = _fit_plane_w(X[best], w[best])
-        best = np.abs(X @ nn - cc) <= tol
-    return best
+    # the hypotheses are scored on an evenly strided subsample, the refits use all points
+    return rk.ransac_plane(X, g, w, float(tol_px), idx, max(1, n // max_score_points))
 
 
 @dataclass(slots=True)
@@ -388,19 +334,6 @@ class SurfaceFit:
 def _project(K: np.ndarray, X: np.ndarray) -> np.ndarray:
     q = X @ K.T
     return q[:, :2] / q[:, 2:3]
-
-
-def _best_label(Xa: np.ndarray, ga: np.ndarray, plane: tuple[np.ndarray, float]
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """Per point, the ring label whose triangulation lies nearest to `plane` (px along the
-    ray), and that distance: the label-free reading of a crossing (at a step the rings on
-    one side are shifted by up to several ring spacings, so a crossing's rank on its ray is
-    not always its ring)."""
-    n, c = plane
-    r = np.abs(Xa @ n - c) / ga                      # (N, R); invalid labels have ga = inf
-    r[~np.isfinite(ga)] = np.inf
-    k = np.argmin(r, axis=1)
-    return k, r[np.arange(len(r)), k]
 
 
 def _fit_line_tls(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -450,8 +383,8 @@ def fit_surface(X: np.ndarray, g: np.ndarray, ring: np.ndarray, ray: np.ndarray,
     if n < 20:
         return stop("too few points")
     w = 1.0 / (g * g)                               # fit weights (pixel units)
-    nn, cc = _fit_plane_w(X, w)
-    if np.count_nonzero(np.abs(X @ nn - cc) <= p.plane_tol_px * g) / n >= p.flat_fraction:
+    nn, cc = rk.fit_plane_w(X, w)
+    if np.count_nonzero(rk.within(X, nn, cc, p.plane_tol_px * g)) / n >= p.flat_fraction:
         return stop("flat (least squares)")          # one plane explains it
     rng = _seeded_rng(p.seed)
     inl_a = ransac_plane(X, g, p.plane_tol_px, p.ransac_iters, rng, w=w)
@@ -470,18 +403,13 @@ def fit_surface(X: np.ndarray, g: np.ndarray, ring: np.ndarray, ray: np.ndarray,
     Xa, ga, La = all_labels() if all_labels is not None else \
         (X[:, None], g[:, None], ring[:, None])
     idx = np.arange(n)
-    for _ in range(3):   # each point to the nearer plane with its best label, refit both
-        ka, da = _best_label(Xa, ga, pa)
-        kb, db = _best_label(Xa, ga, pb)
-        a = da <= db
-        none = np.minimum(da, db) > p.plane_tol_px
-        a &= ~none
-        b = ~a & ~none
-        if np.count_nonzero(a) < 3 or np.count_nonzero(b) < 3:
-            return stop("plane lost")
-        XA, gA = Xa[idx[a], ka[a]], ga[idx[a], ka[a]]
-        XB, gB = Xa[idx[b], kb[b]], ga[idx[b], kb[b]]
-        pa, pb = _fit_plane_w(XA, 1 / gA ** 2), _fit_plane_w(XB, 1 / gB ** 2)
+    # three rounds: each point to the nearer plane with its best reading, both refitted
+    ok, a, b, ka, kb, na_, ca_, nb_, cb_ = rk.two_planes(
+        np.ascontiguousarray(Xa), np.ascontiguousarray(ga), pa[0], float(pa[1]), pb[0],
+        float(pb[1]), float(p.plane_tol_px), 3)
+    if not ok:
+        return stop("plane lost")
+    pa, pb = (na_, float(ca_)), (nb_, float(cb_))
     labels = np.where(a, 0, np.where(b, 1, -1))
     lab_ring = np.where(a, La[idx, ka], La[idx, kb])
     frac = np.array([np.count_nonzero(a), np.count_nonzero(b)]) / n
@@ -600,21 +528,24 @@ class CreaseFinder:
     def __init__(self, laser: RingLaserCalibration, params: CreaseParams | None = None) -> None:
         self.laser = laser
         self.params = params or CreaseParams()
+        self._cos2 = np.cos(laser.half_angles_rad) ** 2
+        self._K_inv: tuple[np.ndarray, np.ndarray] | None = None
+        rk.warm_up()
+
+    def _Kinv(self, K: np.ndarray) -> np.ndarray:
+        """K⁻¹, kept while K does not change."""
+        if self._K_inv is None or not np.array_equal(self._K_inv[0], K):
+            self._K_inv = (K.copy(), np.linalg.inv(K))
+        return self._K_inv[1]
 
     def _triangulate(self, K, cr: Crossings, ring: np.ndarray, s0: float
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Points (N, 3), depth sensitivity g (N,) and validity of crossings `cr` read as
         rings `ring`: g from the crossing moved ±0.5 px along its ray."""
-        r = cr.uv - cr.centre
-        r /= np.maximum(np.sqrt(r[:, :1] * r[:, :1] + r[:, 1:] * r[:, 1:]), 1e-9)  # unit
-        n = len(cr.uv)
-        XX, okk = triangulate(K, np.concatenate([cr.uv, cr.uv + 0.5 * r, cr.uv - 0.5 * r]),
-                              np.tile(ring, 3), self.laser, s0)
-        X, Xp, Xm = XX[:n], XX[n:2 * n], XX[2 * n:]
-        e = Xp - Xm
-        g = np.sqrt(e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1] + e[:, 2] * e[:, 2])
-        ok = okk[:n] & okk[n:2 * n] & okk[2 * n:] & (g <= self.params.max_sensitivity_m_px)
-        return X, g, ok
+        c2 = self._cos2[ring]
+        return rk.triangulate_g(self._Kinv(K), np.ascontiguousarray(cr.uv), cr.centre, c2,
+                                self.laser.offset_m, self.laser.axis, float(s0),
+                                float(self.params.max_sensitivity_m_px))
 
     def points(self, smooth: np.ndarray, binary: np.ndarray, K: np.ndarray,
                contours: tuple | None = None
