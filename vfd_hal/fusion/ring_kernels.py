@@ -64,6 +64,171 @@ def scan_rays(prof, thr, step, mx, my, w, h):
 
 
 @_jit
+def ray_crossings(prof, thr, step, mx, my, w, h, phi, cos_phi, sin_phi, centre, n_rings,
+                  recover_tol):
+    """Stripe crossings of the rays (vfd_hal/fusion/triangulation.ring_crossings): the runs
+    of `scan_rays`; a ray with a run cut by the border is dropped; on rays with exactly
+    `n_rings` runs the j-th is ring j; on the others a run gets ring k if it lies within
+    recover_tol × the local ring spacing of ring k's radius interpolated (periodically, in
+    angle) from the complete rays; a ring read twice on one ray is dropped.
+    Returns (ok: ≥ 3 complete rays, uv (M, 2), ring, ray, rank on its ray, runs on its ray)."""
+    n_rays = prof.shape[0]
+    ri, rad, cut = scan_rays(prof, thr, step, mx, my, w, h)
+    n = ri.shape[0]
+    count = np.zeros(n_rays, np.int64)
+    bad = np.zeros(n_rays, np.bool_)
+    for i in range(n):
+        count[ri[i]] += 1
+        if cut[i]:
+            bad[ri[i]] = True
+    good = np.empty(n_rays, np.bool_)
+    n_good = 0
+    for r in range(n_rays):
+        good[r] = count[r] == n_rings and not bad[r]
+        n_good += good[r]
+    first = np.empty(n_rays, np.int64)
+    acc = 0
+    for r in range(n_rays):
+        first[r] = acc
+        acc += count[r]
+    rank = np.empty(n, np.int64)
+    ring = np.full(n, -1, np.int64)
+    for i in range(n):
+        rank[i] = i - first[ri[i]]
+        if good[ri[i]]:
+            ring[i] = rank[i]
+    if n_good < 3:
+        return False, np.zeros((0, 2)), ring[:0], ri[:0], rank[:0], rank[:0]
+    if n_rings >= 2:
+        # the complete rays' radii, padded by one ray each side (periodic)
+        gi = np.flatnonzero(good)
+        G = gi.shape[0]
+        xp = np.empty(G + 2)
+        fp = np.empty((G + 2, n_rings))
+        period = 2 * np.pi
+        for q in range(G):
+            xp[q + 1] = phi[gi[q]] % period
+            for k in range(n_rings):
+                fp[q + 1, k] = rad[first[gi[q]] + k]
+        xp[0], xp[G + 1] = xp[G] - period, xp[1] + period
+        fp[0], fp[G + 1] = fp[G], fp[1]
+        Rk = np.empty(n_rings)
+        any_other = False
+        for i in range(n):
+            if good[ri[i]] or bad[ri[i]]:
+                continue
+            any_other = True
+            x = phi[ri[i]] % period
+            j = np.searchsorted(xp, x, side="right") - 1
+            j = min(max(j, 0), G)
+            for k in range(n_rings):
+                slope = (fp[j + 1, k] - fp[j, k]) / (xp[j + 1] - xp[j])
+                Rk[k] = slope * (x - xp[j]) + fp[j, k]
+            kb, db = 0, abs(rad[i] - Rk[0])
+            for k in range(1, n_rings):
+                dk = abs(rad[i] - Rk[k])
+                if dk < db:
+                    kb, db = k, dk
+            spacing = min(Rk[max(kb - 1, 0) + 1] - Rk[max(kb - 1, 0)],
+                          Rk[min(kb, n_rings - 2) + 1] - Rk[min(kb, n_rings - 2)])
+            if db <= recover_tol * max(spacing, 1e-6):
+                ring[i] = kb
+        if any_other:
+            # one crossing per ring and ray
+            seen = np.zeros(n_rays * n_rings, np.int64)
+            for i in range(n):
+                if ring[i] >= 0:
+                    seen[ri[i] * n_rings + ring[i]] += 1
+            for i in range(n):
+                if ring[i] >= 0 and seen[ri[i] * n_rings + ring[i]] > 1:
+                    ring[i] = -1
+    m = 0
+    for i in range(n):
+        m += ring[i] >= 0
+    uv = np.empty((m, 2))
+    o_ring = np.empty(m, np.int64)
+    o_ray = np.empty(m, np.int64)
+    o_rank = np.empty(m, np.int64)
+    o_cnt = np.empty(m, np.int64)
+    m = 0
+    for i in range(n):
+        if ring[i] >= 0:
+            r = ri[i]
+            uv[m, 0] = centre[0] + rad[i] * cos_phi[r]
+            uv[m, 1] = centre[1] + rad[i] * sin_phi[r]
+            o_ring[m], o_ray[m], o_rank[m], o_cnt[m] = ring[i], r, rank[i], count[r]
+            m += 1
+    return True, uv, o_ring, o_ray, o_rank, o_cnt
+
+
+@_jit
+def boundary(labels, ray, uv):
+    """Midpoints of consecutive crossings on one ray (ordered by their distance from the
+    crossings' mean) whose planes differ (both labelled): (M, 2), and the index pairs."""
+    n = uv.shape[0]
+    mu0, mu1 = 0.0, 0.0
+    for i in range(n):
+        mu0 += uv[i, 0]
+        mu1 += uv[i, 1]
+    mu0, mu1 = mu0 / n, mu1 / n
+    key = np.empty(n)
+    for i in range(n):
+        key[i] = math.hypot(uv[i, 0] - mu0, uv[i, 1] - mu1)
+    # np.lexsort((key, ray)): stable sorts by key, then by ray
+    o1 = np.argsort(key, kind="mergesort")
+    order = o1[np.argsort(ray[o1], kind="mergesort")]
+    lo = np.empty(n, np.int64)
+    hi = np.empty(n, np.int64)
+    m = 0
+    for q in range(n - 1):
+        a, b = order[q], order[q + 1]
+        if ray[a] == ray[b] and labels[a] >= 0 and labels[b] >= 0 and labels[a] != labels[b]:
+            lo[m], hi[m] = a, b
+            m += 1
+    mid = np.empty((m, 2))
+    for q in range(m):
+        mid[q, 0] = (uv[lo[q], 0] + uv[hi[q], 0]) / 2
+        mid[q, 1] = (uv[lo[q], 1] + uv[hi[q], 1]) / 2
+    return mid, lo[:m], hi[:m]
+
+
+@_jit
+def separated(side, labels, clip):
+    """Does the image line (signed distances `side`) separate the two planes' points: the
+    medians of both sides' (beyond `clip`) of opposite signs, ≥ 90 % of each on its side."""
+    na, nb = 0, 0
+    for i in range(side.shape[0]):
+        if abs(side[i]) > clip:
+            if labels[i] == 0:
+                na += 1
+            elif labels[i] == 1:
+                nb += 1
+    if na < 3 or nb < 3:
+        return False
+    sa = np.empty(na)
+    sb = np.empty(nb)
+    na, nb = 0, 0
+    for i in range(side.shape[0]):
+        if abs(side[i]) > clip:
+            if labels[i] == 0:
+                sa[na] = side[i]
+                na += 1
+            elif labels[i] == 1:
+                sb[nb] = side[i]
+                nb += 1
+    ma = np.median(sa)
+    if ma * np.median(sb) >= 0:
+        return False
+    sgn = np.sign(ma)
+    ka, kb = 0, 0
+    for v in sa:
+        ka += np.sign(v) == sgn
+    for v in sb:
+        kb += np.sign(v) == -sgn
+    return ka / na >= 0.9 and kb / nb >= 0.9
+
+
+@_jit
 def _cone_point(Kinv, u, v, c2, o, a, oa, oo, s_hint, out):
     """The camera ray through pixel (u, v) (d = K⁻¹(u, v, 1)) meets the cone of cos²α = c2
     (apex o, unit axis a): ((s·d − o)·a)² = c2·|s·d − o|²; the root nearer `s_hint`.
@@ -104,10 +269,25 @@ def cone_points(Kinv, uv, c2, o, a, s_hint):
 
 
 @_jit
+def _point_g(Kinv, u, v, cx, cy, c2, o, a, oa, oo, s_hint, max_g, out, xp, xm):
+    """`_cone_point` of pixel (u, v) into out, and its depth sensitivity g: the distance
+    between the points of (u, v) ± ½r̂ (r̂: the unit ray from the ring centre (cx, cy)), in
+    metres per pixel along the ray. Returns (g, valid: all three real and g ≤ max_g)."""
+    r0, r1 = u - cx, v - cy
+    ln = max(math.sqrt(r0 * r0 + r1 * r1), 1e-9)
+    r0, r1 = r0 / ln, r1 / ln
+    v0 = _cone_point(Kinv, u, v, c2, o, a, oa, oo, s_hint, out)
+    v1 = _cone_point(Kinv, u + 0.5 * r0, v + 0.5 * r1, c2, o, a, oa, oo, s_hint, xp)
+    v2 = _cone_point(Kinv, u - 0.5 * r0, v - 0.5 * r1, c2, o, a, oa, oo, s_hint, xm)
+    e0, e1, e2 = xp[0] - xm[0], xp[1] - xm[1], xp[2] - xm[2]
+    g = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+    return g, v0 and v1 and v2 and g <= max_g
+
+
+@_jit
 def triangulate_g(Kinv, uv, centre, c2, o, a, s_hint, max_g):
     """Each crossing uv (N, 2) on the cone of cos²α = c2[i]: its point X (N, 3), its depth
-    sensitivity g (N,) (|X(uv + ½r̂) − X(uv − ½r̂)|, r̂ the unit ray from `centre`: metres
-    per pixel along the ray) and its validity (all three points real, g ≤ max_g)."""
+    sensitivity g (N,) (`_point_g`) and its validity."""
     n = uv.shape[0]
     X = np.empty((n, 3))
     g = np.empty(n)
@@ -117,17 +297,39 @@ def triangulate_g(Kinv, uv, centre, c2, o, a, s_hint, max_g):
     xp = np.empty(3)
     xm = np.empty(3)
     for i in range(n):
-        u, v = uv[i, 0], uv[i, 1]
-        r0, r1 = u - centre[0], v - centre[1]
-        ln = max(math.sqrt(r0 * r0 + r1 * r1), 1e-9)
-        r0, r1 = r0 / ln, r1 / ln
-        v0 = _cone_point(Kinv, u, v, c2[i], o, a, oa, oo, s_hint, X[i])
-        v1 = _cone_point(Kinv, u + 0.5 * r0, v + 0.5 * r1, c2[i], o, a, oa, oo, s_hint, xp)
-        v2 = _cone_point(Kinv, u - 0.5 * r0, v - 0.5 * r1, c2[i], o, a, oa, oo, s_hint, xm)
-        e0, e1, e2 = xp[0] - xm[0], xp[1] - xm[1], xp[2] - xm[2]
-        g[i] = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
-        ok[i] = v0 and v1 and v2 and g[i] <= max_g
+        g[i], ok[i] = _point_g(Kinv, uv[i, 0], uv[i, 1], centre[0], centre[1], c2[i], o, a,
+                               oa, oo, s_hint, max_g, X[i], xp, xm)
     return X, g, ok
+
+
+@_jit
+def all_readings(Kinv, uv, centre, c2tab, ring, rank, count, X0, g0, o, a, s_hint, max_g):
+    """Each crossing triangulated with each of its three ring readings — its label `ring`
+    (points X0, g0 already), its rank from the ray's inner end, and from its outer end
+    (rank + R − count) — each computed once: Xa (N, 3, 3), ga (N, 3) (inf: the reading is
+    not a ring or its point is invalid) and the readings (N, 3), clipped to 0..R−1."""
+    n = uv.shape[0]
+    R = c2tab.shape[0]
+    Xa = np.empty((n, 3, 3))
+    ga = np.empty((n, 3))
+    La = np.empty((n, 3), np.int64)
+    oa = o[0] * a[0] + o[1] * a[1] + o[2] * a[2]
+    oo = o[0] * o[0] + o[1] * o[1] + o[2] * o[2]
+    xp = np.empty(3)
+    xm = np.empty(3)
+    for i in range(n):
+        for j in range(3):
+            c = ring[i] if j == 0 else (rank[i] if j == 1 else rank[i] + R - count[i])
+            lab = min(max(c, 0), R - 1)
+            La[i, j] = lab
+            if lab == ring[i]:
+                Xa[i, j] = X0[i]
+                gg, ok = g0[i], True
+            else:
+                gg, ok = _point_g(Kinv, uv[i, 0], uv[i, 1], centre[0], centre[1], c2tab[lab],
+                                  o, a, oa, oo, s_hint, max_g, Xa[i, j], xp, xm)
+            ga[i, j] = gg if ok and 0 <= c < R else np.inf
+    return Xa, ga, La
 
 
 @_jit
@@ -316,6 +518,10 @@ def warm_up() -> None:
         c2 = np.full(4, np.cos(0.02) ** 2)
         triangulate_g(Kinv, uv, np.array([160.0, 120.0]), c2, o, a, 0.2, 1.0)
         cone_points(Kinv, uv, c2, o, a, np.full(4, 0.2))
+        X0, g0, _ = triangulate_g(Kinv, uv, np.array([160.0, 120.0]), c2, o, a, 0.2, 1.0)
+        r4 = np.array([0, 1, 2, 3])
+        all_readings(Kinv, uv, np.array([160.0, 120.0]), c2, r4, r4, np.full(4, 3), X0, g0,
+                     o, a, 0.2, 1.0)
         X = np.array([[0.0, 0, 1], [1, 0, 1], [0, 1, 1], [1, 1, 1.1]])
         w = np.ones(4)
         nn, c = fit_plane_w(X, w)
@@ -324,5 +530,17 @@ def warm_up() -> None:
         Xa = np.stack([X, X], axis=1)
         ga = np.ones((4, 2))
         best_label(Xa, ga, nn, c)
+        mx = (160 + np.outer(np.cos(np.arange(8.0)), np.arange(0, 20, 0.5))).astype(np.float32)
+        my = (120 + np.outer(np.sin(np.arange(8.0)), np.arange(0, 20, 0.5))).astype(np.float32)
+        prof = np.zeros(mx.shape, np.uint8)
+        prof[:, 10:12] = prof[:, 20:22] = 200
+        prof[0, 30:32] = 200
+        ph = np.arange(8.0) * (2 * np.pi / 8)
+        ray_crossings(prof, 70.0, 0.5, mx, my, 320, 240, ph, np.cos(ph), np.sin(ph),
+                      np.array([160.0, 120.0]), 2, 0.25)
+        lab = np.array([0, 1, 0, 1])
+        ray = np.array([0, 0, 1, 1])
+        boundary(lab, ray, uv)
+        separated(np.array([-5.0, -6, -7, 5, 6, 7]), np.array([0, 0, 0, 1, 1, 1]), 4.0)
         two_planes(Xa, ga, nn, c, nn, c + 0.01, 0.35, 1)
         _warmed = True

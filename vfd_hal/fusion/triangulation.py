@@ -119,20 +119,23 @@ class Crossings:
                          None if self.count is None else self.count[sel])
 
 
-def ring_centre(binary: np.ndarray, contours: tuple | None = None) -> np.ndarray | None:
+def ring_centre(binary: np.ndarray, contours: tuple | None = None,
+                rect: tuple[int, int, int, int] | None = None) -> np.ndarray | None:
     """Centre (u, v) of the rings: centroid of the hole of the innermost stripe, i.e. the
     smallest hole (inner boundary; the area it encloses) that contains the centroid of all
     stripe pixels (every ring's hole contains it, the innermost is the smallest).
     `binary`: 0 and one other value (cv2.threshold's output). `contours`: the (contours,
     hierarchy) of `cv2.findContours(binary, cv2.RETR_CCOMP, …)` when the caller has them
     (any chain approximation: a polygon's moments do not change with its collinear
-    vertices), else they are found here."""
+    vertices), else they are found here. `rect`: `cv2.boundingRect(binary)` if known."""
     # grey-level moments of a 0/v image are v × the binary ones (exact integer sums), so
-    # the centroid is the same, and they are ~4× cheaper than binaryImage=True
-    m0 = cv2.moments(binary)
+    # the centroid is the same, and they are ~4× cheaper than binaryImage=True; over the
+    # stripes' bounding box only, shifted back (still exact integer sums: same centroid)
+    bx, by, bw, bh = rect if rect is not None else cv2.boundingRect(binary)
+    m0 = cv2.moments(binary[by:by + bh, bx:bx + bw])
     if m0["m00"] <= 0:
         return None
-    c0 = (m0["m10"] / m0["m00"], m0["m01"] / m0["m00"])
+    c0 = ((m0["m10"] + bx * m0["m00"]) / m0["m00"], (m0["m01"] + by * m0["m00"]) / m0["m00"])
     cs, hier = contours if contours is not None else \
         cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
     if hier is None:
@@ -161,20 +164,6 @@ def _ray_tables(n_rays: int, step: float, max_radius: float) -> tuple[np.ndarray
     return tabs
 
 
-def _interp_periodic(x: np.ndarray, xp: np.ndarray, fp: np.ndarray, period: float
-                     ) -> np.ndarray:
-    """np.interp(x, xp, fp[:, k], period=period) for every column k at once (x never equals
-    an xp here: the rays interpolated are not the rays interpolated from)."""
-    x = x % period
-    xp = xp % period
-    o = np.argsort(xp)
-    xp = np.concatenate((xp[o][-1:] - period, xp[o], xp[o][:1] + period))
-    fp = np.concatenate((fp[o][-1:], fp[o], fp[o][:1]))
-    j = np.clip(np.searchsorted(xp, x, side="right") - 1, 0, len(xp) - 2)
-    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])[:, None]
-    return slope * (x - xp[j])[:, None] + fp[j]
-
-
 def ring_crossings(smooth: np.ndarray, binary: np.ndarray, n_rings: int,
                    p: CreaseParams, contours: tuple | None = None) -> Crossings | None:
     """Sub-pixel stripe crossings along radial rays. Rays crossing exactly `n_rings`
@@ -182,16 +171,17 @@ def ring_crossings(smooth: np.ndarray, binary: np.ndarray, n_rings: int,
     compresses them, or a stripe split by noise) a crossing gets ring k only if it lies
     within `recover_tol` of the local ring spacing of ring k's radius interpolated (in
     angle) from the complete rays. `contours`: see `ring_centre`."""
-    centre = ring_centre(binary, contours)
+    rect = cv2.boundingRect(binary)
+    centre = ring_centre(binary, contours, rect)
     if centre is None:
         return None
     h, w = smooth.shape
     phi, cos_phi, sin_phi, cos_r, sin_r = _ray_tables(p.n_rays, p.ray_step_px,
-                                                                 p.max_radius_px)
+                                                      p.max_radius_px)
     # rays only as long as the stripes reach (bounding box of the binary image)
-    bx, by, bw, bh = cv2.boundingRect(binary)
-    reach = max(np.hypot(x - centre[0], y - centre[1])
-                for x in (bx, bx + bw) for y in (by, by + bh)) + 2.0
+    bx, by, bw, bh = rect
+    reach = float(np.hypot(np.array([bx, bx + bw, bx, bx + bw]) - centre[0],
+                           np.array([by, by, by + bh, by + bh]) - centre[1]).max()) + 2.0
     n_r = min(int(np.ceil(min(reach, p.max_radius_px) / p.ray_step_px)), cos_r.shape[1])
     mx = (centre[0] + cos_r[:, :n_r]).astype(np.float32)
     my = (centre[1] + sin_r[:, :n_r]).astype(np.float32)
@@ -199,53 +189,24 @@ def ring_crossings(smooth: np.ndarray, binary: np.ndarray, n_rings: int,
                      borderValue=0)
     # runs above threshold on each ray (the first sample is in the hole, the last ends
     # every run), at their intensity-weighted centroids; a run whose end touches the image
-    # border may be cut: its ray is unusable
-    ri, rad, cut = rk.scan_rays(prof, float(p.threshold), float(p.ray_step_px), mx, my, w, h)
-    count = np.bincount(ri, minlength=p.n_rays)
-    bad_ray = np.zeros(p.n_rays, dtype=bool)
-    bad_ray[ri[cut]] = True
-    good = (count == n_rings) & ~bad_ray
-    if good.sum() < 3:
+    # border may be cut: its ray is unusable. Then the ring of each run (docstring).
+    ok, uv, ring, ri, rank, cnt = rk.ray_crossings(
+        prof, float(p.threshold), float(p.ray_step_px), mx, my, w, h, phi, cos_phi, sin_phi,
+        centre, n_rings, float(p.recover_tol))
+    if not ok:
         return None
-    first = np.cumsum(count) - count
-    rank = np.arange(len(ri)) - first[ri]
-    sel = good[ri]
-    ring = np.where(sel, rank, -1)
-    other = ~sel & ~bad_ray[ri]
-    if other.any():
-        gi = np.flatnonzero(good)
-        R = rad[sel].reshape(len(gi), n_rings)           # (good rays, rings)
-        oi = np.flatnonzero(other)
-        # per ring, its radius at the other crossings' angles (periodic linear interpolation)
-        Rk = _interp_periodic(phi[ri[oi]], phi[gi], R, 2 * np.pi)        # (M, rings)
-        m = np.arange(len(oi))
-        dist = np.abs(rad[oi, None] - Rk)
-        k = np.argmin(dist, axis=1)
-        # the local ring spacing at ring k: the smaller gap to its neighbours
-        gap = np.diff(Rk, axis=1)
-        spacing = np.minimum(gap[m, np.maximum(k - 1, 0)], gap[m, np.minimum(k, n_rings - 2)])
-        okk = dist[m, k] <= p.recover_tol * np.maximum(spacing, 1e-6)
-        ring[oi[okk]] = k[okk]
-        # one crossing per ring and ray
-        hit = np.flatnonzero(ring >= 0)
-        keys = ri[hit] * n_rings + ring[hit]
-        ring[hit[np.bincount(keys, minlength=p.n_rays * n_rings)[keys] > 1]] = -1
-    keep = ring >= 0
-    ri, rad, ring, rank = ri[keep], rad[keep], ring[keep], rank[keep]
-    uv = np.stack([centre[0] + rad * cos_phi[ri], centre[1] + rad * sin_phi[ri]], axis=1)
-    return Crossings(uv=uv, ring=ring, ray=ri, centre=centre, rank=rank, count=count[ri])
+    return Crossings(uv=uv, ring=ring, ray=ri, centre=centre, rank=rank, count=cnt)
 
 
 def axis_depth_hint(K: np.ndarray, uv: np.ndarray, laser: RingLaserCalibration) -> float:
     """Depth parameter s (X = s·K⁻¹(u, v, 1)) of the camera ray's closest point to the laser
     axis: the surface point at the ring centre."""
-    d = np.linalg.solve(K, np.array([uv[0], uv[1], 1.0]))
+    d = np.linalg.inv(K) @ np.array([uv[0], uv[1], 1.0])
     a, o = laser.axis, laser.offset_m
-    # minimise |s·d − (o + t·a)|²: normal equations of the 2×2 system
-    A = np.array([[d @ d, -(d @ a)], [-(d @ a), a @ a]])
-    b = np.array([d @ o, -(a @ o)])
-    s, _ = np.linalg.solve(A, b)
-    return float(s)
+    # minimise |s·d − (o + t·a)|²: the 2×2 normal equations, by Cramer's rule
+    a11, a12, a22 = float(d @ d), -float(d @ a), float(a @ a)
+    b1, b2 = float(d @ o), -float(a @ o)
+    return (b1 * a22 - a12 * b2) / (a11 * a22 - a12 * a12)
 
 
 def triangulate(K: np.ndarray, uv: np.ndarray, ring: np.ndarray, laser: RingLaserCalibration,
@@ -432,24 +393,12 @@ def fit_surface(X: np.ndarray, g: np.ndarray, ring: np.ndarray, ray: np.ndarray,
 def _separated(side: np.ndarray, labels: np.ndarray, p: CreaseParams) -> bool:
     """Does the image line (signed distances `side`) separate the two planes' points?
     (Points within clip_px of the line fit both planes: they do not count.)"""
-    far = np.abs(side) > p.clip_px
-    sa, sb = side[(labels == 0) & far], side[(labels == 1) & far]
-    if len(sa) < 3 or len(sb) < 3:
-        return False
-    ma = np.median(sa)
-    if ma * np.median(sb) >= 0:
-        return False
-    sgn = np.sign(ma)
-    return bool((np.sign(sa) == sgn).mean() >= 0.9 and (np.sign(sb) == -sgn).mean() >= 0.9)
+    return bool(rk.separated(side, labels, float(p.clip_px)))
 
 
 def _boundary(labels: np.ndarray, ray: np.ndarray, ring: np.ndarray, uv: np.ndarray):
     """Midpoints of consecutive crossings on one ray that change plane."""
-    order = np.lexsort((np.hypot(*(uv - uv.mean(0)).T), ray))
-    lo, hi = order[:-1], order[1:]
-    chg = (ray[lo] == ray[hi]) & (labels[lo] >= 0) & (labels[hi] >= 0) & \
-          (labels[lo] != labels[hi])
-    return (uv[lo[chg]] + uv[hi[chg]]) / 2
+    return rk.boundary(labels, ray, uv)[0]
 
 
 def _segment(q0: np.ndarray, dir_px: np.ndarray, uv: np.ndarray, side: np.ndarray,
@@ -567,23 +516,23 @@ class CreaseFinder:
         X, g, ok = self._triangulate(K, cr, cr.ring, s0)
         return X[ok], g[ok], cr.take(ok), s0
 
-    def all_labels(self, K: np.ndarray, cr: Crossings, s0: float
-                   ) -> tuple[np.ndarray, np.ndarray]:
+    def all_labels(self, K: np.ndarray, cr: Crossings, s0: float,
+                   X0: np.ndarray | None = None, g0: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Each crossing triangulated with each of its plausible ring readings: its label,
         its rank counted from the ray's inner end and counted from the outer end (a ray
         that crosses a step once starts on one surface's innermost ring and ends on the
         other's outermost; between them a ring may be doubled, hidden by the face's shadow
         or missing). (N, 3, 3) points, (N, 3) g (inf where a reading is invalid) and
-        the readings (N, 3)."""
-        R = len(self.laser.half_angles_rad)
-        n = len(cr.uv)
-        cand = np.stack([cr.ring, cr.rank, cr.rank + R - cr.count], axis=1)   # (N, 3)
-        okc = (cand >= 0) & (cand < R)
-        lab = np.clip(cand, 0, R - 1).ravel()
-        rep = Crossings(np.repeat(cr.uv, 3, axis=0), lab, np.repeat(cr.ray, 3), cr.centre)
-        X, g, ok = self._triangulate(K, rep, lab, s0)
-        g = np.where(ok & okc.ravel(), g, np.inf)
-        return X.reshape(n, 3, 3), g.reshape(n, 3), np.clip(cand, 0, R - 1)
+        the readings (N, 3). X0, g0: the crossings already triangulated with their labels
+        (valid ones), if the caller has them."""
+        if X0 is None or g0 is None:
+            X0, g0, ok = self._triangulate(K, cr, cr.ring, s0)
+            g0 = np.where(ok, g0, np.inf)
+        return rk.all_readings(self._Kinv(K), np.ascontiguousarray(cr.uv), cr.centre,
+                               self._cos2, cr.ring, cr.rank, cr.count, X0, g0,
+                               self.laser.offset_m, self.laser.axis, float(s0),
+                               float(self.params.max_sensitivity_m_px))
 
     def find(self, smooth: np.ndarray, binary: np.ndarray, K: np.ndarray,
              trace: list[str] | None = None, contours: tuple | None = None
@@ -601,4 +550,4 @@ class CreaseFinder:
             return None
         X, g, cr, s0 = got
         return fit_surface(X, g, cr.ring, cr.ray, cr.uv, K, self.params,
-                           lambda: self.all_labels(K, cr, s0), trace)
+                           lambda: self.all_labels(K, cr, s0, X, g), trace)
