@@ -342,7 +342,8 @@ class StructuredLightDetector:
         return replace(base, n_rays=n_rays, max_radius_px=2.0 * r_out + 10.0,
                        max_sensitivity_m_px=3.0 * geo.depth_per_px_m,
                        min_step_m=0.5e-3, boundary_tol_px=max(2.5, 0.5 * geo.spacing_px),
-                       clip_px=max(4.0, 0.75 * geo.spacing_px))
+                       clip_px=max(4.0, 0.75 * geo.spacing_px),
+                       edge_search_px=max(4.0, geo.spacing_px))
 
     def set_camera(self, K: np.ndarray | None) -> None:
         """Camera matrix (3×3, px) for the surface stage; None disables it. With a laser

@@ -497,6 +497,157 @@ def two_planes(Xa, ga, na, ca, nb, cb, tol, rounds):
     return True, a, b, ka, kb, na, ca, nb, cb
 
 
+@_jit
+def _bilinear(img, x, y):
+    """Bilinear grey level of img at (x, y); −1 outside."""
+    h, w = img.shape
+    if not (0.0 <= x <= w - 1.0 and 0.0 <= y <= h - 1.0):
+        return -1.0
+    x0 = min(int(x), w - 2)
+    y0 = min(int(y), h - 2)
+    fx, fy = x - x0, y - y0
+    a = img[y0, x0] * (1 - fx) + img[y0, x0 + 1] * fx
+    b = img[y0 + 1, x0] * (1 - fx) + img[y0 + 1, x0 + 1] * fx
+    return a * (1 - fy) + b * fy
+
+
+@_jit
+def ring_ends(smooth, K, o, a, e1, e2, half_angles, pn, pc, line_point, line_dir, band,
+              search, threshold, background, upper_sign):
+    """Where the rings of the plane pn·x = pc end near an image line (vfd_hal/fusion/
+    step_edge.py). Each ring's curve on the plane (cone ∩ plane, projected with K) is
+    walked in 0.25 px steps where it runs within `band` px of the line (point, unit
+    direction), from the plane's side (`upper_sign`: the sign of its points' signed
+    distance to the line) to the other; at each step the brightest of five samples across
+    the curve (±1 px). The stripe must be lit (> threshold) where the walk starts; its end
+    is where it first falls below half way between its level there and the darkest sample
+    beyond (staying below for 0.5 px), that dip at least 0.3 × the stripe's height above
+    `background` (the lower side's stripe may fill much of the gap). The walk stops `search`
+    px beyond the line; ends farther than that from the line are dropped. Returns (M, 2)."""
+    nx, ny = -line_dir[1], line_dir[0]
+    out = np.empty((4 * half_angles.shape[0] + 1, 2))
+    m = 0
+    no = pn[0] * o[0] + pn[1] * o[1] + pn[2] * o[2]
+    for k in range(half_angles.shape[0]):
+        ca, sa = math.cos(half_angles[k]), math.sin(half_angles[k])
+        # the ring's image radius, roughly, for the step in ψ (0.25 px)
+        pts = np.empty((0, 2))
+        nps = 64
+        for it in range(2):
+            pts = np.empty((nps, 2))
+            ok = np.ones(nps, np.bool_)
+            for i in range(nps):
+                ps = 2 * np.pi * i / nps
+                dx = ca * a[0] + sa * (math.cos(ps) * e1[0] + math.sin(ps) * e2[0])
+                dy = ca * a[1] + sa * (math.cos(ps) * e1[1] + math.sin(ps) * e2[1])
+                dz = ca * a[2] + sa * (math.cos(ps) * e1[2] + math.sin(ps) * e2[2])
+                den = pn[0] * dx + pn[1] * dy + pn[2] * dz
+                t = (pc - no) / den if den != 0 else -1.0
+                X0, X1, X2 = o[0] + t * dx, o[1] + t * dy, o[2] + t * dz
+                if t <= 0 or X2 <= 1e-6:
+                    ok[i] = False
+                    pts[i, 0] = pts[i, 1] = 0.0
+                    continue
+                pts[i, 0] = (K[0, 0] * X0 + K[0, 1] * X1 + K[0, 2] * X2) / X2
+                pts[i, 1] = (K[1, 1] * X1 + K[1, 2] * X2) / X2
+            if not ok.all():
+                break
+            if it == 0:
+                per = 0.0
+                for i in range(nps):
+                    j = (i + 1) % nps
+                    per += math.hypot(pts[j, 0] - pts[i, 0], pts[j, 1] - pts[i, 1])
+                nps = min(max(int(per / 0.25) + 1, 64), 20000)
+        if not ok.all():
+            continue
+        sd = np.empty(nps)
+        for i in range(nps):
+            sd[i] = (pts[i, 0] - line_point[0]) * nx + (pts[i, 1] - line_point[1]) * ny
+        # the walks start on the plane's side, where the curve enters the band or, on a
+        # stretch of that side that never leaves it, at the stretch's farthest point
+        sg = sd * upper_sign
+        run = np.full(nps, -1, np.int64)
+        top = np.zeros(nps + 1)
+        i0 = 0
+        while i0 < nps and sg[i0] > 0:
+            i0 += 1
+        if i0 == nps:
+            continue                     # the whole ring on the plane's side
+        nrun = 0
+        for q in range(1, nps + 1):
+            i = (i0 + q) % nps
+            if sg[i] > 0:
+                if run[(i - 1) % nps] < 0:
+                    nrun += 1
+                run[i] = nrun - 1
+                top[nrun - 1] = max(top[nrun - 1], sg[i])
+        for i in range(nps):
+            if run[i] < 0:
+                continue
+            cap = min(band, top[run[i]])
+            for step in (1, -1):
+                if not (sg[i] >= cap and sg[(i + step) % nps] < cap):
+                    continue
+                # walk until the curve leaves the band on the other side
+                prof = np.empty(4 * int(band / 0.25 + 8) + 16)
+                idx = np.empty(prof.shape[0], np.int64)
+                L = 0
+                q = i
+                good = True
+                while L < prof.shape[0]:
+                    qq = q % nps
+                    qn, qp = (qq + 1) % nps, (qq - 1) % nps
+                    tx, ty = pts[qn, 0] - pts[qp, 0], pts[qn, 1] - pts[qp, 1]
+                    tl = max(math.hypot(tx, ty), 1e-9)
+                    cx, cy = -ty / tl, tx / tl
+                    best = -1.0
+                    for oo in range(-2, 3):
+                        v = _bilinear(smooth, pts[qq, 0] + 0.5 * oo * cx,
+                                      pts[qq, 1] + 0.5 * oo * cy)
+                        if v < 0:
+                            good = False
+                        best = max(best, v)
+                    prof[L] = best
+                    idx[L] = qq
+                    L += 1
+                    if sd[qq] * upper_sign < -search:
+                        break
+                    q += step
+                if not good or L < 8:
+                    continue
+                peak = prof[0]
+                for z in range(min(4, L)):
+                    peak = max(peak, prof[z])
+                floor = peak
+                for z in range(L):
+                    floor = min(floor, prof[z])
+                if prof[0] <= threshold or peak - floor < 0.3 * (peak - background):
+                    continue
+                level = 0.5 * (peak + floor)
+                e = -1
+                for z in range(1, L):
+                    if prof[z] < level:
+                        hold = True
+                        for zz in range(z, min(z + 2, L)):
+                            if prof[zz] >= level:
+                                hold = False
+                                break
+                        if hold:
+                            e = z
+                        break
+                if e < 1:
+                    continue
+                f = (prof[e - 1] - level) / max(prof[e - 1] - prof[e], 1e-9)
+                pa_, pb_ = idx[e - 1], idx[e]
+                x = pts[pa_, 0] + f * (pts[pb_, 0] - pts[pa_, 0])
+                y = pts[pa_, 1] + f * (pts[pb_, 1] - pts[pa_, 1])
+                if abs((x - line_point[0]) * nx + (y - line_point[1]) * ny) <= search \
+                        and m < out.shape[0]:
+                    out[m, 0], out[m, 1] = x, y
+                    m += 1
+    return out[:m].copy()
+
+
 _WARM = threading.Lock()
 _warmed = False
 
@@ -542,5 +693,10 @@ def warm_up() -> None:
         ray = np.array([0, 0, 1, 1])
         boundary(lab, ray, uv)
         separated(np.array([-5.0, -6, -7, 5, 6, 7]), np.array([0, 0, 0, 1, 1, 1]), 4.0)
+        img = np.zeros((240, 320), np.uint8)
+        ez = np.array([1.0, 0.0, 0.0])
+        ring_ends(img, K, o, a, ez, np.cross(a, ez), np.array([0.02, 0.04]),
+                  np.array([0.0, 0.0, 1.0]), 0.2, np.array([160.0, 120.0]),
+                  np.array([0.0, 1.0]), 8.0, 6.0, 70.0, 20.0, 1.0)
         two_planes(Xa, ga, nn, c, nn, c + 0.01, 0.35, 1)
         _warmed = True

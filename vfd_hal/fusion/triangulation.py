@@ -99,6 +99,9 @@ class CreaseParams:
     min_boundary_points: int = 4
     boundary_tol_px: float = 2.5
     min_step_m: float = 0.5e-3
+    refine_step: bool = True          # step line on the upper rings' arc ends (step_edge.py)
+    edge_search_px: float = 6.0       # arc ends this far from the first step line are used
+    edge_tol_px: float = 1.0          # RANSAC inlier distance of the arc ends
 
 
 @dataclass(slots=True)
@@ -290,6 +293,8 @@ class SurfaceFit:
     residual_px: float
     angle_deg: float
     step_m: float = 0.0
+    rings: np.ndarray | None = None     # the ring reading chosen for each point
+    upper: int = -1                     # step: the label of the upper plane (0, 1)
 
 
 def _project(K: np.ndarray, X: np.ndarray) -> np.ndarray:
@@ -458,16 +463,28 @@ def _step_line(pa, pb, P3, labels, ray, ring, uv, K, p, ang, trace) -> SurfaceFi
     if abs(za - zb) * float(np.linalg.norm(ray_m)) < p.min_step_m:
         return stop("step: too low")
     up = pa if za < zb else pb
-    s = min(za, zb)
-    x0 = s * ray_m
-    q2 = np.array([m[0] + d[0], m[1] + d[1], 1.0])
-    r2 = np.linalg.solve(K, q2)
-    x1 = r2 * (up[1] / float(up[0] @ r2))
-    u3 = (x1 - x0) / np.linalg.norm(x1 - x0)
+    x0, u3 = _line_on_plane(K, up, m, d)
     p1, p2 = _segment(m, d, uv, side, p)
     resid = float(np.sqrt(np.mean(((bpts[inl] - m) @ nrm_px) ** 2)))
     return SurfaceFit("step", (pa, pb), labels, x0, u3, p1, p2, resid, ang,
-                      step_m=float(zb - za))
+                      step_m=float(zb - za), rings=ring, upper=0 if za < zb else 1)
+
+
+def _background(img: np.ndarray) -> float:
+    """The median grey level of a mono8 image (from its histogram)."""
+    cum = np.cumsum(cv2.calcHist([img], [0], None, [256], [0, 256]).ravel())
+    return float(np.searchsorted(cum, 0.5 * cum[-1]))
+
+
+def _line_on_plane(K: np.ndarray, plane: tuple[np.ndarray, float], m: np.ndarray,
+                   d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The 3-D line on `plane` that projects to the image line through m along d: a point
+    (at m) and the unit direction."""
+    r1 = np.linalg.solve(K, np.array([m[0], m[1], 1.0]))
+    r2 = np.linalg.solve(K, np.array([m[0] + d[0], m[1] + d[1], 1.0]))
+    x0 = r1 * (plane[1] / float(plane[0] @ r1))
+    x1 = r2 * (plane[1] / float(plane[0] @ r2))
+    return x0, (x1 - x0) / np.linalg.norm(x1 - x0)
 
 
 class CreaseFinder:
@@ -549,5 +566,44 @@ class CreaseFinder:
                 trace.append("no complete ray")
             return None
         X, g, cr, s0 = got
-        return fit_surface(X, g, cr.ring, cr.ray, cr.uv, K, self.params,
-                           lambda: self.all_labels(K, cr, s0, X, g), trace)
+        fit = fit_surface(X, g, cr.ring, cr.ray, cr.uv, K, self.params,
+                          lambda: self.all_labels(K, cr, s0, X, g), trace)
+        if fit is not None and fit.kind == "step" and self.params.refine_step:
+            self._refine_step(fit, smooth, cr, K, trace)
+        return fit
+
+    def _refine_step(self, fit: SurfaceFit, smooth: np.ndarray, cr: Crossings, K: np.ndarray,
+                     trace: list[str] | None) -> None:
+        """Move a step line onto the upper plane's ring ends (vfd_hal/fusion/step_edge.py):
+        a line through ≥ 4 of them (RANSAC within `edge_tol_px`, least squares) within 15°
+        of the first line replaces it; else the first line stays."""
+        from vfd_hal.fusion.step_edge import upper_ring_ends
+
+        p = self.params
+        d0 = fit.p2 - fit.p1
+        d0 = d0 / np.linalg.norm(d0)
+        m0 = (fit.p1 + fit.p2) / 2
+        side = (cr.uv[fit.labels == fit.upper] - m0) @ np.array([-d0[1], d0[0]])
+        ends = upper_ring_ends(smooth, K, self.laser.offset_m, self.laser.axis,
+                               self.laser.half_angles_rad, fit.planes[fit.upper], m0, d0,
+                               float(np.sign(np.median(side))), p.edge_search_px + 2.0,
+                               p.edge_search_px, p.threshold, _background(smooth))
+        why = f"step: {len(ends)} arc ends"
+        if len(ends) >= 4:
+            inl = _ransac_line(ends, p.edge_tol_px)
+            if inl.sum() >= 4:
+                m, d = _fit_line_tls(ends[inl])
+                if d[0] < 0 or (d[0] == 0 and d[1] < 0):
+                    d = -d
+                if abs(float(d @ d0)) >= np.cos(np.deg2rad(15.0)):
+                    nrm = np.array([-d[1], d[0]])
+                    side = (cr.uv - m) @ nrm
+                    fit.p1, fit.p2 = _segment(m, d, cr.uv, side, p)
+                    fit.residual_px = float(np.sqrt(np.mean(((ends[inl] - m) @ nrm) ** 2)))
+                    up = fit.planes[fit.upper]
+                    fit.line_point, fit.line_dir = _line_on_plane(K, up, m, d)
+                    why += f", {int(inl.sum())} on the edge line"
+                else:
+                    why += ", their line is off the first one"
+        if trace is not None:
+            trace.append(why)
