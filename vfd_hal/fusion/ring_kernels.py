@@ -333,6 +333,96 @@ def all_readings(Kinv, uv, centre, c2tab, ring, rank, count, X0, g0, o, a, s_hin
 
 
 @_jit
+def every_reading(Kinv, uv, centre, c2tab, ring, X0, g0, o, a, s_hint, max_g):
+    """Each crossing triangulated as each ring 0..R−1 (its label's point X0, g0 reused):
+    Xa (N, R, 3), ga (N, R) (inf: invalid) and the readings (N, R)."""
+    n = uv.shape[0]
+    R = c2tab.shape[0]
+    Xa = np.empty((n, R, 3))
+    ga = np.empty((n, R))
+    La = np.empty((n, R), np.int64)
+    oa = o[0] * a[0] + o[1] * a[1] + o[2] * a[2]
+    oo = o[0] * o[0] + o[1] * o[1] + o[2] * o[2]
+    xp = np.empty(3)
+    xm = np.empty(3)
+    for i in range(n):
+        for k in range(R):
+            La[i, k] = k
+            if k == ring[i]:
+                Xa[i, k] = X0[i]
+                ga[i, k] = g0[i]
+                continue
+            gg, ok = _point_g(Kinv, uv[i, 0], uv[i, 1], centre[0], centre[1], c2tab[k], o, a,
+                              oa, oo, s_hint, max_g, Xa[i, k], xp, xm)
+            ga[i, k] = gg if ok else np.inf
+    return Xa, ga, La
+
+
+@_jit
+def parallel_offset(Xa, ga, nn, c, tol, min_off):
+    """The offset δ of the plane n·x = c + δ parallel to A that the most crossings fit with
+    some reading, |δ| ≥ min_off (a step): each reading of each crossing that fits no reading
+    of A votes for its offset (bins of tol × the median g, a crossing once per bin); the
+    best three adjacent bins, refined to the median of their votes. Returns (δ, support)."""
+    n, R = ga.shape
+    gs = np.empty(n * R)
+    m = 0
+    for i in range(n):
+        for k in range(R):
+            if math.isfinite(ga[i, k]):
+                gs[m] = ga[i, k]
+                m += 1
+    if m == 0:
+        return 0.0, 0
+    w = tol * np.median(gs[:m])
+    off = np.empty(n * R)
+    who = np.empty(n * R, np.int64)
+    m = 0
+    for i in range(n):
+        fits_a = False
+        for k in range(R):
+            if math.isfinite(ga[i, k]):
+                d = Xa[i, k, 0] * nn[0] + Xa[i, k, 1] * nn[1] + Xa[i, k, 2] * nn[2] - c
+                if abs(d) <= tol * ga[i, k]:
+                    fits_a = True
+        if fits_a:
+            continue
+        for k in range(R):
+            if math.isfinite(ga[i, k]):
+                d = Xa[i, k, 0] * nn[0] + Xa[i, k, 1] * nn[1] + Xa[i, k, 2] * nn[2] - c
+                if abs(d) >= min_off:
+                    off[m] = d
+                    who[m] = i
+                    m += 1
+    if m == 0:
+        return 0.0, 0
+    lo = off[:m].min()
+    nb = int((off[:m].max() - lo) / w) + 3
+    if nb > 200000:
+        return 0.0, 0
+    cnt = np.zeros(nb, np.int64)
+    last = np.full(nb, -1, np.int64)
+    for q in range(m):
+        b = int((off[q] - lo) / w)
+        if last[b] != who[q]:
+            cnt[b] += 1
+            last[b] = who[q]
+    best, bb = -1, 0
+    for b in range(nb):
+        s3 = cnt[b] + (cnt[b - 1] if b > 0 else 0) + (cnt[b + 1] if b + 1 < nb else 0)
+        if s3 > best:
+            best, bb = s3, b
+    sel = np.empty(m)
+    k = 0
+    for q in range(m):
+        b = int((off[q] - lo) / w)
+        if abs(b - bb) <= 1:
+            sel[k] = off[q]
+            k += 1
+    return np.median(sel[:k]), best
+
+
+@_jit
 def fit_plane_w(X, w):
     """Weighted least-squares plane n·x = c (n unit: the covariance's smallest eigenvector)
     of points X (N, 3) with weights w (N,)."""
@@ -648,6 +738,60 @@ def ring_ends(smooth, K, o, a, e1, e2, half_angles, pn, pc, line_point, line_dir
     return out[:m].copy()
 
 
+@_jit
+def separating_line(uv, labels, iters):
+    """A line between the image points of labels 0 and 1 (−1: ignored): class-balanced
+    logistic regression with a small ridge (Newton steps on centred, scaled coordinates).
+    Returns (ok, point (2,), unit direction (2,))."""
+    n = uv.shape[0]
+    c0, c1 = 0, 0
+    mx, my = 0.0, 0.0
+    for i in range(n):
+        if labels[i] == 0:
+            c0 += 1
+        elif labels[i] == 1:
+            c1 += 1
+        if labels[i] >= 0:
+            mx += uv[i, 0]
+            my += uv[i, 1]
+    if c0 < 3 or c1 < 3:
+        return False, np.zeros(2), np.zeros(2)
+    mx, my = mx / (c0 + c1), my / (c0 + c1)
+    sc = 0.0
+    for i in range(n):
+        if labels[i] >= 0:
+            sc += (uv[i, 0] - mx) ** 2 + (uv[i, 1] - my) ** 2
+    sc = math.sqrt(sc / (c0 + c1)) + 1e-9
+    wt0, wt1 = 0.5 / c0, 0.5 / c1
+    w = np.zeros(3)
+    for _ in range(iters):
+        G = np.zeros(3)
+        H = np.zeros((3, 3))
+        for i in range(n):
+            if labels[i] < 0:
+                continue
+            x = np.array([(uv[i, 0] - mx) / sc, (uv[i, 1] - my) / sc, 1.0])
+            z = w[0] * x[0] + w[1] * x[1] + w[2]
+            pr = 1.0 / (1.0 + math.exp(-min(max(z, -30.0), 30.0)))
+            y = 1.0 if labels[i] == 1 else 0.0
+            cw = wt1 if labels[i] == 1 else wt0
+            for r in range(3):
+                G[r] += cw * (pr - y) * x[r]
+                for q in range(3):
+                    H[r, q] += cw * pr * (1 - pr) * x[r] * x[q]
+        for r in range(2):
+            G[r] += 1e-3 * w[r]
+            H[r, r] += 1e-3
+        H[2, 2] += 1e-9
+        w -= np.linalg.solve(H, G)
+    ln = math.hypot(w[0], w[1])
+    if ln < 1e-12:
+        return False, np.zeros(2), np.zeros(2)
+    nx, ny = w[0] / ln, w[1] / ln
+    t = -w[2] / ln * sc
+    return True, np.array([mx + t * nx, my + t * ny]), np.array([-ny, nx])
+
+
 _WARM = threading.Lock()
 _warmed = False
 
@@ -673,6 +817,12 @@ def warm_up() -> None:
         r4 = np.array([0, 1, 2, 3])
         all_readings(Kinv, uv, np.array([160.0, 120.0]), c2, r4, r4, np.full(4, 3), X0, g0,
                      o, a, 0.2, 1.0)
+        c2r = np.cos(np.array([0.02, 0.03, 0.04])) ** 2
+        Xe, ge, _ = every_reading(Kinv, uv, np.array([160.0, 120.0]), c2r, r4 % 3, X0, g0, o,
+                                  a, 0.2, 1.0)
+        parallel_offset(Xe, ge, np.array([0.0, 0.0, 1.0]), 0.2, 0.35, 1e-3)
+        separating_line(np.array([[0.0, 0], [1, 0], [0, 1], [5, 0], [6, 0], [5, 1]]),
+                        np.array([0, 0, 0, 1, 1, 1]), 3)
         X = np.array([[0.0, 0, 1], [1, 0, 1], [0, 1, 1], [1, 1, 1.1]])
         w = np.ones(4)
         nn, c = fit_plane_w(X, w)

@@ -88,7 +88,7 @@ class CreaseParams:
     plane_tol_px: float = 0.35
     max_sensitivity_m_px: float = 3e-3
     flat_fraction: float = 0.985
-    two_plane_fraction: float = 0.9
+    two_plane_fraction: float = 0.75
     min_side_fraction: float = 0.03
     min_side_points: int = 12
     min_rings: int = 2
@@ -177,7 +177,14 @@ def ring_crossings(smooth: np.ndarray, binary: np.ndarray, n_rings: int,
     rect = cv2.boundingRect(binary)
     centre = ring_centre(binary, contours, rect)
     if centre is None:
-        return None
+        # no hole holds the stripes' centroid (a line through the middle splits the
+        # innermost ring and joins its halves to the next rings): the centroid itself is
+        # inside the innermost ring for any line that leaves rays on both sides complete
+        bx, by, bw, bh = rect
+        m0 = cv2.moments(binary[by:by + bh, bx:bx + bw])
+        if m0["m00"] <= 0:
+            return None
+        centre = np.array([bx + m0["m10"] / m0["m00"], by + m0["m01"] / m0["m00"]])
     h, w = smooth.shape
     phi, cos_phi, sin_phi, cos_r, sin_r = _ray_tables(p.n_rays, p.ray_step_px,
                                                       p.max_radius_px)
@@ -334,13 +341,17 @@ def _ransac_line(P: np.ndarray, tol: float) -> np.ndarray:
 
 def fit_surface(X: np.ndarray, g: np.ndarray, ring: np.ndarray, ray: np.ndarray,
                 uv: np.ndarray, K: np.ndarray, p: CreaseParams,
-                all_labels=None, trace: list[str] | None = None) -> SurfaceFit | None:
+                all_labels=None, trace: list[str] | None = None,
+                every_reading=None) -> SurfaceFit | None:
     """Flat (None), or two surfaces — a crease or a step — and the line between them.
     `X`, `g`: the points as labelled by rank (N, 3), their depth sensitivity (N,) (m/px);
     residuals are compared in pixels (|n·x − c| / g). `all_labels()`: a callable giving
-    every point triangulated with every ring label, (N, R, 3) and (N, R) (inf where
-    invalid) and the ring of each reading (N, R), asked for only when the
-    frame is not flat. `trace` receives why it stopped."""
+    every point triangulated with each of its plausible ring readings, (N, R', 3) and
+    (N, R') (inf where invalid) and the ring of each reading (N, R'), asked for only when
+    the frame is not flat. `every_reading()`: the same with every ring as a reading, asked
+    for when the two planes found first give no line: the second plane is then sought
+    parallel to the first (a step whose far side shows rings read by neither end of its
+    rays: `ring_kernels.parallel_offset`). `trace` receives why it stopped."""
     def stop(why: str) -> None:
         if trace is not None:
             trace.append(why)
@@ -357,19 +368,40 @@ def fit_surface(X: np.ndarray, g: np.ndarray, ring: np.ndarray, ray: np.ndarray,
     na = np.count_nonzero(inl_a)
     if na / n >= p.flat_fraction:
         return stop("flat (RANSAC)")
+    fit = None
     rest = np.flatnonzero(~inl_a)
     if len(rest) < 3 or na < 3:
-        return stop("no outliers")
-    inl_b = np.zeros(n, dtype=bool)
-    inl_b[rest[ransac_plane(X[rest], g[rest], p.plane_tol_px, p.ransac_iters, rng,
-                            w=w[rest])]] = True
-    if np.count_nonzero(inl_b) < 3:
-        return stop("plane too small")
-    pa, pb = _fit_plane_w(X[inl_a], w[inl_a]), _fit_plane_w(X[inl_b], w[inl_b])
-    Xa, ga, La = all_labels() if all_labels is not None else \
-        (X[:, None], g[:, None], ring[:, None])
+        stop("no outliers")
+    else:
+        inl_b = np.zeros(n, dtype=bool)
+        inl_b[rest[ransac_plane(X[rest], g[rest], p.plane_tol_px, p.ransac_iters, rng,
+                                w=w[rest])]] = True
+        if np.count_nonzero(inl_b) < 3:
+            stop("plane too small")
+        else:
+            pa, pb = _fit_plane_w(X[inl_a], w[inl_a]), _fit_plane_w(X[inl_b], w[inl_b])
+            Xa, ga, La = all_labels() if all_labels is not None else \
+                (X[:, None], g[:, None], ring[:, None])
+            fit = _two_plane_fit(pa, pb, Xa, ga, La, ray, uv, K, p, stop, trace)
+    if fit is None and every_reading is not None and na >= 3:
+        pa = _fit_plane_w(X[inl_a], w[inl_a])
+        Xe, ge, Le = every_reading()
+        delta, support = rk.parallel_offset(Xe, ge, pa[0], pa[1], float(p.plane_tol_px),
+                                            float(p.min_step_m))
+        if support < p.min_side_points:
+            return stop("no parallel plane")
+        stop(f"parallel plane {delta * 1e3:.2f} mm ({support} points)")
+        fit = _two_plane_fit(pa, (pa[0], pa[1] + float(delta)), Xe, ge, Le, ray, uv, K, p,
+                             stop, trace)
+    return fit
+
+
+def _two_plane_fit(pa, pb, Xa, ga, La, ray, uv, K, p: CreaseParams, stop, trace
+                   ) -> SurfaceFit | None:
+    """From the planes pa, pb: each point to the nearer with its best reading (three
+    rounds, both refitted), the side checks, then the crease or step line."""
+    n = len(uv)
     idx = np.arange(n)
-    # three rounds: each point to the nearer plane with its best reading, both refitted
     ok, a, b, ka, kb, na_, ca_, nb_, cb_ = rk.two_planes(
         np.ascontiguousarray(Xa), np.ascontiguousarray(ga), pa[0], float(pa[1]), pb[0],
         float(pb[1]), float(p.plane_tol_px), 3)
@@ -444,18 +476,32 @@ def _step_line(pa, pb, P3, labels, ray, ring, uv, K, p, ang, trace) -> SurfaceFi
             trace.append(why)
 
     bpts = _boundary(labels, ray, ring, uv)
-    if len(bpts) < p.min_boundary_points:
-        return stop("step: too few boundary points")
-    inl = _ransac_line(bpts, p.boundary_tol_px)
-    if inl.sum() < p.min_boundary_points:
-        return stop("step: no boundary line")
-    m, d = _fit_line_tls(bpts[inl])
-    if d[0] < 0 or (d[0] == 0 and d[1] < 0):
-        d = -d
+    m = d = None
+    why = "step: too few boundary points"
+    if len(bpts) >= p.min_boundary_points:
+        inl = _ransac_line(bpts, p.boundary_tol_px)
+        why = "step: no boundary line"
+        if inl.sum() >= p.min_boundary_points:
+            m, d = _fit_line_tls(bpts[inl])
+            if d[0] < 0 or (d[0] == 0 and d[1] < 0):
+                d = -d
+            if not _separated((uv - m) @ np.array([-d[1], d[0]]), labels, p):
+                m, why = None, "step: not separated"
+    if m is None:
+        # the line between the two planes' points instead (few rays pass from one plane to
+        # the next with both crossings read: a line near the pattern's edge, a ring lost
+        # in the face's shadow); the arc ends (CreaseFinder._refine_step) then place it
+        stop(why)
+        ok, m, d = rk.separating_line(uv, labels, 12)
+        if not ok:
+            return stop("step: no separating line")
+        if d[0] < 0 or (d[0] == 0 and d[1] < 0):
+            d = -d
+        inl = np.abs((bpts - m) @ np.array([-d[1], d[0]])) <= 2 * p.boundary_tol_px
+        if not _separated((uv - m) @ np.array([-d[1], d[0]]), labels, p):
+            return stop("step: not separated (separating line)")
     nrm_px = np.array([-d[1], d[0]])
     side = (uv - m) @ nrm_px
-    if not _separated(side, labels, p):
-        return stop("step: not separated")
     # step height: the planes' depth difference at the line's middle (camera ray there)
     ray_m = np.linalg.solve(K, np.array([m[0], m[1], 1.0]))
     za = pa[1] / float(pa[0] @ ray_m)
@@ -465,7 +511,7 @@ def _step_line(pa, pb, P3, labels, ray, ring, uv, K, p, ang, trace) -> SurfaceFi
     up = pa if za < zb else pb
     x0, u3 = _line_on_plane(K, up, m, d)
     p1, p2 = _segment(m, d, uv, side, p)
-    resid = float(np.sqrt(np.mean(((bpts[inl] - m) @ nrm_px) ** 2)))
+    resid = float(np.sqrt(np.mean(((bpts[inl] - m) @ nrm_px) ** 2))) if inl.any() else 0.0
     return SurfaceFit("step", (pa, pb), labels, x0, u3, p1, p2, resid, ang,
                       step_m=float(zb - za), rings=ring, upper=0 if za < zb else 1)
 
@@ -551,6 +597,15 @@ class CreaseFinder:
                                self.laser.offset_m, self.laser.axis, float(s0),
                                float(self.params.max_sensitivity_m_px))
 
+    def every_reading(self, K: np.ndarray, cr: Crossings, s0: float, X0: np.ndarray,
+                      g0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Each crossing triangulated as every ring (X0, g0: with its label, valid):
+        (N, R, 3), (N, R) (inf: invalid) and the readings (N, R)."""
+        return rk.every_reading(self._Kinv(K), np.ascontiguousarray(cr.uv), cr.centre,
+                                self._cos2, cr.ring, X0, g0, self.laser.offset_m,
+                                self.laser.axis, float(s0),
+                                float(self.params.max_sensitivity_m_px))
+
     def find(self, smooth: np.ndarray, binary: np.ndarray, K: np.ndarray,
              trace: list[str] | None = None, contours: tuple | None = None
              ) -> SurfaceFit | None:
@@ -567,7 +622,8 @@ class CreaseFinder:
             return None
         X, g, cr, s0 = got
         fit = fit_surface(X, g, cr.ring, cr.ray, cr.uv, K, self.params,
-                          lambda: self.all_labels(K, cr, s0, X, g), trace)
+                          lambda: self.all_labels(K, cr, s0, X, g), trace,
+                          lambda: self.every_reading(K, cr, s0, X, g))
         if fit is not None and fit.kind == "step" and self.params.refine_step:
             self._refine_step(fit, smooth, cr, K, trace)
         return fit
