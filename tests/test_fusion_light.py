@@ -124,14 +124,15 @@ def _spec_grid(kind, values):
     return [(v, e, o) for v in values for e in (60, 90, 120) for o in (-6, 4)]
 
 
-ALIASED = "step shift within ±0.25 ring spacing of a whole spacing (rings look continuous)"
+ALIASED = "step shift near a whole ring spacing: the rings look continuous, few ring ends"
 STEP_MISSES = {
-    **{(h, e, o): "1 mm = 1 px of parallax: below the triangulation's plane tolerance"
+    **{(h, e, o): "1 mm = 1 px of parallax: the planes 0.6 px apart, labels not separable"
        for h in (1, -1) for e in (60, 90, 120) for o in (-6, 4)},
-    (2, 60, 4): "boundary midpoints 2–3 px off the edge",
-    **{k: ALIASED for k in [(5, 60, -6), (5, 90, 4), (10, 60, 4), (10, 90, 4), (10, 120, -6),
-                            (10, 120, 4), (-5, 90, 4), (-5, 120, -6), (-5, 120, 4),
-                            (-10, 60, -6), (-10, 90, -6)]},
+    (5, 60, -6): "line 3.3 px / 2.6° off (5 of 6 ring ends on one line; cause not known)",
+    (10, 60, -6): ALIASED + " (2 found): 16 px off",
+    (10, 90, 4): ALIASED + ": 11 px off",
+    (-10, 90, -6): ALIASED + ": 21 px off",
+    (-3, 120, -6): "line 2.3 px off (8 of 9 ring ends on one line; cause not known)",
 }
 CREASE_MISSES = {(10, 120, -6): "10° at the pattern's edge: the line 2–3 px off"}
 
