@@ -617,6 +617,8 @@ def ring_ends(smooth, K, o, a, e1, e2, half_angles, pn, pc, line_point, line_dir
     nx, ny = -line_dir[1], line_dir[0]
     out = np.empty((4 * half_angles.shape[0] + 1, 2))
     m = 0
+    prof = np.empty(4 * int(max(band, search) / 0.25 + 8) + 16)
+    idx = np.empty(prof.shape[0], np.int64)
     no = pn[0] * o[0] + pn[1] * o[1] + pn[2] * o[2]
     for k in range(half_angles.shape[0]):
         ca, sa = math.cos(half_angles[k]), math.sin(half_angles[k])
@@ -628,9 +630,10 @@ def ring_ends(smooth, K, o, a, e1, e2, half_angles, pn, pc, line_point, line_dir
             ok = np.ones(nps, np.bool_)
             for i in range(nps):
                 ps = 2 * np.pi * i / nps
-                dx = ca * a[0] + sa * (math.cos(ps) * e1[0] + math.sin(ps) * e2[0])
-                dy = ca * a[1] + sa * (math.cos(ps) * e1[1] + math.sin(ps) * e2[1])
-                dz = ca * a[2] + sa * (math.cos(ps) * e1[2] + math.sin(ps) * e2[2])
+                cp, sp = math.cos(ps), math.sin(ps)
+                dx = ca * a[0] + sa * (cp * e1[0] + sp * e2[0])
+                dy = ca * a[1] + sa * (cp * e1[1] + sp * e2[1])
+                dz = ca * a[2] + sa * (cp * e1[2] + sp * e2[2])
                 den = pn[0] * dx + pn[1] * dy + pn[2] * dz
                 t = (pc - no) / den if den != 0 else -1.0
                 X0, X1, X2 = o[0] + t * dx, o[1] + t * dy, o[2] + t * dz
@@ -679,8 +682,6 @@ def ring_ends(smooth, K, o, a, e1, e2, half_angles, pn, pc, line_point, line_dir
                 if not (sg[i] >= cap and sg[(i + step) % nps] < cap):
                     continue
                 # walk until the curve leaves the band on the other side
-                prof = np.empty(4 * int(band / 0.25 + 8) + 16)
-                idx = np.empty(prof.shape[0], np.int64)
                 L = 0
                 q = i
                 good = True
@@ -736,6 +737,65 @@ def ring_ends(smooth, K, o, a, e1, e2, half_angles, pn, pc, line_point, line_dir
                     out[m, 0], out[m, 1] = x, y
                     m += 1
     return out[:m].copy()
+
+
+@_jit
+def ransac_line(P, tol):
+    """Inlier mask of the line through two of the points P (M, 2) (all pairs) with the most
+    points within tol (ties: the smaller summed distance, capped at tol), refined twice by
+    total least squares (vfd_hal/fusion/triangulation._ransac_line)."""
+    n = P.shape[0]
+    best = np.ones(n, np.bool_)
+    top = -np.inf
+    found = False
+    for i in range(n):
+        for j in range(i + 1, n):
+            dx, dy = P[j, 0] - P[i, 0], P[j, 1] - P[i, 1]
+            ln = math.hypot(dx, dy)
+            if ln <= 1e-9:
+                continue
+            nx, ny = -dy / ln, dx / ln
+            cnt = 0
+            sd = 0.0
+            for q in range(n):
+                d = abs((P[q, 0] - P[i, 0]) * nx + (P[q, 1] - P[i, 1]) * ny)
+                if d <= tol:
+                    cnt += 1
+                sd += min(d, tol)
+            score = cnt - sd / (tol * n)
+            if score > top:
+                top, bi, bj, found = score, i, j, True
+    if not found:
+        return best
+    dx, dy = P[bj, 0] - P[bi, 0], P[bj, 1] - P[bi, 1]
+    ln = math.hypot(dx, dy)
+    nx, ny = -dy / ln, dx / ln
+    for q in range(n):
+        best[q] = abs((P[q, 0] - P[bi, 0]) * nx + (P[q, 1] - P[bi, 1]) * ny) <= tol
+    for _ in range(2):
+        k = 0
+        mx, my = 0.0, 0.0
+        for q in range(n):
+            if best[q]:
+                k += 1
+                mx += P[q, 0]
+                my += P[q, 1]
+        if k < 2:
+            break
+        mx, my = mx / k, my / k
+        sxx, sxy, syy = 0.0, 0.0, 0.0
+        for q in range(n):
+            if best[q]:
+                ux, uy = P[q, 0] - mx, P[q, 1] - my
+                sxx += ux * ux
+                sxy += ux * uy
+                syy += uy * uy
+        # the principal direction of the 2×2 scatter: the line's direction
+        th = 0.5 * math.atan2(2 * sxy, sxx - syy)
+        nx, ny = -math.sin(th), math.cos(th)
+        for q in range(n):
+            best[q] = abs((P[q, 0] - mx) * nx + (P[q, 1] - my) * ny) <= tol
+    return best
 
 
 @_jit
@@ -821,8 +881,9 @@ def warm_up() -> None:
         Xe, ge, _ = every_reading(Kinv, uv, np.array([160.0, 120.0]), c2r, r4 % 3, X0, g0, o,
                                   a, 0.2, 1.0)
         parallel_offset(Xe, ge, np.array([0.0, 0.0, 1.0]), 0.2, 0.35, 1e-3)
-        separating_line(np.array([[0.0, 0], [1, 0], [0, 1], [5, 0], [6, 0], [5, 1]]),
-                        np.array([0, 0, 0, 1, 1, 1]), 3)
+        sq = np.array([[0.0, 0], [1, 0], [0, 1], [5, 0], [6, 0], [5, 1]])
+        separating_line(sq, np.array([0, 0, 0, 1, 1, 1]), 3)
+        ransac_line(sq, 1.0)
         X = np.array([[0.0, 0, 1], [1, 0, 1], [0, 1, 1], [1, 1, 1.1]])
         w = np.ones(4)
         nn, c = fit_plane_w(X, w)

@@ -208,14 +208,19 @@ def ring_crossings(smooth: np.ndarray, binary: np.ndarray, n_rings: int,
     return Crossings(uv=uv, ring=ring, ray=ri, centre=centre, rank=rank, count=cnt)
 
 
-def axis_depth_hint(K: np.ndarray, uv: np.ndarray, laser: RingLaserCalibration) -> float:
+def axis_depth_hint(K: np.ndarray, uv: np.ndarray, laser: RingLaserCalibration,
+                    Kinv: np.ndarray | None = None) -> float:
     """Depth parameter s (X = s·K⁻¹(u, v, 1)) of the camera ray's closest point to the laser
     axis: the surface point at the ring centre."""
-    d = np.linalg.inv(K) @ np.array([uv[0], uv[1], 1.0])
-    a, o = laser.axis, laser.offset_m
+    d = np.linalg.inv(K) @ np.array([uv[0], uv[1], 1.0]) if Kinv is None else \
+        Kinv @ np.array([uv[0], uv[1], 1.0])
+    d0, d1, d2 = map(float, d)
+    a0, a1, a2 = map(float, laser.axis)
+    o0, o1, o2 = map(float, laser.offset_m)
     # minimise |s·d − (o + t·a)|²: the 2×2 normal equations, by Cramer's rule
-    a11, a12, a22 = float(d @ d), -float(d @ a), float(a @ a)
-    b1, b2 = float(d @ o), -float(a @ o)
+    a11, a12 = d0 * d0 + d1 * d1 + d2 * d2, -(d0 * a0 + d1 * a1 + d2 * a2)
+    a22 = a0 * a0 + a1 * a1 + a2 * a2
+    b1, b2 = d0 * o0 + d1 * o1 + d2 * o2, -(a0 * o0 + a1 * o1 + a2 * o2)
     return (b1 * a22 - a12 * b2) / (a11 * a22 - a12 * a12)
 
 
@@ -318,25 +323,7 @@ def _fit_line_tls(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def _ransac_line(P: np.ndarray, tol: float) -> np.ndarray:
     """Inlier mask of the line through two of the points with the most points within tol
     (all pairs: boundary points are few), refined by least squares."""
-    n = len(P)
-    i, j = np.triu_indices(n, 1)
-    d = P[j] - P[i]
-    ln = np.hypot(d[:, 0], d[:, 1])
-    ok = ln > 1e-9
-    i, d, ln = i[ok], d[ok], ln[ok]
-    if i.size == 0:
-        return np.ones(n, dtype=bool)
-    nx, ny = -d[:, 1] / ln, d[:, 0] / ln
-    dist = np.abs((P[None, :, 0] - P[i, 0, None]) * nx[:, None]
-                  + (P[None, :, 1] - P[i, 1, None]) * ny[:, None])
-    inl = dist <= tol
-    best = inl[int(np.argmax(inl.sum(axis=1) - dist.clip(0, tol).sum(axis=1) / (tol * n)))]
-    for _ in range(2):
-        if best.sum() < 2:
-            break
-        m, u = _fit_line_tls(P[best])
-        best = np.abs((P - m) @ np.array([-u[1], u[0]])) <= tol
-    return best
+    return rk.ransac_line(np.ascontiguousarray(P, dtype=np.float64), float(tol))
 
 
 def fit_surface(X: np.ndarray, g: np.ndarray, ring: np.ndarray, ray: np.ndarray,
@@ -517,8 +504,9 @@ def _step_line(pa, pb, P3, labels, ray, ring, uv, K, p, ang, trace) -> SurfaceFi
 
 
 def _background(img: np.ndarray) -> float:
-    """The median grey level of a mono8 image (from its histogram)."""
-    cum = np.cumsum(cv2.calcHist([img], [0], None, [256], [0, 256]).ravel())
+    """The median grey level of a mono8 image, from every 4th pixel of every 4th row (a
+    level for the ring-end test, not a measurement)."""
+    cum = np.cumsum(np.bincount(img[::4, ::4].ravel(), minlength=256))
     return float(np.searchsorted(cum, 0.5 * cum[-1]))
 
 
@@ -575,7 +563,7 @@ class CreaseFinder:
                             contours)
         if cr is None:
             return None
-        s0 = axis_depth_hint(K, cr.centre, self.laser)
+        s0 = axis_depth_hint(K, cr.centre, self.laser, self._Kinv(K))
         X, g, ok = self._triangulate(K, cr, cr.ring, s0)
         return X[ok], g[ok], cr.take(ok), s0
 
