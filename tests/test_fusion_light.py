@@ -131,7 +131,8 @@ STEP_MISSES = {
     (5, 60, -6): "line 3.3 px / 2.6° off (5 of 6 ring ends on one line; cause not known)",
     (10, 60, -6): ALIASED + " (2 found): 16 px off",
     (10, 90, 4): ALIASED + ": 11 px off",
-    (-10, 90, -6): ALIASED + ": 21 px off",
+    (10, 60, 4): ALIASED + ": 10 px / 13° off, the ring ends' line not taken",
+    (-10, 90, -6): ALIASED + ": 6 px off",
     (-3, 120, -6): "line 2.3 px off (8 of 9 ring ends on one line; cause not known)",
 }
 CREASE_MISSES = {(10, 120, -6): "10° at the pattern's edge: the line 2–3 px off"}

@@ -601,36 +601,43 @@ def _bilinear(img, x, y):
     return a * (1 - fy) + b * fy
 
 
+STEP = 0.4      # px along a ring's curve (ring_ends)
+HOLD = 2        # samples a stripe's end stays dark
+
+
 @_jit
 def ring_ends(smooth, K, o, a, e1, e2, half_angles, pn, pc, line_point, line_dir, band,
               search, threshold, background, upper_sign):
     """Where the rings of the plane pn·x = pc end near an image line (vfd_hal/fusion/
     step_edge.py). Each ring's curve on the plane (cone ∩ plane, projected with K) is
-    walked in 0.25 px steps where it runs within `band` px of the line (point, unit
+    walked in STEP px steps where it runs within `band` px of the line (point, unit
     direction), from the plane's side (`upper_sign`: the sign of its points' signed
     distance to the line) to the other; at each step the brightest of five samples across
     the curve (±1 px). The stripe must be lit (> threshold) where the walk starts; its end
     is where it first falls below half way between its level there and the darkest sample
-    beyond (staying below for 0.5 px), that dip at least 0.3 × the stripe's height above
+    beyond (staying below for HOLD steps), that dip at least 0.3 × the stripe's height above
     `background` (the lower side's stripe may fill much of the gap). The walk stops `search`
     px beyond the line; ends farther than that from the line are dropped. Returns (M, 2)."""
     nx, ny = -line_dir[1], line_dir[0]
     out = np.empty((4 * half_angles.shape[0] + 1, 2))
     m = 0
-    prof = np.empty(4 * int(max(band, search) / 0.25 + 8) + 16)
+    prof = np.empty(4 * int(max(band, search) / STEP + 8) + 16)
     idx = np.empty(prof.shape[0], np.int64)
     no = pn[0] * o[0] + pn[1] * o[1] + pn[2] * o[2]
     for k in range(half_angles.shape[0]):
         ca, sa = math.cos(half_angles[k]), math.sin(half_angles[k])
-        # the ring's image radius, roughly, for the step in ψ (0.25 px)
+        # the ring's image perimeter, roughly, for the step in ψ (STEP px)
         pts = np.empty((0, 2))
         nps = 64
         for it in range(2):
             pts = np.empty((nps, 2))
             ok = np.ones(nps, np.bool_)
+            # cos, sin of ψ = 2π·i/nps by rotation (no trigonometry per sample)
+            cr_, sr_ = math.cos(2 * np.pi / nps), math.sin(2 * np.pi / nps)
+            cp, sp = 1.0, 0.0
             for i in range(nps):
-                ps = 2 * np.pi * i / nps
-                cp, sp = math.cos(ps), math.sin(ps)
+                if i:
+                    cp, sp = cp * cr_ - sp * sr_, sp * cr_ + cp * sr_
                 dx = ca * a[0] + sa * (cp * e1[0] + sp * e2[0])
                 dy = ca * a[1] + sa * (cp * e1[1] + sp * e2[1])
                 dz = ca * a[2] + sa * (cp * e1[2] + sp * e2[2])
@@ -650,7 +657,7 @@ def ring_ends(smooth, K, o, a, e1, e2, half_angles, pn, pc, line_point, line_dir
                 for i in range(nps):
                     j = (i + 1) % nps
                     per += math.hypot(pts[j, 0] - pts[i, 0], pts[j, 1] - pts[i, 1])
-                nps = min(max(int(per / 0.25) + 1, 64), 20000)
+                nps = min(max(int(per / STEP) + 1, 64), 20000)
         if not ok.all():
             continue
         sd = np.empty(nps)
@@ -719,7 +726,7 @@ def ring_ends(smooth, K, o, a, e1, e2, half_angles, pn, pc, line_point, line_dir
                 for z in range(1, L):
                     if prof[z] < level:
                         hold = True
-                        for zz in range(z, min(z + 2, L)):
+                        for zz in range(z, min(z + HOLD, L)):
                             if prof[zz] >= level:
                                 hold = False
                                 break

@@ -620,7 +620,7 @@ class CreaseFinder:
                      trace: list[str] | None) -> None:
         """Move a step line onto the upper plane's ring ends (vfd_hal/fusion/step_edge.py):
         a line through ≥ 4 of them (RANSAC within `edge_tol_px`, least squares) within 15°
-        of the first line replaces it; else the first line stays."""
+        of the first line (30° with ≥ 6) replaces it; else the first line stays."""
         from vfd_hal.fusion.step_edge import upper_ring_ends
 
         p = self.params
@@ -639,7 +639,10 @@ class CreaseFinder:
                 m, d = _fit_line_tls(ends[inl])
                 if d[0] < 0 or (d[0] == 0 and d[1] < 0):
                     d = -d
-                if abs(float(d @ d0)) >= np.cos(np.deg2rad(15.0)):
+                # the first line's direction is poor where few rays pass from one plane
+                # to the other: more ends may turn it further
+                turn = 15.0 if inl.sum() < 6 else 30.0
+                if abs(float(d @ d0)) >= np.cos(np.deg2rad(turn)):
                     nrm = np.array([-d[1], d[0]])
                     side = (cr.uv - m) @ nrm
                     fit.p1, fit.p2 = _segment(m, d, cr.uv, side, p)
