@@ -21,13 +21,15 @@ import numpy as np
 from numba import njit
 
 
-def _jit(fn):
+def _jit(fn=None, **opts):
     """njit with an on-disk cache where one can be kept (numba raises at decoration when
     no cache locator fits the file, e.g. a read-only zip): compiled per process then."""
+    if fn is None:
+        return lambda f: _jit(f, **opts)
     try:
-        return njit(cache=True, nogil=True)(fn)
+        return njit(cache=True, nogil=True, **opts)(fn)
     except RuntimeError:
-        return njit(cache=False, nogil=True)(fn)
+        return njit(cache=False, nogil=True, **opts)(fn)
 
 
 @_jit
@@ -228,11 +230,11 @@ def separated(side, labels, clip):
     return ka / na >= 0.9 and kb / nb >= 0.9
 
 
-@_jit
-def _cone_point(Kinv, u, v, c2, o, a, oa, oo, s_hint, out):
+@_jit(inline="always")
+def _cone_xyz(Kinv, u, v, c2, o, a, oa, oo, s_hint):
     """The camera ray through pixel (u, v) (d = K⁻¹(u, v, 1)) meets the cone of cos²α = c2
     (apex o, unit axis a): ((s·d − o)·a)² = c2·|s·d − o|²; the root nearer `s_hint`.
-    Writes X = s·d into out; returns whether it is a real point in front of camera and laser."""
+    Returns (valid: a real point in front of camera and laser, X = s·d)."""
     d0 = u * Kinv[0, 0] + v * Kinv[0, 1] + Kinv[0, 2]
     d1 = u * Kinv[1, 0] + v * Kinv[1, 1] + Kinv[1, 2]
     d2 = u * Kinv[2, 0] + v * Kinv[2, 1] + Kinv[2, 2]
@@ -249,9 +251,17 @@ def _cone_point(Kinv, u, v, c2, o, a, oa, oo, s_hint, out):
     s1 = (-qb - sq) / (2 * qs)
     s2 = (-qb + sq) / (2 * qs)
     s = s1 if abs(s1 - s_hint) <= abs(s2 - s_hint) else s2
-    out[0], out[1], out[2] = s * d0, s * d1, s * d2
-    ahead = (out[0] - o[0]) * a[0] + (out[1] - o[1]) * a[1] + (out[2] - o[2]) * a[2]
-    return valid and s > 0 and ahead > 0
+    x, y, z = s * d0, s * d1, s * d2
+    ahead = (x - o[0]) * a[0] + (y - o[1]) * a[1] + (z - o[2]) * a[2]
+    return valid and s > 0 and ahead > 0, x, y, z
+
+
+@_jit
+def _cone_point(Kinv, u, v, c2, o, a, oa, oo, s_hint, out):
+    """`_cone_xyz` written into out (3,); returns its validity."""
+    ok, x, y, z = _cone_xyz(Kinv, u, v, c2, o, a, oa, oo, s_hint)
+    out[0], out[1], out[2] = x, y, z
+    return ok
 
 
 @_jit
@@ -268,18 +278,20 @@ def cone_points(Kinv, uv, c2, o, a, s_hint):
     return X, ok
 
 
-@_jit
+@_jit(inline="always")
 def _point_g(Kinv, u, v, cx, cy, c2, o, a, oa, oo, s_hint, max_g, out, xp, xm):
     """`_cone_point` of pixel (u, v) into out, and its depth sensitivity g: the distance
     between the points of (u, v) ± ½r̂ (r̂: the unit ray from the ring centre (cx, cy)), in
-    metres per pixel along the ray. Returns (g, valid: all three real and g ≤ max_g)."""
+    metres per pixel along the ray. Returns (g, valid: all three real and g ≤ max_g).
+    (xp, xm: unused scratch, kept for the callers' signatures.)"""
     r0, r1 = u - cx, v - cy
     ln = max(math.sqrt(r0 * r0 + r1 * r1), 1e-9)
     r0, r1 = r0 / ln, r1 / ln
-    v0 = _cone_point(Kinv, u, v, c2, o, a, oa, oo, s_hint, out)
-    v1 = _cone_point(Kinv, u + 0.5 * r0, v + 0.5 * r1, c2, o, a, oa, oo, s_hint, xp)
-    v2 = _cone_point(Kinv, u - 0.5 * r0, v - 0.5 * r1, c2, o, a, oa, oo, s_hint, xm)
-    e0, e1, e2 = xp[0] - xm[0], xp[1] - xm[1], xp[2] - xm[2]
+    v0, x, y, z = _cone_xyz(Kinv, u, v, c2, o, a, oa, oo, s_hint)
+    out[0], out[1], out[2] = x, y, z
+    v1, p0, p1, p2 = _cone_xyz(Kinv, u + 0.5 * r0, v + 0.5 * r1, c2, o, a, oa, oo, s_hint)
+    v2, m0, m1, m2 = _cone_xyz(Kinv, u - 0.5 * r0, v - 0.5 * r1, c2, o, a, oa, oo, s_hint)
+    e0, e1, e2 = p0 - m0, p1 - m1, p2 - m2
     g = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
     return g, v0 and v1 and v2 and g <= max_g
 
@@ -837,15 +849,22 @@ def separating_line(uv, labels, iters):
         for i in range(n):
             if labels[i] < 0:
                 continue
-            x = np.array([(uv[i, 0] - mx) / sc, (uv[i, 1] - my) / sc, 1.0])
-            z = w[0] * x[0] + w[1] * x[1] + w[2]
+            x0, x1 = (uv[i, 0] - mx) / sc, (uv[i, 1] - my) / sc
+            z = w[0] * x0 + w[1] * x1 + w[2]
             pr = 1.0 / (1.0 + math.exp(-min(max(z, -30.0), 30.0)))
             y = 1.0 if labels[i] == 1 else 0.0
             cw = wt1 if labels[i] == 1 else wt0
-            for r in range(3):
-                G[r] += cw * (pr - y) * x[r]
-                for q in range(3):
-                    H[r, q] += cw * pr * (1 - pr) * x[r] * x[q]
+            gr, hr = cw * (pr - y), cw * pr * (1 - pr)
+            G[0] += gr * x0
+            G[1] += gr * x1
+            G[2] += gr
+            H[0, 0] += hr * x0 * x0
+            H[0, 1] += hr * x0 * x1
+            H[0, 2] += hr * x0
+            H[1, 1] += hr * x1 * x1
+            H[1, 2] += hr * x1
+            H[2, 2] += hr
+        H[1, 0], H[2, 0], H[2, 1] = H[0, 1], H[0, 2], H[1, 2]
         for r in range(2):
             G[r] += 1e-3 * w[r]
             H[r, r] += 1e-3

@@ -22,6 +22,16 @@ import numpy as np
 from vfd_hal.fusion import ring_kernels as rk
 
 
+def axis_basis(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors completing the unit axis a to a right-handed frame."""
+    ax, ay, az = map(float, a)
+    # e1 = a × (y or x axis), normalised; e2 = a × e1
+    e1 = np.array([-az, 0.0, ax]) if abs(ay) < 0.9 else np.array([0.0, az, -ay])
+    e1 /= np.sqrt(e1 @ e1)
+    e2 = np.array([ay * e1[2] - az * e1[1], az * e1[0] - ax * e1[2], ax * e1[1] - ay * e1[0]])
+    return e1, e2
+
+
 def upper_ring_ends(smooth: np.ndarray, K: np.ndarray, apex: np.ndarray, axis: np.ndarray,
                     half_angles_rad: np.ndarray, plane: tuple[np.ndarray, float],
                     line_point: np.ndarray, line_dir: np.ndarray, upper_sign: float,
@@ -33,9 +43,7 @@ def upper_ring_ends(smooth: np.ndarray, K: np.ndarray, apex: np.ndarray, axis: n
     search_px of the line are kept. `threshold`: the stripes' binarisation level,
     `background`: the image's background grey level."""
     a = np.asarray(axis, dtype=np.float64)
-    e1 = np.cross(a, [0.0, 1.0, 0.0] if abs(a[1]) < 0.9 else [1.0, 0.0, 0.0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(a, e1)
+    e1, e2 = axis_basis(a)
     return rk.ring_ends(np.ascontiguousarray(smooth), np.asarray(K, dtype=np.float64),
                         np.asarray(apex, dtype=np.float64), a, e1, e2,
                         np.asarray(half_angles_rad, dtype=np.float64),

@@ -315,9 +315,13 @@ def _project(K: np.ndarray, X: np.ndarray) -> np.ndarray:
 
 
 def _fit_line_tls(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Total least-squares line through points (M, 2): their mean and the principal
+    direction of their 2×2 scatter (closed form)."""
     m = P.mean(axis=0)
-    _, _, vt = np.linalg.svd(P - m, full_matrices=False)
-    return m, vt[0] / np.linalg.norm(vt[0])
+    Q = P - m
+    sxx, syy, sxy = float(Q[:, 0] @ Q[:, 0]), float(Q[:, 1] @ Q[:, 1]), float(Q[:, 0] @ Q[:, 1])
+    th = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
+    return m, np.array([np.cos(th), np.sin(th)])
 
 
 def _ransac_line(P: np.ndarray, tol: float) -> np.ndarray:
