@@ -55,3 +55,21 @@ def test_comparison_catches_a_moved_line():
     with pytest.raises(AssertionError):
         _same(moved, STORED[name]["outputs"]["cell"], name)
     assert np.isfinite(moved["lines"][0]["ends"][0][0])
+
+
+def test_no_frame_compiles_a_kernel():
+    """Building a detector compiles (or loads) every kernel; frames of any kind, under any
+    configuration of the guard set, then dispatch to machine code already there."""
+    from numba.core.registry import CPUDispatcher
+
+    from vfd_hal.fusion import ring_kernels as rk
+    from vfd_hal.fusion.light import StructuredLightDetector
+
+    StructuredLightDetector()
+    kernels = {n: k for n in dir(rk) if isinstance(k := getattr(rk, n), CPUDispatcher)}
+    before = {n: len(k.signatures) for n, k in kernels.items()}
+    assert all(before.values()) and len(kernels) >= 15
+    for name, case in CASES.items():
+        for cfg in _configs(name, case).values():
+            outputs(cfg, case)
+    assert {n: len(k.signatures) for n, k in kernels.items()} == before

@@ -68,6 +68,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from vfd_hal.calibration import paper_half_angles
+from vfd_hal.fusion import ring_kernels as rk
 from vfd_hal.fusion.ring_geometry import RingGeometry, ring_geometry
 from vfd_hal.fusion.triangulation import CreaseFinder, CreaseParams, RingLaserCalibration
 
@@ -314,6 +315,7 @@ class StructuredLightDetector:
 
     def __init__(self, config: LightConfig | None = None) -> None:
         self.config = config or LightConfig()
+        rk.warm_up()                  # compiled kernels: no frame pays the JIT
         self.K: np.ndarray | None = None
         self.crease_finder: CreaseFinder | None = None
         self.geometry: RingGeometry | None = None
@@ -585,22 +587,17 @@ class StructuredLightDetector:
             rng = np.random.default_rng(c.ransac_seed)
             i = rng.integers(0, n, c.ransac_pairs)
             j = (i + rng.integers(1, n, c.ransac_pairs)) % n
-        d = P[j] - P[i]
-        ln = np.hypot(d[:, 0], d[:, 1])
-        ok = ln >= 2.0                              # two corners of one jog fix no direction
-        i, d, ln = i[ok], d[ok], ln[ok]
-        if i.size == 0:
+        # the most inliers; ties broken by the smaller summed distance (deterministic);
+        # a compiled loop over the pairs (numpy would build a pairs × points matrix)
+        q = rk.best_pair_line(np.ascontiguousarray(P, dtype=np.float64),
+                              np.ascontiguousarray(i), np.ascontiguousarray(j), c.inlier_px)
+        if q < 0:
             return np.zeros(0, dtype=np.intp)
-        # distance of every point to every pair's line, (pairs, n), written out (a stacked
-        # 2-vector matmul is ~10× slower): |(P − P_i)·n̂|
-        nx, ny = (-d[:, 1] / ln)[:, None], (d[:, 0] / ln)[:, None]
-        Pi = P[i]
-        dist = np.abs((P[:, 0] - Pi[:, 0, None]) * nx + (P[:, 1] - Pi[:, 1, None]) * ny)
-        inl = dist <= c.inlier_px
-        cnt = inl.sum(axis=1)
-        # most inliers; ties broken by the smaller summed distance (deterministic)
-        score = cnt - np.where(inl, dist, 0.0).sum(axis=1) / (c.inlier_px * (n + 1))
-        best = np.flatnonzero(inl[int(np.argmax(score))])
+        d = P[j[q]] - P[i[q]]
+        ln = np.hypot(d[0], d[1])
+        nx, ny = -d[1] / ln, d[0] / ln
+        best = np.flatnonzero(np.abs((P[:, 0] - P[i[q], 0]) * nx + (P[:, 1] - P[i[q], 1]) * ny)
+                              <= c.inlier_px)
         for _ in range(2):
             if len(best) < 2:
                 break

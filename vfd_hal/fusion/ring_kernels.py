@@ -818,6 +818,34 @@ def ransac_line(P, tol):
 
 
 @_jit
+def best_pair_line(P, i, j, tol):
+    """Index of the pair (i[q], j[q]) whose line through P[i], P[j] has the most points of
+    P within tol, ties broken by the smaller summed inlier distance (the contour pipeline's
+    RANSAC, vfd_hal/fusion/light.StructuredLightDetector.ransac_inliers); pairs closer than
+    2 px fix no direction and are skipped. −1 if none."""
+    n = P.shape[0]
+    best, bq = -np.inf, -1
+    for q in range(i.shape[0]):
+        a, b = i[q], j[q]
+        dx, dy = P[b, 0] - P[a, 0], P[b, 1] - P[a, 1]
+        ln = math.hypot(dx, dy)
+        if ln < 2.0:
+            continue
+        nx, ny = -dy / ln, dx / ln
+        cnt = 0
+        sd = 0.0
+        for k in range(n):
+            d = abs((P[k, 0] - P[a, 0]) * nx + (P[k, 1] - P[a, 1]) * ny)
+            if d <= tol:
+                cnt += 1
+                sd += d
+        score = cnt - sd / (tol * (n + 1))
+        if score > best:
+            best, bq = score, q
+    return bq
+
+
+@_jit
 def separating_line(uv, labels, iters):
     """A line between the image points of labels 0 and 1 (−1: ignored): class-balanced
     logistic regression with a small ridge (Newton steps on centred, scaled coordinates).
@@ -910,6 +938,10 @@ def warm_up() -> None:
         sq = np.array([[0.0, 0], [1, 0], [0, 1], [5, 0], [6, 0], [5, 1]])
         separating_line(sq, np.array([0, 0, 0, 1, 1, 1]), 3)
         ransac_line(sq, 1.0)
+        pi, pj = np.array([0, 1]), np.array([3, 4])
+        best_pair_line(sq, pi, pj, 2.0)
+        pi.flags.writeable = pj.flags.writeable = False       # light._pairs: read-only
+        best_pair_line(sq, pi, pj, 2.0)
         X = np.array([[0.0, 0, 1], [1, 0, 1], [0, 1, 1], [1, 1, 1.1]])
         w = np.ones(4)
         nn, c = fit_plane_w(X, w)
@@ -924,8 +956,14 @@ def warm_up() -> None:
         prof[:, 10:12] = prof[:, 20:22] = 200
         prof[0, 30:32] = 200
         ph = np.arange(8.0) * (2 * np.pi / 8)
-        ray_crossings(prof, 70.0, 0.5, mx, my, 320, 240, ph, np.cos(ph), np.sin(ph),
-                      np.array([160.0, 120.0]), 2, 0.25)
+        # the ray tables are shared read-only arrays (triangulation._ray_tables): numba
+        # types those apart from writable ones, so compile that variant here too
+        ro = [t.copy() for t in (ph, np.cos(ph), np.sin(ph))]
+        for t in ro:
+            t.flags.writeable = False
+        for tabs in ((ph, np.cos(ph), np.sin(ph)), ro):
+            ray_crossings(prof, 70.0, 0.5, mx, my, 320, 240, *tabs, np.array([160.0, 120.0]),
+                          2, 0.25)
         lab = np.array([0, 1, 0, 1])
         ray = np.array([0, 0, 1, 1])
         boundary(lab, ray, uv)
