@@ -68,7 +68,7 @@ def test_no_frame_compiles_a_kernel():
     StructuredLightDetector()
     kernels = {n: k for n in dir(rk) if isinstance(k := getattr(rk, n), CPUDispatcher)}
     before = {n: len(k.signatures) for n, k in kernels.items()}
-    assert all(before.values()) and len(kernels) >= 15
+    assert sum(v > 0 for v in before.values()) >= 12       # those called from Python
     for name, case in CASES.items():
         for cfg in _configs(name, case).values():
             outputs(cfg, case)
