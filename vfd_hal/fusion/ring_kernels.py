@@ -945,6 +945,7 @@ def warm_up() -> None:
         X = np.array([[0.0, 0, 1], [1, 0, 1], [0, 1, 1], [1, 1, 1.1]])
         w = np.ones(4)
         nn, c = fit_plane_w(X, w)
+        within(X, nn, c, w)
         idx = np.array([[0, 1, 2], [1, 2, 3]])
         ransac_plane(X, w, w, 0.35, idx, 1)
         Xa = np.stack([X, X], axis=1)
