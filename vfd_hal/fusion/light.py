@@ -567,8 +567,11 @@ class StructuredLightDetector:
         """Total least-squares line through points (N, 2) and the segment they span."""
         m = P.mean(axis=0)
         Q = P - m
-        _, _, vt = np.linalg.svd(Q, full_matrices=False)
-        d = vt[0] / np.linalg.norm(vt[0])
+        # the principal direction of the 2×2 scatter, in closed form (an SVD per line costs
+        # more than the rest of the fit)
+        sxx, syy = float(Q[:, 0] @ Q[:, 0]), float(Q[:, 1] @ Q[:, 1])
+        th = 0.5 * np.arctan2(2.0 * float(Q[:, 0] @ Q[:, 1]), sxx - syy)
+        d = np.array([np.cos(th), np.sin(th)])
         if d[0] < 0 or (d[0] == 0 and d[1] < 0):
             d = -d
         s = Q @ d
