@@ -220,3 +220,25 @@ def test_interest_point_clusters_are_the_link_graph_components(n):
     want = sorted(comps.values())
     assert sorted(g.tolist() for g in got) == want
     assert 1 < len(want) < n                                # some links, not all
+
+
+def test_boundary_kernel_matches_a_lexsort():
+    """The compiled boundary search (consecutive crossings of one ray, ordered by their
+    distance from the crossings' mean, that change plane) against numpy's lexsort."""
+    from vfd_hal.fusion import ring_kernels as rk
+    rng = np.random.default_rng(0)
+    for t in range(100):
+        n = int(rng.integers(2, 300))
+        ray = np.sort(rng.integers(0, 40, n))
+        if t % 4 == 1:
+            ray = rng.permutation(ray)                      # not grouped: the other path
+        uv = rng.normal(size=(n, 2)) * 20
+        labels = rng.integers(-1, 2, n)
+        key = np.hypot(*(uv - uv.mean(0)).T)
+        order = np.lexsort((key, ray))
+        lo, hi = order[:-1], order[1:]
+        chg = (ray[lo] == ray[hi]) & (labels[lo] >= 0) & (labels[hi] >= 0) & \
+            (labels[lo] != labels[hi])
+        mid, got_lo, got_hi = rk.boundary(labels, ray, uv)
+        assert np.array_equal(got_lo, lo[chg]) and np.array_equal(got_hi, hi[chg])
+        assert np.allclose(mid, (uv[lo[chg]] + uv[hi[chg]]) / 2)

@@ -176,9 +176,31 @@ def boundary(labels, ray, uv):
     key = np.empty(n)
     for i in range(n):
         key[i] = math.hypot(uv[i, 0] - mu0, uv[i, 1] - mu1)
-    # np.lexsort((key, ray)): stable sorts by key, then by ray
-    o1 = np.argsort(key, kind="mergesort")
-    order = o1[np.argsort(ray[o1], kind="mergesort")]
+    # np.lexsort((key, ray)): by ray, then by key, stable. The crossings come grouped by
+    # ray in ray order: then a stable insertion sort of each group gives the same order
+    grouped = True
+    for i in range(1, n):
+        if ray[i] < ray[i - 1]:
+            grouped = False
+            break
+    if grouped:
+        order = np.arange(n)
+        s = 0
+        while s < n:
+            e = s + 1
+            while e < n and ray[e] == ray[s]:
+                e += 1
+            for i in range(s + 1, e):
+                t = order[i]
+                j = i - 1
+                while j >= s and key[order[j]] > key[t]:
+                    order[j + 1] = order[j]
+                    j -= 1
+                order[j + 1] = t
+            s = e
+    else:
+        o1 = np.argsort(key, kind="mergesort")
+        order = o1[np.argsort(ray[o1], kind="mergesort")]
     lo = np.empty(n, np.int64)
     hi = np.empty(n, np.int64)
     m = 0
