@@ -868,6 +868,100 @@ def best_pair_line(P, i, j, tol):
 
 
 @_jit
+def plane_labels(a, b, ka, kb, La, Xa):
+    """The two-plane assignment as arrays: labels (0: A, 1: B, −1: neither), the ring read
+    for each point, its point with that reading (N, 3), the counts of A and B and the number
+    of distinct rings on each."""
+    n = a.shape[0]
+    R = 0
+    for i in range(n):
+        for j in range(La.shape[1]):
+            R = max(R, La[i, j] + 1)
+    labels = np.full(n, -1, np.int64)
+    ring = np.empty(n, np.int64)
+    P3 = np.empty((n, 3))
+    seen = np.zeros((2, max(R, 1)), np.bool_)
+    na = nb = 0
+    for i in range(n):
+        k = ka[i] if a[i] else kb[i]
+        ring[i] = La[i, k]
+        P3[i] = Xa[i, k]
+        if a[i]:
+            labels[i] = 0
+            na += 1
+            seen[0, ring[i]] = True
+        elif b[i]:
+            labels[i] = 1
+            nb += 1
+            seen[1, ring[i]] = True
+    return labels, ring, P3, na, nb, seen[0].sum(), seen[1].sum()
+
+
+@_jit
+def segment(q0, d, uv, side, clip):
+    """The extent along the line (point q0, unit direction d) of the crossings within clip
+    of it (all crossings if fewer than two are): its two end points."""
+    n = uv.shape[0]
+    near = 0
+    for i in range(n):
+        near += abs(side[i]) <= clip
+    q0d = q0[0] * d[0] + q0[1] * d[1]
+    lo, hi = np.inf, -np.inf
+    for i in range(n):
+        if near >= 2 and abs(side[i]) > clip:
+            continue
+        t = uv[i, 0] * d[0] + uv[i, 1] * d[1] - q0d
+        lo, hi = min(lo, t), max(hi, t)
+    return (np.array([q0[0] + lo * d[0], q0[1] + lo * d[1]]),
+            np.array([q0[0] + hi * d[0], q0[1] + hi * d[1]]))
+
+
+@_jit
+def crease_line(na, ca, nb, cb, P3, labels, ray, uv, K, clip):
+    """The planes' intersection (a point x0 nearest the labelled points' mean along it, the
+    unit direction u = na × nb), projected with K: (status, x0, u, p1, p2, residual px of
+    the boundary midpoints); status 1: the line is not in front of the camera, 2: it does
+    not separate the planes' points (`separated`)."""
+    u = np.array([na[1] * nb[2] - na[2] * nb[1], na[2] * nb[0] - na[0] * nb[2],
+                  na[0] * nb[1] - na[1] * nb[0]])
+    u /= math.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2])
+    m = np.zeros(3)
+    k = 0
+    for i in range(labels.shape[0]):
+        if labels[i] >= 0:
+            m += P3[i]
+            k += 1
+    m /= max(k, 1)
+    A = np.empty((3, 3))
+    A[0], A[1], A[2] = na, nb, u
+    x0 = np.linalg.solve(A, np.array([ca, cb, u[0] * m[0] + u[1] * m[1] + u[2] * m[2]]))
+    z = np.zeros(2)
+    xa, xb = x0 - 0.01 * u, x0 + 0.01 * u
+    if x0[2] <= 0 or xa[2] <= 0 or xb[2] <= 0:
+        return 1, x0, u, z, z, 0.0
+    qa = np.array([(K[0, 0] * xa[0] + K[0, 1] * xa[1] + K[0, 2] * xa[2]) / xa[2],
+                   (K[1, 1] * xa[1] + K[1, 2] * xa[2]) / xa[2]])
+    qb = np.array([(K[0, 0] * xb[0] + K[0, 1] * xb[1] + K[0, 2] * xb[2]) / xb[2],
+                   (K[1, 1] * xb[1] + K[1, 2] * xb[2]) / xb[2]])
+    d = qb - qa
+    d /= math.hypot(d[0], d[1])
+    nx, ny = -d[1], d[0]
+    side = (uv[:, 0] - qa[0]) * nx + (uv[:, 1] - qa[1]) * ny
+    if not separated(side, labels, clip):
+        return 2, x0, u, z, z, 0.0
+    mid, _, _ = boundary(labels, ray, uv)
+    resid = np.nan
+    if mid.shape[0]:
+        acc = 0.0
+        for q in range(mid.shape[0]):
+            r = (mid[q, 0] - qa[0]) * nx + (mid[q, 1] - qa[1]) * ny
+            acc += r * r
+        resid = math.sqrt(acc / mid.shape[0])
+    p1, p2 = segment(qa, d, uv, side, clip)
+    return 0, x0, u, p1, p2, resid
+
+
+@_jit
 def separating_line(uv, labels, iters):
     """A line between the image points of labels 0 and 1 (−1: ignored): class-balanced
     logistic regression with a small ridge (Newton steps on centred, scaled coordinates).
@@ -960,6 +1054,15 @@ def warm_up() -> None:
         sq = np.array([[0.0, 0], [1, 0], [0, 1], [5, 0], [6, 0], [5, 1]])
         separating_line(sq, np.array([0, 0, 0, 1, 1, 1]), 3)
         ransac_line(sq, 1.0)
+        lab6 = np.array([0, 0, 0, 1, 1, 1])
+        P6 = np.column_stack([sq, np.full(6, 0.2)])
+        crease_line(np.array([0.0, 0.0, 1.0]), 0.2, np.array([0.0, 0.6, 0.8]), 0.16, P6, lab6,
+                    np.zeros(6, np.int64), sq * 10 + 100, K, 4.0)
+        segment(np.zeros(2), np.array([1.0, 0.0]), sq, np.zeros(6), 4.0)
+        bsel = np.array([True, True, True, False, False, False])
+        Xe2 = np.stack([P6, P6], axis=1)
+        plane_labels(bsel, ~bsel, np.zeros(6, np.int64), np.ones(6, np.int64),
+                     np.zeros((6, 2), np.int64), Xe2)
         pi, pj = np.array([0, 1]), np.array([3, 4])
         best_pair_line(sq, pi, pj, 2.0)
         pi.flags.writeable = pj.flags.writeable = False       # light._pairs: read-only

@@ -392,23 +392,22 @@ def _two_plane_fit(pa, pb, Xa, ga, La, ray, uv, K, p: CreaseParams, stop, trace
     """From the planes pa, pb: each point to the nearer with its best reading (three
     rounds, both refitted), the side checks, then the crease or step line."""
     n = len(uv)
-    idx = np.arange(n)
     ok, a, b, ka, kb, na_, ca_, nb_, cb_ = rk.two_planes(
         np.ascontiguousarray(Xa), np.ascontiguousarray(ga), pa[0], float(pa[1]), pb[0],
         float(pb[1]), float(p.plane_tol_px), 3)
     if not ok:
         return stop("plane lost")
     pa, pb = (na_, float(ca_)), (nb_, float(cb_))
-    labels = np.where(a, 0, np.where(b, 1, -1))
-    lab_ring = np.where(a, La[idx, ka], La[idx, kb])
-    frac = np.array([np.count_nonzero(a), np.count_nonzero(b)]) / n
+    # the labels, the ring read and the point in space of each crossing, with the readings
+    # chosen, and the planes' shares
+    labels, lab_ring, P3, n_a, n_b, rings_a, rings_b = rk.plane_labels(
+        a, b, ka, kb, np.ascontiguousarray(La), np.ascontiguousarray(Xa))
+    frac = np.array([n_a, n_b]) / n
     if frac.min() < p.min_side_fraction or frac.sum() < p.two_plane_fraction or \
-            min(np.count_nonzero(a), np.count_nonzero(b)) < p.min_side_points:
+            min(n_a, n_b) < p.min_side_points:
         return stop(f"side fraction {frac.round(2)}")
-    if min(np.count_nonzero(np.bincount(lab_ring[s])) for s in (a, b)) < p.min_rings:
+    if min(rings_a, rings_b) < p.min_rings:
         return stop("rings per plane")
-    # the points in space, with the labels chosen
-    P3 = np.where(a[:, None], Xa[idx, ka], Xa[idx, kb])
     ang = float(np.degrees(np.arccos(min(1.0, abs(float(pa[0] @ pb[0]))))))
     fit = None
     if ang >= p.min_angle_deg:
@@ -431,32 +430,21 @@ def _boundary(labels: np.ndarray, ray: np.ndarray, ring: np.ndarray, uv: np.ndar
 
 def _segment(q0: np.ndarray, dir_px: np.ndarray, uv: np.ndarray, side: np.ndarray,
              p: CreaseParams) -> tuple[np.ndarray, np.ndarray]:
-    near = np.abs(side) <= p.clip_px
-    t = (uv[near] if near.sum() >= 2 else uv) @ dir_px - q0 @ dir_px
-    return q0 + t.min() * dir_px, q0 + t.max() * dir_px
+    return rk.segment(np.asarray(q0, dtype=np.float64), np.asarray(dir_px, dtype=np.float64),
+                      np.ascontiguousarray(uv), np.ascontiguousarray(side), float(p.clip_px))
 
 
 def _crease_line(pa, pb, P3, labels, ray, ring, uv, K, p, ang, trace) -> SurfaceFit | None:
-    """The planes' intersection, projected, if it separates their points in the image."""
-    u = _cross(pa[0][None], pb[0][None])[0]
-    u /= np.linalg.norm(u)
-    m = P3[labels >= 0].mean(axis=0)
-    x0 = np.linalg.solve(np.stack([pa[0], pb[0], u]), np.array([pa[1], pb[1], u @ m]))
-    if x0[2] <= 0 or (x0 - 0.01 * u)[2] <= 0 or (x0 + 0.01 * u)[2] <= 0:
+    """The planes' intersection, projected, if it separates their points in the image
+    (`ring_kernels.crease_line`)."""
+    status, x0, u, p1, p2, resid = rk.crease_line(
+        pa[0], float(pa[1]), pb[0], float(pb[1]), P3, labels, ray,
+        np.ascontiguousarray(uv), np.asarray(K, dtype=np.float64), float(p.clip_px))
+    if status == 2 and trace is not None:
+        trace.append("crease: not separated")
+    if status:
         return None
-    q = _project(K, np.stack([x0 - 0.01 * u, x0 + 0.01 * u]))
-    dir_px = q[1] - q[0]
-    dir_px /= np.linalg.norm(dir_px)
-    nrm_px = np.array([-dir_px[1], dir_px[0]])
-    side = (uv - q[0]) @ nrm_px
-    if not _separated(side, labels, p):
-        if trace is not None:
-            trace.append("crease: not separated")
-        return None
-    bpts = _boundary(labels, ray, ring, uv)
-    resid = float(np.sqrt(np.mean(((bpts - q[0]) @ nrm_px) ** 2))) if len(bpts) else np.nan
-    p1, p2 = _segment(q[0], dir_px, uv, side, p)
-    return SurfaceFit("crease", (pa, pb), labels, x0, u, p1, p2, resid, ang)
+    return SurfaceFit("crease", (pa, pb), labels, x0, u, p1, p2, float(resid), ang)
 
 
 def _step_line(pa, pb, P3, labels, ray, ring, uv, K, p, ang, trace) -> SurfaceFit | None:
