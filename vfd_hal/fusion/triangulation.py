@@ -89,7 +89,7 @@ class CreaseParams:
     max_sensitivity_m_px: float = 3e-3
     flat_fraction: float = 0.985
     two_plane_fraction: float = 0.75
-    min_side_fraction: float = 0.03
+    min_side_fraction: float = 0.015
     min_side_points: int = 12
     min_rings: int = 2
     min_angle_deg: float = 3.0
