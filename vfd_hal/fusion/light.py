@@ -420,48 +420,10 @@ class StructuredLightDetector:
     def corners(self, cont: _Contours, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
         """Indices (into `cont.pts`) of the abnormal turns, and their turning excess (deg)."""
         c = self.config
-        k = c.tangent_step
-        p = cont.pts
-        ahead, behind = cont.at(k), cont.at(-k)
-        t = p[ahead] - p[behind]
-        th = np.arctan2(t[:, 1], t[:, 0])
-        turn = _wrap_pi(th[ahead] - th[behind])
-        # pre-screen with the (cheap, cumsum) window mean of the turning, then the robust
-        # median baseline only where the mean says "maybe": a corner's excess over the mean
-        # is at least ~half its excess over the median, flat contours have few such points
-        W = c.baseline_halfwidth * k
-        mean = cont.window_sum(turn, W) / (2 * W + 1)
-        cand = np.flatnonzero(np.abs(np.degrees(turn - mean)) > 0.5 * c.corner_excess_deg)
-        if cand.size == 0:
-            return cand, np.zeros(0)
-        # the candidates' neighbourhoods (±nms_radius) need the exact excess too
-        r = np.arange(-c.nms_radius, c.nms_radius + 1)[:, None]
-        mask = np.zeros(len(p), dtype=bool)
-        mask[cont.start[cand] + (cont.local[cand] + r) % cont.length[cand]] = True
-        near = np.flatnonzero(mask)
-        offs = np.arange(-c.baseline_halfwidth, c.baseline_halfwidth + 1) * k
-        ln = cont.length[near, None]
-        win = turn[cont.start[near, None] + (cont.local[near, None] + offs) % ln]   # (M, 2w+1)
-        # the median of the odd-sized window: its middle after a row sort (np.median
-        # along an axis costs ~5× more: NaN checks and a strided partition)
-        base = np.sort(win, axis=1)[:, c.baseline_halfwidth]
-        ex = np.zeros(len(p))
-        ex[near] = np.abs(np.degrees(turn[near] - base))
-        cand = near[ex[near] > c.corner_excess_deg]
-        if cand.size == 0:
-            return cand, ex[cand]
-        sub = _Contours(p, cont.cid[cand], cont.start[cand], cont.length[cand], cont.local[cand])
-        r = np.arange(1, c.nms_radius + 1)[:, None]
-        e0 = ex[cand]
-        # strict on one side, so a plateau yields one point
-        keep = (e0 > ex[sub.at(-r)]).all(axis=0) & (e0 >= ex[sub.at(r)]).all(axis=0)
-        cand = cand[keep]
         h, w = shape
-        b = c.border_px
-        q = p[cand]
-        inside = (q[:, 0] >= b) & (q[:, 1] >= b) & (q[:, 0] <= w - 1 - b) & (q[:, 1] <= h - 1 - b)
-        cand = cand[inside]
-        return cand, ex[cand]
+        return rk.contour_corners(cont.pts, cont.start, cont.length, cont.local,
+                                  c.tangent_step, c.baseline_halfwidth, c.nms_radius,
+                                  float(c.corner_excess_deg), h, w, c.border_px)
 
     def point_theta(self, cont: _Contours, idx: np.ndarray) -> np.ndarray:
         """θ of the contour piece (±theta_halfwidth samples) around each point, from the

@@ -1022,6 +1022,74 @@ def separating_line(uv, labels, iters):
     return True, np.array([mx + t * nx, my + t * ny]), np.array([-ny, nx])
 
 
+@_jit
+def contour_corners(pts, start, length, local, k, w, nms, excess_deg, h, wimg, border):
+    """The contour pipeline's interest points (vfd_hal/fusion/light.StructuredLightDetector.
+    corners), the same steps in loops: tangent angle θ_i of p[i+k] − p[i−k], turning
+    Δ_i = θ[i+k] − θ[i−k] (wrapped), pre-screen against the turning's window mean (±w·k, by
+    prefix sums as numpy's cumsum), the exact excess over the window's median (samples at
+    offsets −w..w times k) for the candidates and their ±nms neighbours, non-maximum
+    suppression along the contour (strict on one side), the image border. Indices along the
+    contours wrap per contour (start, length, local index). Returns (indices, excess deg)."""
+    n = pts.shape[0]
+    th = np.empty(n)
+    for i in range(n):
+        a = start[i] + (local[i] + k) % length[i]
+        b = start[i] + (local[i] - k) % length[i]
+        th[i] = math.atan2(pts[a, 1] - pts[b, 1], pts[a, 0] - pts[b, 0])
+    turn = np.empty(n)
+    for i in range(n):
+        a = start[i] + (local[i] + k) % length[i]
+        b = start[i] + (local[i] - k) % length[i]
+        turn[i] = (th[a] - th[b] + np.pi) % (2.0 * np.pi) - np.pi
+    csum = np.zeros(n + 1)
+    for i in range(n):
+        csum[i + 1] = csum[i] + turn[i]
+    W = w * k
+    mask = np.zeros(n, np.bool_)
+    any_c = False
+    for i in range(n):
+        L, s0 = length[i], start[i]
+        tot = csum[s0 + L] - csum[s0]
+        hi = local[i] + W + 1
+        lo = local[i] - W
+        ph = (hi // L) * tot + csum[s0 + hi % L] - csum[s0]
+        pl = (lo // L) * tot + csum[s0 + lo % L] - csum[s0]
+        mean = (ph - pl) / (2 * W + 1)
+        if abs(np.degrees(turn[i] - mean)) > 0.5 * excess_deg:
+            any_c = True
+            for r in range(-nms, nms + 1):
+                mask[s0 + (local[i] + r) % L] = True
+    ex = np.zeros(n)
+    if not any_c:
+        return np.zeros(0, np.int64), np.zeros(0)
+    win = np.empty(2 * w + 1)
+    for i in range(n):
+        if not mask[i]:
+            continue
+        for j in range(2 * w + 1):
+            win[j] = turn[start[i] + (local[i] + (j - w) * k) % length[i]]
+        win.sort()
+        ex[i] = abs(np.degrees(turn[i] - win[w]))
+    out = np.empty(n, np.int64)
+    m = 0
+    for i in range(n):
+        if not (mask[i] and ex[i] > excess_deg):
+            continue
+        keep = True
+        for r in range(1, nms + 1):
+            if not (ex[i] > ex[start[i] + (local[i] - r) % length[i]]
+                    and ex[i] >= ex[start[i] + (local[i] + r) % length[i]]):
+                keep = False
+                break
+        x, y = pts[i, 0], pts[i, 1]
+        if keep and x >= border and y >= border and x <= wimg - 1 - border \
+                and y <= h - 1 - border:
+            out[m] = i
+            m += 1
+    return out[:m].copy(), ex[out[:m]]
+
+
 _WARM = threading.Lock()
 _warmed = False
 
@@ -1054,6 +1122,9 @@ def warm_up() -> None:
         sq = np.array([[0.0, 0], [1, 0], [0, 1], [5, 0], [6, 0], [5, 1]])
         separating_line(sq, np.array([0, 0, 0, 1, 1, 1]), 3)
         ransac_line(sq, 1.0)
+        cp = np.array([[0.0, 0], [1, 0], [2, 0], [2, 1], [2, 2], [1, 2], [0, 2], [0, 1]] * 4)
+        ci = np.arange(32)
+        contour_corners(cp, ci * 0, ci * 0 + 32, ci, 3, 2, 2, 28.0, 240, 320, 0)
         lab6 = np.array([0, 0, 0, 1, 1, 1])
         P6 = np.column_stack([sq, np.full(6, 0.2)])
         crease_line(np.array([0.0, 0.0, 1.0]), 0.2, np.array([0.0, 0.6, 0.8]), 0.16, P6, lab6,
