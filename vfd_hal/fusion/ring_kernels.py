@@ -635,6 +635,32 @@ def _bilinear(img, x, y):
     return a * (1 - fy) + b * fy
 
 
+@_jit(inline="always")
+def _md(j, n):
+    """j mod n (n > 0, Python's sign convention) without a 64-bit division where j is
+    within one period of [0, n) (the common case here: a division costs ~40 cycles)."""
+    if 0 <= j < n:
+        return j
+    if n <= j < 2 * n:
+        return j - n
+    if -n <= j < 0:
+        return j + n
+    return j % n
+
+
+@_jit(inline="always")
+def _fd(j, n):
+    """j // n (floor, n > 0), as `_md`."""
+    if 0 <= j < n:
+        return 0
+    if n <= j < 2 * n:
+        return 1
+    if -n <= j < 0:
+        return -1
+    return j // n
+
+
+R2D = 180.0 / np.pi   # np.degrees(x) is x · (180/π)
 STEP = 0.4      # px along a ring's curve (ring_ends)
 HOLD = 2        # samples a stripe's end stays dark
 
@@ -689,7 +715,7 @@ def ring_ends(smooth, K, o, a, e1, e2, half_angles, pn, pc, line_point, line_dir
             if it == 0:
                 per = 0.0
                 for i in range(nps):
-                    j = (i + 1) % nps
+                    j = _md(i + 1, nps)
                     per += math.hypot(pts[j, 0] - pts[i, 0], pts[j, 1] - pts[i, 1])
                 nps = min(max(int(per / STEP) + 1, 64), 20000)
         if not ok.all():
@@ -709,9 +735,9 @@ def ring_ends(smooth, K, o, a, e1, e2, half_angles, pn, pc, line_point, line_dir
             continue                     # the whole ring on the plane's side
         nrun = 0
         for q in range(1, nps + 1):
-            i = (i0 + q) % nps
+            i = _md(i0 + q, nps)
             if sg[i] > 0:
-                if run[(i - 1) % nps] < 0:
+                if run[_md(i - 1, nps)] < 0:
                     nrun += 1
                 run[i] = nrun - 1
                 top[nrun - 1] = max(top[nrun - 1], sg[i])
@@ -720,15 +746,15 @@ def ring_ends(smooth, K, o, a, e1, e2, half_angles, pn, pc, line_point, line_dir
                 continue
             cap = min(band, top[run[i]])
             for step in (1, -1):
-                if not (sg[i] >= cap and sg[(i + step) % nps] < cap):
+                if not (sg[i] >= cap and sg[_md(i + step, nps)] < cap):
                     continue
                 # walk until the curve leaves the band on the other side
                 L = 0
                 q = i
                 good = True
                 while L < prof.shape[0]:
-                    qq = q % nps
-                    qn, qp = (qq + 1) % nps, (qq - 1) % nps
+                    qq = _md(q, nps)
+                    qn, qp = _md(qq + 1, nps), _md(qq - 1, nps)
                     tx, ty = pts[qn, 0] - pts[qp, 0], pts[qn, 1] - pts[qp, 1]
                     tl = max(math.hypot(tx, ty), 1e-9)
                     cx, cy = -ty / tl, tx / tl
@@ -1034,13 +1060,13 @@ def contour_corners(pts, start, length, local, k, w, nms, excess_deg, h, wimg, b
     n = pts.shape[0]
     th = np.empty(n)
     for i in range(n):
-        a = start[i] + (local[i] + k) % length[i]
-        b = start[i] + (local[i] - k) % length[i]
+        a = start[i] + _md(local[i] + k, length[i])
+        b = start[i] + _md(local[i] - k, length[i])
         th[i] = math.atan2(pts[a, 1] - pts[b, 1], pts[a, 0] - pts[b, 0])
     turn = np.empty(n)
     for i in range(n):
-        a = start[i] + (local[i] + k) % length[i]
-        b = start[i] + (local[i] - k) % length[i]
+        a = start[i] + _md(local[i] + k, length[i])
+        b = start[i] + _md(local[i] - k, length[i])
         turn[i] = (th[a] - th[b] + np.pi) % (2.0 * np.pi) - np.pi
     csum = np.zeros(n + 1)
     for i in range(n):
@@ -1053,13 +1079,13 @@ def contour_corners(pts, start, length, local, k, w, nms, excess_deg, h, wimg, b
         tot = csum[s0 + L] - csum[s0]
         hi = local[i] + W + 1
         lo = local[i] - W
-        ph = (hi // L) * tot + csum[s0 + hi % L] - csum[s0]
-        pl = (lo // L) * tot + csum[s0 + lo % L] - csum[s0]
+        ph = _fd(hi, L) * tot + csum[s0 + _md(hi, L)] - csum[s0]
+        pl = _fd(lo, L) * tot + csum[s0 + _md(lo, L)] - csum[s0]
         mean = (ph - pl) / (2 * W + 1)
-        if abs(np.degrees(turn[i] - mean)) > 0.5 * excess_deg:
+        if abs((turn[i] - mean) * R2D) > 0.5 * excess_deg:
             any_c = True
             for r in range(-nms, nms + 1):
-                mask[s0 + (local[i] + r) % L] = True
+                mask[s0 + _md(local[i] + r, L)] = True
     ex = np.zeros(n)
     if not any_c:
         return np.zeros(0, np.int64), np.zeros(0)
@@ -1067,10 +1093,15 @@ def contour_corners(pts, start, length, local, k, w, nms, excess_deg, h, wimg, b
     for i in range(n):
         if not mask[i]:
             continue
+        # the window's median: insertion sort (a dozen values: cheaper than a quicksort)
         for j in range(2 * w + 1):
-            win[j] = turn[start[i] + (local[i] + (j - w) * k) % length[i]]
-        win.sort()
-        ex[i] = abs(np.degrees(turn[i] - win[w]))
+            v = turn[start[i] + _md(local[i] + (j - w) * k, length[i])]
+            q = j - 1
+            while q >= 0 and win[q] > v:
+                win[q + 1] = win[q]
+                q -= 1
+            win[q + 1] = v
+        ex[i] = abs((turn[i] - win[w]) * R2D)
     out = np.empty(n, np.int64)
     m = 0
     for i in range(n):
@@ -1078,8 +1109,8 @@ def contour_corners(pts, start, length, local, k, w, nms, excess_deg, h, wimg, b
             continue
         keep = True
         for r in range(1, nms + 1):
-            if not (ex[i] > ex[start[i] + (local[i] - r) % length[i]]
-                    and ex[i] >= ex[start[i] + (local[i] + r) % length[i]]):
+            if not (ex[i] > ex[start[i] + _md(local[i] - r, length[i])]
+                    and ex[i] >= ex[start[i] + _md(local[i] + r, length[i])]):
                 keep = False
                 break
         x, y = pts[i, 0], pts[i, 1]
