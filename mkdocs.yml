@@ -31,6 +31,7 @@ nav:
   - Cell configs and scenarios: config.md
   - Architecture: architecture.md
   - The paper's method: method.md
+  - The light path: light.md
   - Backends:
       - backends/index.md
       - mock: backends/mock.md
@@ -64,6 +65,8 @@ nav:
           - glr_threshold: reference/fusion/glr_threshold.md
           - light: reference/fusion/light.md
           - triangulation: reference/fusion/triangulation.md
+          - step_edge: reference/fusion/step_edge.md
+          - ring_kernels: reference/fusion/ring_kernels.md
           - tracking: reference/fusion/tracking.md
           - gate: reference/fusion/gate.md
       - vfd_hal.control:
