@@ -13,6 +13,9 @@ $(BIN)/python:
 $(STAMP): $(BIN)/python pyproject.toml plugins/robotous_rft/pyproject.toml
 	$(BIN)/pip install -q -e ".[dev]"
 	$(BIN)/pip install -q -e plugins/robotous_rft
+	# compile the light path's numba kernels into their on-disk cache once, here, so that
+	# no test or node process pays the ~20 s JIT (vfd_hal/fusion/ring_kernels.py)
+	$(BIN)/python -c "from vfd_hal.fusion.ring_kernels import warm_up; warm_up()"
 	touch $(STAMP)
 
 run: $(STAMP)

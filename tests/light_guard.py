@@ -21,14 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
+from tests.light_images import CELL_LIGHT
 from vfd_hal.bench.light_family import LightCase, cases, cell_case
 from vfd_hal.calibration import NOMINAL
 from vfd_hal.fusion.light import LightConfig, StructuredLightDetector
 from vfd_hal.runtime.app_nodes import cell_light_config
 
 PATH = Path(__file__).parent / "data" / "light_guard.json"
-# the light section of configs/mock.yaml (tests/light_images.py has the same)
-CELL_LIGHT = LightConfig(laser_side=(0.0, 1.0), crease_check_breaks=True, min_ring_extent_px=30)
 
 
 def guard_cases() -> list[tuple[str, LightCase]]:

@@ -301,11 +301,10 @@ def cone_points(Kinv, uv, c2, o, a, s_hint):
 
 
 @_jit(inline="always")
-def _point_g(Kinv, u, v, cx, cy, c2, o, a, oa, oo, s_hint, max_g, out, xp, xm):
+def _point_g(Kinv, u, v, cx, cy, c2, o, a, oa, oo, s_hint, max_g, out):
     """`_cone_point` of pixel (u, v) into out, and its depth sensitivity g: the distance
     between the points of (u, v) ± ½r̂ (r̂: the unit ray from the ring centre (cx, cy)), in
-    metres per pixel along the ray. Returns (g, valid: all three real and g ≤ max_g).
-    (xp, xm: unused scratch, kept for the callers' signatures.)"""
+    metres per pixel along the ray. Returns (g, valid: all three real and g ≤ max_g)."""
     r0, r1 = u - cx, v - cy
     ln = max(math.sqrt(r0 * r0 + r1 * r1), 1e-9)
     r0, r1 = r0 / ln, r1 / ln
@@ -328,11 +327,9 @@ def triangulate_g(Kinv, uv, centre, c2, o, a, s_hint, max_g):
     ok = np.empty(n, np.bool_)
     oa = o[0] * a[0] + o[1] * a[1] + o[2] * a[2]
     oo = o[0] * o[0] + o[1] * o[1] + o[2] * o[2]
-    xp = np.empty(3)
-    xm = np.empty(3)
     for i in range(n):
         g[i], ok[i] = _point_g(Kinv, uv[i, 0], uv[i, 1], centre[0], centre[1], c2[i], o, a,
-                               oa, oo, s_hint, max_g, X[i], xp, xm)
+                               oa, oo, s_hint, max_g, X[i])
     return X, g, ok
 
 
@@ -349,8 +346,6 @@ def all_readings(Kinv, uv, centre, c2tab, ring, rank, count, X0, g0, o, a, s_hin
     La = np.empty((n, 3), np.int64)
     oa = o[0] * a[0] + o[1] * a[1] + o[2] * a[2]
     oo = o[0] * o[0] + o[1] * o[1] + o[2] * o[2]
-    xp = np.empty(3)
-    xm = np.empty(3)
     for i in range(n):
         for j in range(3):
             c = ring[i] if j == 0 else (rank[i] if j == 1 else rank[i] + R - count[i])
@@ -361,7 +356,7 @@ def all_readings(Kinv, uv, centre, c2tab, ring, rank, count, X0, g0, o, a, s_hin
                 gg, ok = g0[i], True
             else:
                 gg, ok = _point_g(Kinv, uv[i, 0], uv[i, 1], centre[0], centre[1], c2tab[lab],
-                                  o, a, oa, oo, s_hint, max_g, Xa[i, j], xp, xm)
+                                  o, a, oa, oo, s_hint, max_g, Xa[i, j])
             ga[i, j] = gg if ok and 0 <= c < R else np.inf
     return Xa, ga, La
 
@@ -377,8 +372,6 @@ def every_reading(Kinv, uv, centre, c2tab, ring, X0, g0, o, a, s_hint, max_g):
     La = np.empty((n, R), np.int64)
     oa = o[0] * a[0] + o[1] * a[1] + o[2] * a[2]
     oo = o[0] * o[0] + o[1] * o[1] + o[2] * o[2]
-    xp = np.empty(3)
-    xm = np.empty(3)
     for i in range(n):
         for k in range(R):
             La[i, k] = k
@@ -387,7 +380,7 @@ def every_reading(Kinv, uv, centre, c2tab, ring, X0, g0, o, a, s_hint, max_g):
                 ga[i, k] = g0[i]
                 continue
             gg, ok = _point_g(Kinv, uv[i, 0], uv[i, 1], centre[0], centre[1], c2tab[k], o, a,
-                              oa, oo, s_hint, max_g, Xa[i, k], xp, xm)
+                              oa, oo, s_hint, max_g, Xa[i, k])
             ga[i, k] = gg if ok else np.inf
     return Xa, ga, La
 

@@ -8,7 +8,8 @@ laser's calibration is known, though, so every ring crossing can be triangulated
 Steps:
 
 1. Ring centre: centroid of the innermost stripe's hole (the binarised image's hole that
-   is nearest to the centroid of all stripe pixels). `n_rays` radial rays from it sample the
+   is nearest to the centroid of all stripe pixels; that centroid itself where no hole
+   holds it). `n_rays` radial rays from it sample the
    smoothed grey image (`cv2.remap`, bilinear, 0.5 px steps); each run above the threshold
    is a stripe crossing, located sub-pixel by its intensity-weighted centroid. On rays
    with exactly as many crossings as rings the j-th crossing is ring j (a crease shifts the
@@ -28,11 +29,15 @@ Steps:
    nearer plane with the best of its ring readings (its label, its rank from the ray's inner
    end, from its outer end: `CreaseFinder.all_labels`) and both planes are refitted (3 rounds).
    Accepted if each plane holds ≥ `min_side_fraction` and ≥ `min_side_points` of the points
-   from ≥ `min_rings` rings, together ≥ `two_plane_fraction`.
+   from ≥ `min_rings` rings, together ≥ `two_plane_fraction`. If that gives no line, plane
+   B is sought parallel to A from every ring reading of A's outliers
+   (`ring_kernels.parallel_offset`) and the assignment runs again with every reading.
 4. A crease: the planes differ by ≥ `min_angle_deg` and their 3-D intersection, projected,
    separates the two point sets in the image (≥ 90 % of each on its own side). Else a step:
-   near-parallel planes ≥ `min_step_m` apart, the line fitted to the midpoints where a ray
-   passes from one plane to the other, clipped to the crossings within `clip_px`.
+   near-parallel planes ≥ `min_step_m` apart, a first line fitted to the midpoints where a
+   ray passes from one plane to the other (or the line between the two point sets), then
+   moved onto the upper plane's ring ends (`step_edge.py`); clipped to the crossings within
+   `clip_px`. The loops are numba kernels (`ring_kernels.py`).
 
 Output: a `SurfaceFit` (kind "crease" or "step"); docs/light.md has the method and figures.
 
@@ -264,13 +269,6 @@ def _seeded_rng(seed: int) -> np.random.Generator:
     return got[0]
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """np.cross of (N, 3) rows, the same arithmetic without its axis handling."""
-    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
-    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=1)
-
-
 def ransac_plane(X: np.ndarray, g: np.ndarray, tol_px: float, iters: int,
                  rng: np.random.Generator, max_score_points: int = 200,
                  w: np.ndarray | None = None) -> np.ndarray:
@@ -307,11 +305,6 @@ class SurfaceFit:
     step_m: float = 0.0
     rings: np.ndarray | None = None     # the ring reading chosen for each point
     upper: int = -1                     # step: the label of the upper plane (0, 1)
-
-
-def _project(K: np.ndarray, X: np.ndarray) -> np.ndarray:
-    q = X @ K.T
-    return q[:, :2] / q[:, 2:3]
 
 
 def _fit_line_tls(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
