@@ -17,6 +17,8 @@ a stripe width) gives no end point.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 from vfd_hal.fusion import ring_kernels as rk
@@ -32,6 +34,11 @@ def axis_basis(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return e1, e2
 
 
+@lru_cache(maxsize=16)
+def _basis(a: tuple[float, float, float]) -> tuple[np.ndarray, np.ndarray]:
+    return axis_basis(np.asarray(a))          # shared: ring_ends only reads them
+
+
 def upper_ring_ends(smooth: np.ndarray, K: np.ndarray, apex: np.ndarray, axis: np.ndarray,
                     half_angles_rad: np.ndarray, plane: tuple[np.ndarray, float],
                     line_point: np.ndarray, line_dir: np.ndarray, upper_sign: float,
@@ -43,7 +50,7 @@ def upper_ring_ends(smooth: np.ndarray, K: np.ndarray, apex: np.ndarray, axis: n
     search_px of the line are kept. `threshold`: the stripes' binarisation level,
     `background`: the image's background grey level."""
     a = np.asarray(axis, dtype=np.float64)
-    e1, e2 = axis_basis(a)
+    e1, e2 = _basis(tuple(map(float, a)))
     return rk.ring_ends(np.ascontiguousarray(smooth), np.asarray(K, dtype=np.float64),
                         np.asarray(apex, dtype=np.float64), a, e1, e2,
                         np.asarray(half_angles_rad, dtype=np.float64),

@@ -475,7 +475,7 @@ def _step_line(pa, pb, P3, labels, ray, ring, uv, K, p, ang, trace) -> SurfaceFi
     nrm_px = np.array([-d[1], d[0]])
     side = (uv - m) @ nrm_px
     # step height: the planes' depth difference at the line's middle (camera ray there)
-    ray_m = np.linalg.solve(K, np.array([m[0], m[1], 1.0]))
+    ray_m = _pixel_ray(K, m[0], m[1])
     za = pa[1] / float(pa[0] @ ray_m)
     zb = pb[1] / float(pb[0] @ ray_m)
     if abs(za - zb) * float(np.linalg.norm(ray_m)) < p.min_step_m:
@@ -489,18 +489,27 @@ def _step_line(pa, pb, P3, labels, ray, ring, uv, K, p, ang, trace) -> SurfaceFi
 
 
 def _background(img: np.ndarray) -> float:
-    """The median grey level of a mono8 image, from every 4th pixel of every 4th row (a
+    """The median grey level of a mono8 image, from every 8th pixel of every 8th row (a
     level for the ring-end test, not a measurement)."""
-    cum = np.cumsum(np.bincount(img[::4, ::4].ravel(), minlength=256))
+    cum = np.cumsum(np.bincount(img[::8, ::8].ravel(), minlength=256))
     return float(np.searchsorted(cum, 0.5 * cum[-1]))
+
+
+def _pixel_ray(K: np.ndarray, u: float, v: float) -> np.ndarray:
+    """K⁻¹(u, v, 1): by back-substitution for a camera matrix (upper triangular, K₂₂ = 1),
+    else a solve."""
+    if K[1, 0] == 0.0 and K[2, 0] == 0.0 and K[2, 1] == 0.0 and K[2, 2] == 1.0:
+        y = (float(v) - K[1, 2]) / K[1, 1]
+        return np.array([(float(u) - K[0, 1] * y - K[0, 2]) / K[0, 0], y, 1.0])
+    return np.linalg.solve(K, np.array([u, v, 1.0]))
 
 
 def _line_on_plane(K: np.ndarray, plane: tuple[np.ndarray, float], m: np.ndarray,
                    d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The 3-D line on `plane` that projects to the image line through m along d: a point
     (at m) and the unit direction."""
-    r1 = np.linalg.solve(K, np.array([m[0], m[1], 1.0]))
-    r2 = np.linalg.solve(K, np.array([m[0] + d[0], m[1] + d[1], 1.0]))
+    r1 = _pixel_ray(K, m[0], m[1])
+    r2 = _pixel_ray(K, m[0] + d[0], m[1] + d[1])
     x0 = r1 * (plane[1] / float(plane[0] @ r1))
     x1 = r2 * (plane[1] / float(plane[0] @ r2))
     return x0, (x1 - x0) / np.linalg.norm(x1 - x0)
