@@ -61,9 +61,10 @@ def test_bench_light_json(capsys):
 
 # The specification on a fixed-seed subset (seed 11, 4 images per kind and renderer):
 # ≥ 95 % of the step and crease images within 2 px / 2°, no line on ≥ 95 % of the flats.
-# Measured with this code: docs/light.md ("Figures"); not met yet for steps and creases.
+# Met on this subset for steps (8 of 8) and flats; on the whole family (docs/light.md,
+# "Figures") steps reach 0.80–0.85 and creases 0.90–0.93, so the subset is no proof of it.
 @pytest.mark.parametrize("kind", [
-    pytest.param("step", marks=pytest.mark.xfail(strict=True, reason="steps: hit rate < 0.95")),
+    "step",
     pytest.param("crease", marks=pytest.mark.xfail(strict=True,
                                                    reason="creases: hit rate < 0.95")),
     "flat"])

@@ -305,6 +305,8 @@ class SurfaceFit:
     step_m: float = 0.0
     rings: np.ndarray | None = None     # the ring reading chosen for each point
     upper: int = -1                     # step: the label of the upper plane (0, 1)
+    between: bool = False               # step: the first line is the one between the planes'
+                                        # points (no boundary midpoints): less certain
 
 
 def _fit_line_tls(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -449,6 +451,7 @@ def _step_line(pa, pb, P3, labels, ray, ring, uv, K, p, ang, trace) -> SurfaceFi
 
     bpts = _boundary(labels, ray, ring, uv)
     m = d = None
+    between = False
     why = "step: too few boundary points"
     if len(bpts) >= p.min_boundary_points:
         inl = _ransac_line(bpts, p.boundary_tol_px)
@@ -465,6 +468,7 @@ def _step_line(pa, pb, P3, labels, ray, ring, uv, K, p, ang, trace) -> SurfaceFi
         # in the face's shadow); the arc ends (CreaseFinder._refine_step) then place it
         stop(why)
         ok, m, d = rk.separating_line(uv, labels, 12)
+        between = True
         if not ok:
             return stop("step: no separating line")
         if d[0] < 0 or (d[0] == 0 and d[1] < 0):
@@ -485,7 +489,8 @@ def _step_line(pa, pb, P3, labels, ray, ring, uv, K, p, ang, trace) -> SurfaceFi
     p1, p2 = _segment(m, d, uv, side, p)
     resid = float(np.sqrt(np.mean(((bpts[inl] - m) @ nrm_px) ** 2))) if inl.any() else 0.0
     return SurfaceFit("step", (pa, pb), labels, x0, u3, p1, p2, resid, ang,
-                      step_m=float(zb - za), rings=ring, upper=0 if za < zb else 1)
+                      step_m=float(zb - za), rings=ring, upper=0 if za < zb else 1,
+                      between=between)
 
 
 def _background(img: np.ndarray) -> float:
@@ -613,8 +618,9 @@ class CreaseFinder:
     def _refine_step(self, fit: SurfaceFit, smooth: np.ndarray, cr: Crossings, K: np.ndarray,
                      trace: list[str] | None) -> None:
         """Move a step line onto the upper plane's ring ends (vfd_hal/fusion/step_edge.py):
-        a line through ≥ 4 of them (RANSAC within `edge_tol_px`, least squares) within 15°
-        of the first line (30° with ≥ 6) replaces it; else the first line stays."""
+        a line through ≥ 4 of them (or 3 spread over ≥ 3 ring spacings; RANSAC within
+        `edge_tol_px`, least squares) within 15° of the first line (30° with ≥ 6) replaces
+        it; else the first line stays."""
         from vfd_hal.fusion.step_edge import upper_ring_ends
 
         p = self.params
@@ -622,14 +628,22 @@ class CreaseFinder:
         d0 = d0 / np.linalg.norm(d0)
         m0 = (fit.p1 + fit.p2) / 2
         side = (cr.uv[fit.labels == fit.upper] - m0) @ np.array([-d0[1], d0[0]])
+        # the line between the planes' points may lie anywhere in the gap between them:
+        # search twice as far from it
+        search = p.edge_search_px * (2.0 if fit.between else 1.0)
         ends = upper_ring_ends(smooth, K, self.laser.offset_m, self.laser.axis,
                                self.laser.half_angles_rad, fit.planes[fit.upper], m0, d0,
-                               float(np.sign(np.median(side))), p.edge_search_px + 2.0,
-                               p.edge_search_px, p.threshold, _background(smooth))
+                               float(np.sign(np.median(side))), search + 2.0, search,
+                               p.threshold, _background(smooth))
         why = f"step: {len(ends)} arc ends"
-        if len(ends) >= 4:
+        if len(ends) >= 3:
             inl = _ransac_line(ends, p.edge_tol_px)
-            if inl.sum() >= 4:
+            # ≥ 4 ends on one line, or 3 spread over ≥ 3 ring spacings (chance does not
+            # put three stripe ends that far apart within a pixel of one line)
+            q = ends[inl]
+            spread = float(np.ptp(q @ d0)) if len(q) else 0.0
+            enough = inl.sum() >= 4 or (inl.sum() == 3 and spread >= 3.0 * p.edge_search_px)
+            if enough:
                 m, d = _fit_line_tls(ends[inl])
                 if d[0] < 0 or (d[0] == 0 and d[1] < 0):
                     d = -d
