@@ -35,7 +35,7 @@ nav:
   - Calibration: calibration.md
   - Architecture: architecture.md
   - The paper's method: method.md
-  - Structured light: light.md
+  - The light path: light.md
   - Backends:
       - backends/index.md
       - mock: backends/mock.md
@@ -75,6 +75,8 @@ nav:
           - glr_threshold: reference/fusion/glr_threshold.md
           - light: reference/fusion/light.md
           - triangulation: reference/fusion/triangulation.md
+          - step_edge: reference/fusion/step_edge.md
+          - ring_kernels: reference/fusion/ring_kernels.md
           - tracking: reference/fusion/tracking.md
           - gate: reference/fusion/gate.md
       - vfd_hal.control:

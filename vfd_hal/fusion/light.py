@@ -68,6 +68,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from vfd_hal.calibration import paper_half_angles
+from vfd_hal.fusion import ring_kernels as rk
 from vfd_hal.fusion.ring_geometry import RingGeometry, ring_geometry
 from vfd_hal.fusion.triangulation import CreaseFinder, CreaseParams, RingLaserCalibration
 
@@ -314,6 +315,7 @@ class StructuredLightDetector:
 
     def __init__(self, config: LightConfig | None = None) -> None:
         self.config = config or LightConfig()
+        rk.warm_up()                  # compiled kernels: no frame pays the JIT
         self.K: np.ndarray | None = None
         self.crease_finder: CreaseFinder | None = None
         self.geometry: RingGeometry | None = None
@@ -342,7 +344,8 @@ class StructuredLightDetector:
         return replace(base, n_rays=n_rays, max_radius_px=2.0 * r_out + 10.0,
                        max_sensitivity_m_px=3.0 * geo.depth_per_px_m,
                        min_step_m=0.5e-3, boundary_tol_px=max(2.5, 0.5 * geo.spacing_px),
-                       clip_px=max(4.0, 0.75 * geo.spacing_px))
+                       clip_px=max(4.0, 0.75 * geo.spacing_px),
+                       edge_search_px=max(4.0, geo.spacing_px))
 
     def set_camera(self, K: np.ndarray | None) -> None:
         """Camera matrix (3×3, px) for the surface stage; None disables it. With a laser
@@ -417,48 +420,10 @@ class StructuredLightDetector:
     def corners(self, cont: _Contours, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
         """Indices (into `cont.pts`) of the abnormal turns, and their turning excess (deg)."""
         c = self.config
-        k = c.tangent_step
-        p = cont.pts
-        ahead, behind = cont.at(k), cont.at(-k)
-        t = p[ahead] - p[behind]
-        th = np.arctan2(t[:, 1], t[:, 0])
-        turn = _wrap_pi(th[ahead] - th[behind])
-        # pre-screen with the (cheap, cumsum) window mean of the turning, then the robust
-        # median baseline only where the mean says "maybe": a corner's excess over the mean
-        # is at least ~half its excess over the median, flat contours have few such points
-        W = c.baseline_halfwidth * k
-        mean = cont.window_sum(turn, W) / (2 * W + 1)
-        cand = np.flatnonzero(np.abs(np.degrees(turn - mean)) > 0.5 * c.corner_excess_deg)
-        if cand.size == 0:
-            return cand, np.zeros(0)
-        # the candidates' neighbourhoods (±nms_radius) need the exact excess too
-        r = np.arange(-c.nms_radius, c.nms_radius + 1)[:, None]
-        mask = np.zeros(len(p), dtype=bool)
-        mask[cont.start[cand] + (cont.local[cand] + r) % cont.length[cand]] = True
-        near = np.flatnonzero(mask)
-        offs = np.arange(-c.baseline_halfwidth, c.baseline_halfwidth + 1) * k
-        ln = cont.length[near, None]
-        win = turn[cont.start[near, None] + (cont.local[near, None] + offs) % ln]   # (M, 2w+1)
-        # the median of the odd-sized window: its middle after a row sort (np.median
-        # along an axis costs ~5× more: NaN checks and a strided partition)
-        base = np.sort(win, axis=1)[:, c.baseline_halfwidth]
-        ex = np.zeros(len(p))
-        ex[near] = np.abs(np.degrees(turn[near] - base))
-        cand = near[ex[near] > c.corner_excess_deg]
-        if cand.size == 0:
-            return cand, ex[cand]
-        sub = _Contours(p, cont.cid[cand], cont.start[cand], cont.length[cand], cont.local[cand])
-        r = np.arange(1, c.nms_radius + 1)[:, None]
-        e0 = ex[cand]
-        # strict on one side, so a plateau yields one point
-        keep = (e0 > ex[sub.at(-r)]).all(axis=0) & (e0 >= ex[sub.at(r)]).all(axis=0)
-        cand = cand[keep]
         h, w = shape
-        b = c.border_px
-        q = p[cand]
-        inside = (q[:, 0] >= b) & (q[:, 1] >= b) & (q[:, 0] <= w - 1 - b) & (q[:, 1] <= h - 1 - b)
-        cand = cand[inside]
-        return cand, ex[cand]
+        return rk.contour_corners(cont.pts, cont.start, cont.length, cont.local,
+                                  c.tangent_step, c.baseline_halfwidth, c.nms_radius,
+                                  float(c.corner_excess_deg), h, w, c.border_px)
 
     def point_theta(self, cont: _Contours, idx: np.ndarray) -> np.ndarray:
         """θ of the contour piece (±theta_halfwidth samples) around each point, from the
@@ -564,8 +529,11 @@ class StructuredLightDetector:
         """Total least-squares line through points (N, 2) and the segment they span."""
         m = P.mean(axis=0)
         Q = P - m
-        _, _, vt = np.linalg.svd(Q, full_matrices=False)
-        d = vt[0] / np.linalg.norm(vt[0])
+        # the principal direction of the 2×2 scatter, in closed form (an SVD per line costs
+        # more than the rest of the fit)
+        sxx, syy = float(Q[:, 0] @ Q[:, 0]), float(Q[:, 1] @ Q[:, 1])
+        th = 0.5 * np.arctan2(2.0 * float(Q[:, 0] @ Q[:, 1]), sxx - syy)
+        d = np.array([np.cos(th), np.sin(th)])
         if d[0] < 0 or (d[0] == 0 and d[1] < 0):
             d = -d
         s = Q @ d
@@ -584,22 +552,17 @@ class StructuredLightDetector:
             rng = np.random.default_rng(c.ransac_seed)
             i = rng.integers(0, n, c.ransac_pairs)
             j = (i + rng.integers(1, n, c.ransac_pairs)) % n
-        d = P[j] - P[i]
-        ln = np.hypot(d[:, 0], d[:, 1])
-        ok = ln >= 2.0                              # two corners of one jog fix no direction
-        i, d, ln = i[ok], d[ok], ln[ok]
-        if i.size == 0:
+        # the most inliers; ties broken by the smaller summed distance (deterministic);
+        # a compiled loop over the pairs (numpy would build a pairs × points matrix)
+        q = rk.best_pair_line(np.ascontiguousarray(P, dtype=np.float64),
+                              np.ascontiguousarray(i), np.ascontiguousarray(j), c.inlier_px)
+        if q < 0:
             return np.zeros(0, dtype=np.intp)
-        # distance of every point to every pair's line, (pairs, n), written out (a stacked
-        # 2-vector matmul is ~10× slower): |(P − P_i)·n̂|
-        nx, ny = (-d[:, 1] / ln)[:, None], (d[:, 0] / ln)[:, None]
-        Pi = P[i]
-        dist = np.abs((P[:, 0] - Pi[:, 0, None]) * nx + (P[:, 1] - Pi[:, 1, None]) * ny)
-        inl = dist <= c.inlier_px
-        cnt = inl.sum(axis=1)
-        # most inliers; ties broken by the smaller summed distance (deterministic)
-        score = cnt - np.where(inl, dist, 0.0).sum(axis=1) / (c.inlier_px * (n + 1))
-        best = np.flatnonzero(inl[int(np.argmax(score))])
+        d = P[j[q]] - P[i[q]]
+        ln = np.hypot(d[0], d[1])
+        nx, ny = -d[1] / ln, d[0] / ln
+        best = np.flatnonzero(np.abs((P[:, 0] - P[i[q], 0]) * nx + (P[:, 1] - P[i[q], 1]) * ny)
+                              <= c.inlier_px)
         for _ in range(2):
             if len(best) < 2:
                 break

@@ -8,7 +8,8 @@ laser's calibration is known, though, so every ring crossing can be triangulated
 Steps:
 
 1. Ring centre: centroid of the innermost stripe's hole (the binarised image's hole that
-   is nearest to the centroid of all stripe pixels). `n_rays` radial rays from it sample the
+   is nearest to the centroid of all stripe pixels; that centroid itself where no hole
+   holds it). `n_rays` radial rays from it sample the
    smoothed grey image (`cv2.remap`, bilinear, 0.5 px steps); each run above the threshold
    is a stripe crossing, located sub-pixel by its intensity-weighted centroid. On rays
    with exactly as many crossings as rings the j-th crossing is ring j (a crease shifts the
@@ -28,11 +29,15 @@ Steps:
    nearer plane with the best of its ring readings (its label, its rank from the ray's inner
    end, from its outer end: `CreaseFinder.all_labels`) and both planes are refitted (3 rounds).
    Accepted if each plane holds ≥ `min_side_fraction` and ≥ `min_side_points` of the points
-   from ≥ `min_rings` rings, together ≥ `two_plane_fraction`.
+   from ≥ `min_rings` rings, together ≥ `two_plane_fraction`. If that gives no line, plane
+   B is sought parallel to A from every ring reading of A's outliers
+   (`ring_kernels.parallel_offset`) and the assignment runs again with every reading.
 4. A crease: the planes differ by ≥ `min_angle_deg` and their 3-D intersection, projected,
    separates the two point sets in the image (≥ 90 % of each on its own side). Else a step:
-   near-parallel planes ≥ `min_step_m` apart, the line fitted to the midpoints where a ray
-   passes from one plane to the other, clipped to the crossings within `clip_px`.
+   near-parallel planes ≥ `min_step_m` apart, a first line fitted to the midpoints where a
+   ray passes from one plane to the other (or the line between the two point sets), then
+   moved onto the upper plane's ring ends (`step_edge.py`); clipped to the crossings within
+   `clip_px`. The loops are numba kernels (`ring_kernels.py`).
 
 Output: a `SurfaceFit` (kind "crease" or "step"); docs/light.md has the method and figures.
 
@@ -48,6 +53,8 @@ from functools import lru_cache
 
 import cv2
 import numpy as np
+
+from vfd_hal.fusion import ring_kernels as rk
 
 
 @dataclass(frozen=True, slots=True)
@@ -86,8 +93,8 @@ class CreaseParams:
     plane_tol_px: float = 0.35
     max_sensitivity_m_px: float = 3e-3
     flat_fraction: float = 0.985
-    two_plane_fraction: float = 0.9
-    min_side_fraction: float = 0.03
+    two_plane_fraction: float = 0.75
+    min_side_fraction: float = 0.015
     min_side_points: int = 12
     min_rings: int = 2
     min_angle_deg: float = 3.0
@@ -97,6 +104,9 @@ class CreaseParams:
     min_boundary_points: int = 4
     boundary_tol_px: float = 2.5
     min_step_m: float = 0.5e-3
+    refine_step: bool = True          # step line on the upper rings' arc ends (step_edge.py)
+    edge_search_px: float = 6.0       # arc ends this far from the first step line are used
+    edge_tol_px: float = 1.0          # RANSAC inlier distance of the arc ends
 
 
 @dataclass(slots=True)
@@ -117,20 +127,23 @@ class Crossings:
                          None if self.count is None else self.count[sel])
 
 
-def ring_centre(binary: np.ndarray, contours: tuple | None = None) -> np.ndarray | None:
+def ring_centre(binary: np.ndarray, contours: tuple | None = None,
+                rect: tuple[int, int, int, int] | None = None) -> np.ndarray | None:
     """Centre (u, v) of the rings: centroid of the hole of the innermost stripe, i.e. the
     smallest hole (inner boundary; the area it encloses) that contains the centroid of all
     stripe pixels (every ring's hole contains it, the innermost is the smallest).
     `binary`: 0 and one other value (cv2.threshold's output). `contours`: the (contours,
     hierarchy) of `cv2.findContours(binary, cv2.RETR_CCOMP, …)` when the caller has them
     (any chain approximation: a polygon's moments do not change with its collinear
-    vertices), else they are found here."""
+    vertices), else they are found here. `rect`: `cv2.boundingRect(binary)` if known."""
     # grey-level moments of a 0/v image are v × the binary ones (exact integer sums), so
-    # the centroid is the same, and they are ~4× cheaper than binaryImage=True
-    m0 = cv2.moments(binary)
+    # the centroid is the same, and they are ~4× cheaper than binaryImage=True; over the
+    # stripes' bounding box only, shifted back (still exact integer sums: same centroid)
+    bx, by, bw, bh = rect if rect is not None else cv2.boundingRect(binary)
+    m0 = cv2.moments(binary[by:by + bh, bx:bx + bw])
     if m0["m00"] <= 0:
         return None
-    c0 = (m0["m10"] / m0["m00"], m0["m01"] / m0["m00"])
+    c0 = ((m0["m10"] + bx * m0["m00"]) / m0["m00"], (m0["m01"] + by * m0["m00"]) / m0["m00"])
     cs, hier = contours if contours is not None else \
         cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
     if hier is None:
@@ -150,29 +163,13 @@ def ring_centre(binary: np.ndarray, contours: tuple | None = None) -> np.ndarray
 @lru_cache(maxsize=8)
 def _ray_tables(n_rays: int, step: float, max_radius: float) -> tuple[np.ndarray, ...]:
     """Angles of the rays, their cos and sin, cos·r and sin·r for the longest ray (sliced
-    per frame: the same values as computing them for the frame's length) and flat sample
-    indices."""
+    per frame: the same values as computing them for the frame's length)."""
     phi = np.arange(n_rays) * (2 * np.pi / n_rays)
     r = np.arange(0.0, max_radius, step)
-    tabs = (phi, np.cos(phi), np.sin(phi), np.outer(np.cos(phi), r), np.outer(np.sin(phi), r),
-            np.arange(n_rays * len(r), dtype=np.float64))
+    tabs = (phi, np.cos(phi), np.sin(phi), np.outer(np.cos(phi), r), np.outer(np.sin(phi), r))
     for t in tabs:
         t.flags.writeable = False              # shared between calls
     return tabs
-
-
-def _interp_periodic(x: np.ndarray, xp: np.ndarray, fp: np.ndarray, period: float
-                     ) -> np.ndarray:
-    """np.interp(x, xp, fp[:, k], period=period) for every column k at once (x never equals
-    an xp here: the rays interpolated are not the rays interpolated from)."""
-    x = x % period
-    xp = xp % period
-    o = np.argsort(xp)
-    xp = np.concatenate((xp[o][-1:] - period, xp[o], xp[o][:1] + period))
-    fp = np.concatenate((fp[o][-1:], fp[o], fp[o][:1]))
-    j = np.clip(np.searchsorted(xp, x, side="right") - 1, 0, len(xp) - 2)
-    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])[:, None]
-    return slope * (x - xp[j])[:, None] + fp[j]
 
 
 def ring_crossings(smooth: np.ndarray, binary: np.ndarray, n_rings: int,
@@ -182,130 +179,77 @@ def ring_crossings(smooth: np.ndarray, binary: np.ndarray, n_rings: int,
     compresses them, or a stripe split by noise) a crossing gets ring k only if it lies
     within `recover_tol` of the local ring spacing of ring k's radius interpolated (in
     angle) from the complete rays. `contours`: see `ring_centre`."""
-    centre = ring_centre(binary, contours)
+    rect = cv2.boundingRect(binary)
+    centre = ring_centre(binary, contours, rect)
     if centre is None:
-        return None
+        # no hole holds the stripes' centroid (a line through the middle splits the
+        # innermost ring and joins its halves to the next rings): the centroid itself is
+        # inside the innermost ring for any line that leaves rays on both sides complete
+        bx, by, bw, bh = rect
+        m0 = cv2.moments(binary[by:by + bh, bx:bx + bw])
+        if m0["m00"] <= 0:
+            return None
+        centre = np.array([bx + m0["m10"] / m0["m00"], by + m0["m01"] / m0["m00"]])
     h, w = smooth.shape
-    phi, cos_phi, sin_phi, cos_r, sin_r, flat_idx = _ray_tables(p.n_rays, p.ray_step_px,
-                                                                 p.max_radius_px)
+    phi, cos_phi, sin_phi, cos_r, sin_r = _ray_tables(p.n_rays, p.ray_step_px,
+                                                      p.max_radius_px)
     # rays only as long as the stripes reach (bounding box of the binary image)
-    bx, by, bw, bh = cv2.boundingRect(binary)
-    reach = max(np.hypot(x - centre[0], y - centre[1])
-                for x in (bx, bx + bw) for y in (by, by + bh)) + 2.0
+    bx, by, bw, bh = rect
+    reach = float(np.hypot(np.array([bx, bx + bw, bx, bx + bw]) - centre[0],
+                           np.array([by, by, by + bh, by + bh]) - centre[1]).max()) + 2.0
     n_r = min(int(np.ceil(min(reach, p.max_radius_px) / p.ray_step_px)), cos_r.shape[1])
     mx = (centre[0] + cos_r[:, :n_r]).astype(np.float32)
     my = (centre[1] + sin_r[:, :n_r]).astype(np.float32)
     prof = cv2.remap(smooth, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                      borderValue=0)
-    on = prof > p.threshold
-    on[:, 0] = False                                  # start in the hole
-    on[:, -1] = False                                 # every run ends on the ray
-    # runs above threshold, found on the flattened rays (each ray starts and ends off, so
-    # no run spans two rays): the changes alternate start, end (exclusive)
-    flat = on.ravel()
-    chg = np.flatnonzero(flat[1:] != flat[:-1]) + 1
-    ri = chg[0::2] // n_r
-    fj = chg[1::2] - ri * n_r
-    # a run touching the image border may be cut: its ray is unusable
-    fc = np.minimum(fj, n_r - 1)
-    ex, ey = mx[ri, fc], my[ri, fc]
-    cut = ~((ex >= 1) & (ey >= 1) & (ex <= w - 2) & (ey <= h - 2))
-    # intensity-weighted centroid along the ray of the samples above threshold: per-run
-    # sums of (I − thr) and (I − thr)·(flat index) (for 8-bit images integers, so the sums
-    # are exact whatever their order); reduceat over [start, end, start, ...] sums the runs
-    # at the even slots
-    wgt = prof.ravel().astype(np.float64) - p.threshold
-    W = np.add.reduceat(wgt, chg)[0::2] if chg.size else np.zeros(0)
-    WK = np.add.reduceat(wgt * flat_idx[:wgt.size], chg)[0::2] if chg.size else np.zeros(0)
-    rad = ((WK - (ri * n_r) * W) * p.ray_step_px) / np.maximum(W, 1e-9)
-    count = np.bincount(ri, minlength=p.n_rays)
-    bad_ray = np.zeros(p.n_rays, dtype=bool)
-    bad_ray[ri[cut]] = True
-    good = (count == n_rings) & ~bad_ray
-    if good.sum() < 3:
+    # runs above threshold on each ray (the first sample is in the hole, the last ends
+    # every run), at their intensity-weighted centroids; a run whose end touches the image
+    # border may be cut: its ray is unusable. Then the ring of each run (docstring).
+    ok, uv, ring, ri, rank, cnt = rk.ray_crossings(
+        prof, float(p.threshold), float(p.ray_step_px), mx, my, w, h, phi, cos_phi, sin_phi,
+        centre, n_rings, float(p.recover_tol))
+    if not ok:
         return None
-    first = np.cumsum(count) - count
-    rank = np.arange(len(ri)) - first[ri]
-    sel = good[ri]
-    ring = np.where(sel, rank, -1)
-    other = ~sel & ~bad_ray[ri]
-    if other.any():
-        gi = np.flatnonzero(good)
-        R = rad[sel].reshape(len(gi), n_rings)           # (good rays, rings)
-        oi = np.flatnonzero(other)
-        # per ring, its radius at the other crossings' angles (periodic linear interpolation)
-        Rk = _interp_periodic(phi[ri[oi]], phi[gi], R, 2 * np.pi)        # (M, rings)
-        m = np.arange(len(oi))
-        dist = np.abs(rad[oi, None] - Rk)
-        k = np.argmin(dist, axis=1)
-        # the local ring spacing at ring k: the smaller gap to its neighbours
-        gap = np.diff(Rk, axis=1)
-        spacing = np.minimum(gap[m, np.maximum(k - 1, 0)], gap[m, np.minimum(k, n_rings - 2)])
-        okk = dist[m, k] <= p.recover_tol * np.maximum(spacing, 1e-6)
-        ring[oi[okk]] = k[okk]
-        # one crossing per ring and ray
-        hit = np.flatnonzero(ring >= 0)
-        keys = ri[hit] * n_rings + ring[hit]
-        ring[hit[np.bincount(keys, minlength=p.n_rays * n_rings)[keys] > 1]] = -1
-    keep = ring >= 0
-    ri, rad, ring, rank = ri[keep], rad[keep], ring[keep], rank[keep]
-    uv = np.stack([centre[0] + rad * cos_phi[ri], centre[1] + rad * sin_phi[ri]], axis=1)
-    return Crossings(uv=uv, ring=ring, ray=ri, centre=centre, rank=rank, count=count[ri])
+    return Crossings(uv=uv, ring=ring, ray=ri, centre=centre, rank=rank, count=cnt)
 
 
-def axis_depth_hint(K: np.ndarray, uv: np.ndarray, laser: RingLaserCalibration) -> float:
+def axis_depth_hint(K: np.ndarray, uv: np.ndarray, laser: RingLaserCalibration,
+                    Kinv: np.ndarray | None = None) -> float:
     """Depth parameter s (X = s·K⁻¹(u, v, 1)) of the camera ray's closest point to the laser
     axis: the surface point at the ring centre."""
-    d = np.linalg.solve(K, np.array([uv[0], uv[1], 1.0]))
-    a, o = laser.axis, laser.offset_m
-    # minimise |s·d − (o + t·a)|²: normal equations of the 2×2 system
-    A = np.array([[d @ d, -(d @ a)], [-(d @ a), a @ a]])
-    b = np.array([d @ o, -(a @ o)])
-    s, _ = np.linalg.solve(A, b)
-    return float(s)
+    d = np.linalg.inv(K) @ np.array([uv[0], uv[1], 1.0]) if Kinv is None else \
+        Kinv @ np.array([uv[0], uv[1], 1.0])
+    d0, d1, d2 = map(float, d)
+    a0, a1, a2 = map(float, laser.axis)
+    o0, o1, o2 = map(float, laser.offset_m)
+    # minimise |s·d − (o + t·a)|²: the 2×2 normal equations, by Cramer's rule
+    a11, a12 = d0 * d0 + d1 * d1 + d2 * d2, -(d0 * a0 + d1 * a1 + d2 * a2)
+    a22 = a0 * a0 + a1 * a1 + a2 * a2
+    b1, b2 = d0 * o0 + d1 * o1 + d2 * o2, -(a0 * o0 + a1 * o1 + a2 * o2)
+    return (b1 * a22 - a12 * b2) / (a11 * a22 - a12 * a12)
 
 
 def triangulate(K: np.ndarray, uv: np.ndarray, ring: np.ndarray, laser: RingLaserCalibration,
                 s_hint: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """3-D points (N, 3) in the camera frame of pixels `uv` on rings `ring` (0-based), and a
     validity mask (a real root in front of camera and laser)."""
-    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
-    Kinv = np.linalg.inv(K)
-    d = np.column_stack([uv, np.ones(len(uv))]) @ Kinv.T
-    o, a = laser.offset_m, laser.axis
-    c2 = np.cos(laser.half_angles_rad[ring]) ** 2
-    da, oa = d @ a, float(o @ a)
-    # |d|² written out: a sum over a length-3 axis costs more than the products
-    dd, do, oo = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2], d @ o, float(o @ o)
-    qa = da * da - c2 * dd
-    qb = -2.0 * (da * oa - c2 * do)
-    qc = oa * oa - c2 * oo
-    disc = qb * qb - 4.0 * qa * qc
-    valid = (disc >= 0) & (np.abs(qa) > 1e-15)
-    sq = np.sqrt(np.maximum(disc, 0.0))
-    qa_safe = np.where(np.abs(qa) > 1e-15, qa, 1.0)
-    s1 = (-qb - sq) / (2 * qa_safe)
-    s2 = (-qb + sq) / (2 * qa_safe)
-    s = np.where(np.abs(s1 - s_hint) <= np.abs(s2 - s_hint), s1, s2)
-    X = s[:, None] * d
-    valid &= (s > 0) & ((X - o) @ a > 0)
-    return X, valid
+    uv = np.ascontiguousarray(uv, dtype=np.float64).reshape(-1, 2)
+    hint = np.broadcast_to(np.asarray(s_hint, dtype=np.float64), (len(uv),)).copy()
+    c2 = np.cos(laser.half_angles_rad[np.asarray(ring)]) ** 2
+    return rk.cone_points(np.linalg.inv(K), uv, c2, laser.offset_m, laser.axis, hint)
 
 
 def fit_plane(X: np.ndarray, g: np.ndarray | None = None) -> tuple[np.ndarray, float]:
     """Least-squares plane n·x = c through points (N ≥ 3, 3), n unit; with `g` (per-point
     depth sensitivity, m/px) the residuals are weighted by 1/g² (pixel units)."""
+    X = np.ascontiguousarray(X, dtype=np.float64)
     return _fit_plane_w(X, np.ones(len(X)) if g is None else 1.0 / (g * g))
 
 
 def _fit_plane_w(X: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, float]:
     """`fit_plane` with the weights 1/g² given (the callers fit many subsets)."""
-    w = w / w.sum()
-    m = w @ X
-    D = X - m
-    _, v = np.linalg.eigh((D * w[:, None]).T @ D)
-    n = v[:, 0]
-    return n, float(n @ m)
+    n, c = rk.fit_plane_w(X, w)
+    return n, float(c)
 
 
 _RNG = threading.local()
@@ -325,13 +269,6 @@ def _seeded_rng(seed: int) -> np.random.Generator:
     return got[0]
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """np.cross of (N, 3) rows, the same arithmetic without its axis handling."""
-    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
-    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=1)
-
-
 def ransac_plane(X: np.ndarray, g: np.ndarray, tol_px: float, iters: int,
                  rng: np.random.Generator, max_score_points: int = 200,
                  w: np.ndarray | None = None) -> np.ndarray:
@@ -344,25 +281,8 @@ def ransac_plane(X: np.ndarray, g: np.ndarray, tol_px: float, iters: int,
     if w is None:
         w = 1.0 / (g * g)
     idx = rng.integers(0, n, size=(iters, 3))
-    a, b, c = X[idx[:, 0]], X[idx[:, 1]], X[idx[:, 2]]
-    nr = _cross(b - a, c - a)
-    ln = np.sqrt(nr[:, 0] * nr[:, 0] + nr[:, 1] * nr[:, 1] + nr[:, 2] * nr[:, 2])   # |nr|
-    ok = ln > 1e-12
-    if not ok.any():
-        return np.zeros(n, dtype=bool)
-    nr, a = nr[ok] / ln[ok, None], a[ok]
-    tol = tol_px * g
-    # score the hypotheses on an evenly strided subsample (the refit below uses all points)
-    sub = slice(None, None, max(1, n // max_score_points))
-    dist = np.abs(X[sub] @ nr.T - (nr * a).sum(1))           # (n_sub, H)
-    h = int(np.argmax(np.add.reduce(dist <= tol[sub, None], axis=0)))
-    best = np.abs(X @ nr[h] - nr[h] @ a[h]) <= tol
-    for _ in range(2):
-        if np.count_nonzero(best) < 3:
-            break
-        nn, cc = _fit_plane_w(X[best], w[best])
-        best = np.abs(X @ nn - cc) <= tol
-    return best
+    # the hypotheses are scored on an evenly strided subsample, the refits use all points
+    return rk.ransac_plane(X, g, w, float(tol_px), idx, max(1, n // max_score_points))
 
 
 @dataclass(slots=True)
@@ -383,65 +303,41 @@ class SurfaceFit:
     residual_px: float
     angle_deg: float
     step_m: float = 0.0
-
-
-def _project(K: np.ndarray, X: np.ndarray) -> np.ndarray:
-    q = X @ K.T
-    return q[:, :2] / q[:, 2:3]
-
-
-def _best_label(Xa: np.ndarray, ga: np.ndarray, plane: tuple[np.ndarray, float]
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """Per point, the ring label whose triangulation lies nearest to `plane` (px along the
-    ray), and that distance: the label-free reading of a crossing (at a step the rings on
-    one side are shifted by up to several ring spacings, so a crossing's rank on its ray is
-    not always its ring)."""
-    n, c = plane
-    r = np.abs(Xa @ n - c) / ga                      # (N, R); invalid labels have ga = inf
-    r[~np.isfinite(ga)] = np.inf
-    k = np.argmin(r, axis=1)
-    return k, r[np.arange(len(r)), k]
+    rings: np.ndarray | None = None     # the ring reading chosen for each point
+    upper: int = -1                     # step: the label of the upper plane (0, 1)
+    between: bool = False               # step: the first line is the one between the planes'
+                                        # points (no boundary midpoints): less certain
 
 
 def _fit_line_tls(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Total least-squares line through points (M, 2): their mean and the principal
+    direction of their 2×2 scatter (closed form)."""
     m = P.mean(axis=0)
-    _, _, vt = np.linalg.svd(P - m, full_matrices=False)
-    return m, vt[0] / np.linalg.norm(vt[0])
+    Q = P - m
+    sxx, syy, sxy = float(Q[:, 0] @ Q[:, 0]), float(Q[:, 1] @ Q[:, 1]), float(Q[:, 0] @ Q[:, 1])
+    th = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
+    return m, np.array([np.cos(th), np.sin(th)])
 
 
 def _ransac_line(P: np.ndarray, tol: float) -> np.ndarray:
     """Inlier mask of the line through two of the points with the most points within tol
     (all pairs: boundary points are few), refined by least squares."""
-    n = len(P)
-    i, j = np.triu_indices(n, 1)
-    d = P[j] - P[i]
-    ln = np.hypot(d[:, 0], d[:, 1])
-    ok = ln > 1e-9
-    i, d, ln = i[ok], d[ok], ln[ok]
-    if i.size == 0:
-        return np.ones(n, dtype=bool)
-    nx, ny = -d[:, 1] / ln, d[:, 0] / ln
-    dist = np.abs((P[None, :, 0] - P[i, 0, None]) * nx[:, None]
-                  + (P[None, :, 1] - P[i, 1, None]) * ny[:, None])
-    inl = dist <= tol
-    best = inl[int(np.argmax(inl.sum(axis=1) - dist.clip(0, tol).sum(axis=1) / (tol * n)))]
-    for _ in range(2):
-        if best.sum() < 2:
-            break
-        m, u = _fit_line_tls(P[best])
-        best = np.abs((P - m) @ np.array([-u[1], u[0]])) <= tol
-    return best
+    return rk.ransac_line(np.ascontiguousarray(P, dtype=np.float64), float(tol))
 
 
 def fit_surface(X: np.ndarray, g: np.ndarray, ring: np.ndarray, ray: np.ndarray,
                 uv: np.ndarray, K: np.ndarray, p: CreaseParams,
-                all_labels=None, trace: list[str] | None = None) -> SurfaceFit | None:
+                all_labels=None, trace: list[str] | None = None,
+                every_reading=None) -> SurfaceFit | None:
     """Flat (None), or two surfaces — a crease or a step — and the line between them.
     `X`, `g`: the points as labelled by rank (N, 3), their depth sensitivity (N,) (m/px);
     residuals are compared in pixels (|n·x − c| / g). `all_labels()`: a callable giving
-    every point triangulated with every ring label, (N, R, 3) and (N, R) (inf where
-    invalid) and the ring of each reading (N, R), asked for only when the
-    frame is not flat. `trace` receives why it stopped."""
+    every point triangulated with each of its plausible ring readings, (N, R', 3) and
+    (N, R') (inf where invalid) and the ring of each reading (N, R'), asked for only when
+    the frame is not flat. `every_reading()`: the same with every ring as a reading, asked
+    for when the two planes found first give no line: the second plane is then sought
+    parallel to the first (a step whose far side shows rings read by neither end of its
+    rays: `ring_kernels.parallel_offset`). `trace` receives why it stopped."""
     def stop(why: str) -> None:
         if trace is not None:
             trace.append(why)
@@ -450,48 +346,63 @@ def fit_surface(X: np.ndarray, g: np.ndarray, ring: np.ndarray, ray: np.ndarray,
     if n < 20:
         return stop("too few points")
     w = 1.0 / (g * g)                               # fit weights (pixel units)
-    nn, cc = _fit_plane_w(X, w)
-    if np.count_nonzero(np.abs(X @ nn - cc) <= p.plane_tol_px * g) / n >= p.flat_fraction:
+    nn, cc = rk.fit_plane_w(X, w)
+    if np.count_nonzero(rk.within(X, nn, cc, p.plane_tol_px * g)) / n >= p.flat_fraction:
         return stop("flat (least squares)")          # one plane explains it
     rng = _seeded_rng(p.seed)
     inl_a = ransac_plane(X, g, p.plane_tol_px, p.ransac_iters, rng, w=w)
     na = np.count_nonzero(inl_a)
     if na / n >= p.flat_fraction:
         return stop("flat (RANSAC)")
+    fit = None
     rest = np.flatnonzero(~inl_a)
     if len(rest) < 3 or na < 3:
-        return stop("no outliers")
-    inl_b = np.zeros(n, dtype=bool)
-    inl_b[rest[ransac_plane(X[rest], g[rest], p.plane_tol_px, p.ransac_iters, rng,
-                            w=w[rest])]] = True
-    if np.count_nonzero(inl_b) < 3:
-        return stop("plane too small")
-    pa, pb = _fit_plane_w(X[inl_a], w[inl_a]), _fit_plane_w(X[inl_b], w[inl_b])
-    Xa, ga, La = all_labels() if all_labels is not None else \
-        (X[:, None], g[:, None], ring[:, None])
-    idx = np.arange(n)
-    for _ in range(3):   # each point to the nearer plane with its best label, refit both
-        ka, da = _best_label(Xa, ga, pa)
-        kb, db = _best_label(Xa, ga, pb)
-        a = da <= db
-        none = np.minimum(da, db) > p.plane_tol_px
-        a &= ~none
-        b = ~a & ~none
-        if np.count_nonzero(a) < 3 or np.count_nonzero(b) < 3:
-            return stop("plane lost")
-        XA, gA = Xa[idx[a], ka[a]], ga[idx[a], ka[a]]
-        XB, gB = Xa[idx[b], kb[b]], ga[idx[b], kb[b]]
-        pa, pb = _fit_plane_w(XA, 1 / gA ** 2), _fit_plane_w(XB, 1 / gB ** 2)
-    labels = np.where(a, 0, np.where(b, 1, -1))
-    lab_ring = np.where(a, La[idx, ka], La[idx, kb])
-    frac = np.array([np.count_nonzero(a), np.count_nonzero(b)]) / n
+        stop("no outliers")
+    else:
+        inl_b = np.zeros(n, dtype=bool)
+        inl_b[rest[ransac_plane(X[rest], g[rest], p.plane_tol_px, p.ransac_iters, rng,
+                                w=w[rest])]] = True
+        if np.count_nonzero(inl_b) < 3:
+            stop("plane too small")
+        else:
+            pa, pb = _fit_plane_w(X[inl_a], w[inl_a]), _fit_plane_w(X[inl_b], w[inl_b])
+            Xa, ga, La = all_labels() if all_labels is not None else \
+                (X[:, None], g[:, None], ring[:, None])
+            fit = _two_plane_fit(pa, pb, Xa, ga, La, ray, uv, K, p, stop, trace)
+    if fit is None and every_reading is not None and na >= 3:
+        pa = _fit_plane_w(X[inl_a], w[inl_a])
+        Xe, ge, Le = every_reading()
+        delta, support = rk.parallel_offset(Xe, ge, pa[0], pa[1], float(p.plane_tol_px),
+                                            float(p.min_step_m))
+        if support < p.min_side_points:
+            return stop("no parallel plane")
+        stop(f"parallel plane {delta * 1e3:.2f} mm ({support} points)")
+        fit = _two_plane_fit(pa, (pa[0], pa[1] + float(delta)), Xe, ge, Le, ray, uv, K, p,
+                             stop, trace)
+    return fit
+
+
+def _two_plane_fit(pa, pb, Xa, ga, La, ray, uv, K, p: CreaseParams, stop, trace
+                   ) -> SurfaceFit | None:
+    """From the planes pa, pb: each point to the nearer with its best reading (three
+    rounds, both refitted), the side checks, then the crease or step line."""
+    n = len(uv)
+    ok, a, b, ka, kb, na_, ca_, nb_, cb_ = rk.two_planes(
+        np.ascontiguousarray(Xa), np.ascontiguousarray(ga), pa[0], float(pa[1]), pb[0],
+        float(pb[1]), float(p.plane_tol_px), 3)
+    if not ok:
+        return stop("plane lost")
+    pa, pb = (na_, float(ca_)), (nb_, float(cb_))
+    # the labels, the ring read and the point in space of each crossing, with the readings
+    # chosen, and the planes' shares
+    labels, lab_ring, P3, n_a, n_b, rings_a, rings_b = rk.plane_labels(
+        a, b, ka, kb, np.ascontiguousarray(La), np.ascontiguousarray(Xa))
+    frac = np.array([n_a, n_b]) / n
     if frac.min() < p.min_side_fraction or frac.sum() < p.two_plane_fraction or \
-            min(np.count_nonzero(a), np.count_nonzero(b)) < p.min_side_points:
+            min(n_a, n_b) < p.min_side_points:
         return stop(f"side fraction {frac.round(2)}")
-    if min(np.count_nonzero(np.bincount(lab_ring[s])) for s in (a, b)) < p.min_rings:
+    if min(rings_a, rings_b) < p.min_rings:
         return stop("rings per plane")
-    # the points in space, with the labels chosen
-    P3 = np.where(a[:, None], Xa[idx, ka], Xa[idx, kb])
     ang = float(np.degrees(np.arccos(min(1.0, abs(float(pa[0] @ pb[0]))))))
     fit = None
     if ang >= p.min_angle_deg:
@@ -504,54 +415,31 @@ def fit_surface(X: np.ndarray, g: np.ndarray, ring: np.ndarray, ray: np.ndarray,
 def _separated(side: np.ndarray, labels: np.ndarray, p: CreaseParams) -> bool:
     """Does the image line (signed distances `side`) separate the two planes' points?
     (Points within clip_px of the line fit both planes: they do not count.)"""
-    far = np.abs(side) > p.clip_px
-    sa, sb = side[(labels == 0) & far], side[(labels == 1) & far]
-    if len(sa) < 3 or len(sb) < 3:
-        return False
-    ma = np.median(sa)
-    if ma * np.median(sb) >= 0:
-        return False
-    sgn = np.sign(ma)
-    return bool((np.sign(sa) == sgn).mean() >= 0.9 and (np.sign(sb) == -sgn).mean() >= 0.9)
+    return bool(rk.separated(side, labels, float(p.clip_px)))
 
 
 def _boundary(labels: np.ndarray, ray: np.ndarray, ring: np.ndarray, uv: np.ndarray):
     """Midpoints of consecutive crossings on one ray that change plane."""
-    order = np.lexsort((np.hypot(*(uv - uv.mean(0)).T), ray))
-    lo, hi = order[:-1], order[1:]
-    chg = (ray[lo] == ray[hi]) & (labels[lo] >= 0) & (labels[hi] >= 0) & \
-          (labels[lo] != labels[hi])
-    return (uv[lo[chg]] + uv[hi[chg]]) / 2
+    return rk.boundary(labels, ray, uv)[0]
 
 
 def _segment(q0: np.ndarray, dir_px: np.ndarray, uv: np.ndarray, side: np.ndarray,
              p: CreaseParams) -> tuple[np.ndarray, np.ndarray]:
-    near = np.abs(side) <= p.clip_px
-    t = (uv[near] if near.sum() >= 2 else uv) @ dir_px - q0 @ dir_px
-    return q0 + t.min() * dir_px, q0 + t.max() * dir_px
+    return rk.segment(np.asarray(q0, dtype=np.float64), np.asarray(dir_px, dtype=np.float64),
+                      np.ascontiguousarray(uv), np.ascontiguousarray(side), float(p.clip_px))
 
 
 def _crease_line(pa, pb, P3, labels, ray, ring, uv, K, p, ang, trace) -> SurfaceFit | None:
-    """The planes' intersection, projected, if it separates their points in the image."""
-    u = _cross(pa[0][None], pb[0][None])[0]
-    u /= np.linalg.norm(u)
-    m = P3[labels >= 0].mean(axis=0)
-    x0 = np.linalg.solve(np.stack([pa[0], pb[0], u]), np.array([pa[1], pb[1], u @ m]))
-    if x0[2] <= 0 or (x0 - 0.01 * u)[2] <= 0 or (x0 + 0.01 * u)[2] <= 0:
+    """The planes' intersection, projected, if it separates their points in the image
+    (`ring_kernels.crease_line`)."""
+    status, x0, u, p1, p2, resid = rk.crease_line(
+        pa[0], float(pa[1]), pb[0], float(pb[1]), P3, labels, ray,
+        np.ascontiguousarray(uv), np.asarray(K, dtype=np.float64), float(p.clip_px))
+    if status == 2 and trace is not None:
+        trace.append("crease: not separated")
+    if status:
         return None
-    q = _project(K, np.stack([x0 - 0.01 * u, x0 + 0.01 * u]))
-    dir_px = q[1] - q[0]
-    dir_px /= np.linalg.norm(dir_px)
-    nrm_px = np.array([-dir_px[1], dir_px[0]])
-    side = (uv - q[0]) @ nrm_px
-    if not _separated(side, labels, p):
-        if trace is not None:
-            trace.append("crease: not separated")
-        return None
-    bpts = _boundary(labels, ray, ring, uv)
-    resid = float(np.sqrt(np.mean(((bpts - q[0]) @ nrm_px) ** 2))) if len(bpts) else np.nan
-    p1, p2 = _segment(q[0], dir_px, uv, side, p)
-    return SurfaceFit("crease", (pa, pb), labels, x0, u, p1, p2, resid, ang)
+    return SurfaceFit("crease", (pa, pb), labels, x0, u, p1, p2, float(resid), ang)
 
 
 def _step_line(pa, pb, P3, labels, ray, ring, uv, K, p, ang, trace) -> SurfaceFit | None:
@@ -562,35 +450,74 @@ def _step_line(pa, pb, P3, labels, ray, ring, uv, K, p, ang, trace) -> SurfaceFi
             trace.append(why)
 
     bpts = _boundary(labels, ray, ring, uv)
-    if len(bpts) < p.min_boundary_points:
-        return stop("step: too few boundary points")
-    inl = _ransac_line(bpts, p.boundary_tol_px)
-    if inl.sum() < p.min_boundary_points:
-        return stop("step: no boundary line")
-    m, d = _fit_line_tls(bpts[inl])
-    if d[0] < 0 or (d[0] == 0 and d[1] < 0):
-        d = -d
+    m = d = None
+    between = False
+    why = "step: too few boundary points"
+    if len(bpts) >= p.min_boundary_points:
+        inl = _ransac_line(bpts, p.boundary_tol_px)
+        why = "step: no boundary line"
+        if inl.sum() >= p.min_boundary_points:
+            m, d = _fit_line_tls(bpts[inl])
+            if d[0] < 0 or (d[0] == 0 and d[1] < 0):
+                d = -d
+            if not _separated((uv - m) @ np.array([-d[1], d[0]]), labels, p):
+                m, why = None, "step: not separated"
+    if m is None:
+        # the line between the two planes' points instead (few rays pass from one plane to
+        # the next with both crossings read: a line near the pattern's edge, a ring lost
+        # in the face's shadow); the arc ends (CreaseFinder._refine_step) then place it
+        stop(why)
+        ok, m, d = rk.separating_line(uv, labels, 12)
+        between = True
+        if not ok:
+            return stop("step: no separating line")
+        if d[0] < 0 or (d[0] == 0 and d[1] < 0):
+            d = -d
+        inl = np.abs((bpts - m) @ np.array([-d[1], d[0]])) <= 2 * p.boundary_tol_px
+        if not _separated((uv - m) @ np.array([-d[1], d[0]]), labels, p):
+            return stop("step: not separated (separating line)")
     nrm_px = np.array([-d[1], d[0]])
     side = (uv - m) @ nrm_px
-    if not _separated(side, labels, p):
-        return stop("step: not separated")
     # step height: the planes' depth difference at the line's middle (camera ray there)
-    ray_m = np.linalg.solve(K, np.array([m[0], m[1], 1.0]))
+    ray_m = _pixel_ray(K, m[0], m[1])
     za = pa[1] / float(pa[0] @ ray_m)
     zb = pb[1] / float(pb[0] @ ray_m)
     if abs(za - zb) * float(np.linalg.norm(ray_m)) < p.min_step_m:
         return stop("step: too low")
     up = pa if za < zb else pb
-    s = min(za, zb)
-    x0 = s * ray_m
-    q2 = np.array([m[0] + d[0], m[1] + d[1], 1.0])
-    r2 = np.linalg.solve(K, q2)
-    x1 = r2 * (up[1] / float(up[0] @ r2))
-    u3 = (x1 - x0) / np.linalg.norm(x1 - x0)
+    x0, u3 = _line_on_plane(K, up, m, d)
     p1, p2 = _segment(m, d, uv, side, p)
-    resid = float(np.sqrt(np.mean(((bpts[inl] - m) @ nrm_px) ** 2)))
+    resid = float(np.sqrt(np.mean(((bpts[inl] - m) @ nrm_px) ** 2))) if inl.any() else 0.0
     return SurfaceFit("step", (pa, pb), labels, x0, u3, p1, p2, resid, ang,
-                      step_m=float(zb - za))
+                      step_m=float(zb - za), rings=ring, upper=0 if za < zb else 1,
+                      between=between)
+
+
+def _background(img: np.ndarray) -> float:
+    """The median grey level of a mono8 image, from every 8th pixel of every 8th row (a
+    level for the ring-end test, not a measurement)."""
+    cum = np.cumsum(np.bincount(img[::8, ::8].ravel(), minlength=256))
+    return float(np.searchsorted(cum, 0.5 * cum[-1]))
+
+
+def _pixel_ray(K: np.ndarray, u: float, v: float) -> np.ndarray:
+    """K⁻¹(u, v, 1): by back-substitution for a camera matrix (upper triangular, K₂₂ = 1),
+    else a solve."""
+    if K[1, 0] == 0.0 and K[2, 0] == 0.0 and K[2, 1] == 0.0 and K[2, 2] == 1.0:
+        y = (float(v) - K[1, 2]) / K[1, 1]
+        return np.array([(float(u) - K[0, 1] * y - K[0, 2]) / K[0, 0], y, 1.0])
+    return np.linalg.solve(K, np.array([u, v, 1.0]))
+
+
+def _line_on_plane(K: np.ndarray, plane: tuple[np.ndarray, float], m: np.ndarray,
+                   d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The 3-D line on `plane` that projects to the image line through m along d: a point
+    (at m) and the unit direction."""
+    r1 = _pixel_ray(K, m[0], m[1])
+    r2 = _pixel_ray(K, m[0] + d[0], m[1] + d[1])
+    x0 = r1 * (plane[1] / float(plane[0] @ r1))
+    x1 = r2 * (plane[1] / float(plane[0] @ r2))
+    return x0, (x1 - x0) / np.linalg.norm(x1 - x0)
 
 
 class CreaseFinder:
@@ -600,21 +527,24 @@ class CreaseFinder:
     def __init__(self, laser: RingLaserCalibration, params: CreaseParams | None = None) -> None:
         self.laser = laser
         self.params = params or CreaseParams()
+        self._cos2 = np.cos(laser.half_angles_rad) ** 2
+        self._K_inv: tuple[np.ndarray, np.ndarray] | None = None
+        rk.warm_up()
+
+    def _Kinv(self, K: np.ndarray) -> np.ndarray:
+        """K⁻¹, kept while K does not change."""
+        if self._K_inv is None or not np.array_equal(self._K_inv[0], K):
+            self._K_inv = (K.copy(), np.linalg.inv(K))
+        return self._K_inv[1]
 
     def _triangulate(self, K, cr: Crossings, ring: np.ndarray, s0: float
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Points (N, 3), depth sensitivity g (N,) and validity of crossings `cr` read as
         rings `ring`: g from the crossing moved ±0.5 px along its ray."""
-        r = cr.uv - cr.centre
-        r /= np.maximum(np.sqrt(r[:, :1] * r[:, :1] + r[:, 1:] * r[:, 1:]), 1e-9)  # unit
-        n = len(cr.uv)
-        XX, okk = triangulate(K, np.concatenate([cr.uv, cr.uv + 0.5 * r, cr.uv - 0.5 * r]),
-                              np.tile(ring, 3), self.laser, s0)
-        X, Xp, Xm = XX[:n], XX[n:2 * n], XX[2 * n:]
-        e = Xp - Xm
-        g = np.sqrt(e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1] + e[:, 2] * e[:, 2])
-        ok = okk[:n] & okk[n:2 * n] & okk[2 * n:] & (g <= self.params.max_sensitivity_m_px)
-        return X, g, ok
+        c2 = self._cos2[ring]
+        return rk.triangulate_g(self._Kinv(K), np.ascontiguousarray(cr.uv), cr.centre, c2,
+                                self.laser.offset_m, self.laser.axis, float(s0),
+                                float(self.params.max_sensitivity_m_px))
 
     def points(self, smooth: np.ndarray, binary: np.ndarray, K: np.ndarray,
                contours: tuple | None = None
@@ -632,27 +562,36 @@ class CreaseFinder:
                             contours)
         if cr is None:
             return None
-        s0 = axis_depth_hint(K, cr.centre, self.laser)
+        s0 = axis_depth_hint(K, cr.centre, self.laser, self._Kinv(K))
         X, g, ok = self._triangulate(K, cr, cr.ring, s0)
         return X[ok], g[ok], cr.take(ok), s0
 
-    def all_labels(self, K: np.ndarray, cr: Crossings, s0: float
-                   ) -> tuple[np.ndarray, np.ndarray]:
+    def all_labels(self, K: np.ndarray, cr: Crossings, s0: float,
+                   X0: np.ndarray | None = None, g0: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Each crossing triangulated with each of its plausible ring readings: its label,
         its rank counted from the ray's inner end and counted from the outer end (a ray
         that crosses a step once starts on one surface's innermost ring and ends on the
         other's outermost; between them a ring may be doubled, hidden by the face's shadow
         or missing). (N, 3, 3) points, (N, 3) g (inf where a reading is invalid) and
-        the readings (N, 3)."""
-        R = len(self.laser.half_angles_rad)
-        n = len(cr.uv)
-        cand = np.stack([cr.ring, cr.rank, cr.rank + R - cr.count], axis=1)   # (N, 3)
-        okc = (cand >= 0) & (cand < R)
-        lab = np.clip(cand, 0, R - 1).ravel()
-        rep = Crossings(np.repeat(cr.uv, 3, axis=0), lab, np.repeat(cr.ray, 3), cr.centre)
-        X, g, ok = self._triangulate(K, rep, lab, s0)
-        g = np.where(ok & okc.ravel(), g, np.inf)
-        return X.reshape(n, 3, 3), g.reshape(n, 3), np.clip(cand, 0, R - 1)
+        the readings (N, 3). X0, g0: the crossings already triangulated with their labels
+        (valid ones), if the caller has them."""
+        if X0 is None or g0 is None:
+            X0, g0, ok = self._triangulate(K, cr, cr.ring, s0)
+            g0 = np.where(ok, g0, np.inf)
+        return rk.all_readings(self._Kinv(K), np.ascontiguousarray(cr.uv), cr.centre,
+                               self._cos2, cr.ring, cr.rank, cr.count, X0, g0,
+                               self.laser.offset_m, self.laser.axis, float(s0),
+                               float(self.params.max_sensitivity_m_px))
+
+    def every_reading(self, K: np.ndarray, cr: Crossings, s0: float, X0: np.ndarray,
+                      g0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Each crossing triangulated as every ring (X0, g0: with its label, valid):
+        (N, R, 3), (N, R) (inf: invalid) and the readings (N, R)."""
+        return rk.every_reading(self._Kinv(K), np.ascontiguousarray(cr.uv), cr.centre,
+                                self._cos2, cr.ring, X0, g0, self.laser.offset_m,
+                                self.laser.axis, float(s0),
+                                float(self.params.max_sensitivity_m_px))
 
     def find(self, smooth: np.ndarray, binary: np.ndarray, K: np.ndarray,
              trace: list[str] | None = None, contours: tuple | None = None
@@ -669,5 +608,57 @@ class CreaseFinder:
                 trace.append("no complete ray")
             return None
         X, g, cr, s0 = got
-        return fit_surface(X, g, cr.ring, cr.ray, cr.uv, K, self.params,
-                           lambda: self.all_labels(K, cr, s0), trace)
+        fit = fit_surface(X, g, cr.ring, cr.ray, cr.uv, K, self.params,
+                          lambda: self.all_labels(K, cr, s0, X, g), trace,
+                          lambda: self.every_reading(K, cr, s0, X, g))
+        if fit is not None and fit.kind == "step" and self.params.refine_step:
+            self._refine_step(fit, smooth, cr, K, trace)
+        return fit
+
+    def _refine_step(self, fit: SurfaceFit, smooth: np.ndarray, cr: Crossings, K: np.ndarray,
+                     trace: list[str] | None) -> None:
+        """Move a step line onto the upper plane's ring ends (vfd_hal/fusion/step_edge.py):
+        a line through ≥ 4 of them (or 3 spread over ≥ 3 ring spacings; RANSAC within
+        `edge_tol_px`, least squares) within 15° of the first line (30° with ≥ 6) replaces
+        it; else the first line stays."""
+        from vfd_hal.fusion.step_edge import upper_ring_ends
+
+        p = self.params
+        d0 = fit.p2 - fit.p1
+        d0 = d0 / np.linalg.norm(d0)
+        m0 = (fit.p1 + fit.p2) / 2
+        side = (cr.uv[fit.labels == fit.upper] - m0) @ np.array([-d0[1], d0[0]])
+        # the line between the planes' points may lie anywhere in the gap between them:
+        # search twice as far from it
+        search = p.edge_search_px * (2.0 if fit.between else 1.0)
+        ends = upper_ring_ends(smooth, K, self.laser.offset_m, self.laser.axis,
+                               self.laser.half_angles_rad, fit.planes[fit.upper], m0, d0,
+                               float(np.sign(np.median(side))), search + 2.0, search,
+                               p.threshold, _background(smooth))
+        why = f"step: {len(ends)} arc ends"
+        if len(ends) >= 3:
+            inl = _ransac_line(ends, p.edge_tol_px)
+            # ≥ 4 ends on one line, or 3 spread over ≥ 3 ring spacings (chance does not
+            # put three stripe ends that far apart within a pixel of one line)
+            q = ends[inl]
+            spread = float(np.ptp(q @ d0)) if len(q) else 0.0
+            enough = inl.sum() >= 4 or (inl.sum() == 3 and spread >= 3.0 * p.edge_search_px)
+            if enough:
+                m, d = _fit_line_tls(ends[inl])
+                if d[0] < 0 or (d[0] == 0 and d[1] < 0):
+                    d = -d
+                # the first line's direction is poor where few rays pass from one plane
+                # to the other: more ends may turn it further
+                turn = 15.0 if inl.sum() < 6 else 30.0
+                if abs(float(d @ d0)) >= np.cos(np.deg2rad(turn)):
+                    nrm = np.array([-d[1], d[0]])
+                    side = (cr.uv - m) @ nrm
+                    fit.p1, fit.p2 = _segment(m, d, cr.uv, side, p)
+                    fit.residual_px = float(np.sqrt(np.mean(((ends[inl] - m) @ nrm) ** 2)))
+                    up = fit.planes[fit.upper]
+                    fit.line_point, fit.line_dir = _line_on_plane(K, up, m, d)
+                    why += f", {int(inl.sum())} on the edge line"
+                else:
+                    why += ", their line is off the first one"
+        if trace is not None:
+            trace.append(why)
