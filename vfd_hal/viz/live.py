@@ -323,6 +323,11 @@ class LiveView:
             if self._K is not None and self._light.K is None:
                 self._light.set_camera(self._K)
             result = self._light.detect(frame.data)
+            if not result.polylines:
+                # the surface stage decided the frame without the rings' poly-lines: draw
+                # them anyway (steps 1–4 only; the view shows what the light path saw)
+                result.polylines, result.interest_points, result.interest_theta = \
+                    self._light.polylines(frame.data)
         stamp_s = stamp * 1e-9
         lines = [m for m in list(self._lines) if m.header.stamp <= stamp_s + 1e-7]
         line = lines[-1] if lines else None
