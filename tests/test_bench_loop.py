@@ -66,8 +66,11 @@ def test_latency_counts_and_ratios(doc: dict, mode: str) -> None:
     for part in (base, glr):
         assert part["sent"] == SAMPLES
         assert part["received"] + part["lost"] == part["sent"]
-        assert part["lost"] == 0  # congestion control BLOCK on loopback: nothing dropped
         _ordered(part)
+    assert base["lost"] == 0  # the bare echo's publisher blocks on congestion: nothing dropped
+    # the cell's wall-clock publishers drop on congestion (a stalled peer must not freeze the
+    # sensor loop): a few samples may go on a loaded machine, reported, never silently
+    assert glr["lost"] <= 0.02 * SAMPLES
     # steps at 200 and 400: each 6 N step (3× the detectable size) gives one event
     assert ev["jumps_injected"] == 2
     assert ev["events"] == 2
