@@ -313,6 +313,51 @@ def test_controller_watchdog_brakes_when_the_sender_stops():
             arm.close()
 
 
+class _TimesOutOnce:
+    """The emulator's socket, whose next receive times out although a packet is queued (the
+    moment between a receive's timeout and the thread's next look at the clock)."""
+
+    def __init__(self, sock):
+        self._sock, self.pending = sock, True
+
+    def recvmsg(self, *a):
+        if self.pending:
+            self.pending = False
+            raise TimeoutError
+        return self._sock.recvmsg(*a)
+
+    def __getattr__(self, name):
+        return getattr(self._sock, name)
+
+
+def test_a_stalled_emulator_judges_a_queued_command_by_its_arrival():
+    """The emulator's thread stalls 50 ms (5 watchdog periods) right after a receive timed
+    out, while the host's next command is already queued: no communication alarm, since the
+    command arrived within the watchdog (a real controller is not stalled by our machine)."""
+    emu = PA10Emulator(watchdog_s=0.010)  # not started: this test steps it by hand
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        emu.sock.settimeout(1.0)
+        tx.sendto(P.encode(P.START, 1), emu.address)
+        emu._step()
+        tx.sendto(P.motion_command(2, np.zeros(7)), emu.address)
+        emu._step()
+        assert emu.model.control and not emu.model.alarm
+        tx.sendto(P.motion_command(3, np.zeros(7)), emu.address)  # arrives now, queued
+        time.sleep(0.002)
+        real_now = emu.now
+        emu.now = lambda: real_now() + 0.050  # the thread got the CPU back 50 ms later
+        emu.sock = _TimesOutOnce(emu.sock)
+        emu._step()                           # the timed-out receive
+        assert not emu.model.alarm and emu.model.control
+        emu.now = real_now
+        emu._step()                           # the queued command, stamped by the kernel
+        assert not emu.model.alarm and emu.model.control and emu.model.packets == 3
+    finally:
+        tx.close()
+        emu.sock.close()
+
+
 def test_joint_limit_alarm_faults_and_recovers():
     q0 = READY_Q.copy()
     q0[6] = PA10.upper[6] - 0.002

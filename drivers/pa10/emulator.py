@@ -34,6 +34,7 @@ Torques are reported as 0: the emulator has no dynamics.
 
 from __future__ import annotations
 
+import select
 import socket
 import struct
 import time
@@ -214,8 +215,14 @@ class PA10Emulator(ThreadedEmulator):
         try:
             raw, anc, _flags, addr = self.sock.recvmsg(4096, 64)
         except TimeoutError:
+            now = self.now()
+            # this thread may have lost the CPU between the timed-out receive and `now`: a
+            # packet that came in meanwhile is judged by its own arrival time on the next
+            # step, never by a `now` taken after it (a stalled emulator is no silent host)
+            if select.select([self.sock], [], [], 0.0)[0]:
+                return
             with self._lock:
-                self.model.advance(self.now())
+                self.model.advance(now)
             return
         except OSError:
             if self._stop.is_set():
