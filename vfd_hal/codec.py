@@ -240,6 +240,40 @@ def _dec_stamped(payload, n: int) -> tuple[Header, tuple] | None:
         return None
 
 
+@lru_cache(maxsize=128)
+def _glr_layout(frame_len: int, n: int) -> struct.Struct:
+    """GlrSample with `n` ≥ 1 jump components: header as above, glr, jump_time, the count,
+    4 bytes to align the doubles, the jump, alarm, 7 bytes to align the threshold."""
+    pad = -(12 + frame_len + 1) % 8
+    return struct.Struct(f"<4siII{frame_len}sx{pad}x2dI4x{n}dB7xd")
+
+
+def _dec_glr_fast(payload) -> GlrSample | None:
+    """A well-formed GlrSample with a non-empty jump in one unpack, or None (then the
+    generic reader decodes it or says what is wrong)."""
+    try:
+        if payload[:2] != ENCAPSULATION[:2]:
+            return None
+        (length,) = _U32.unpack_from(payload, 12)
+        if not 0 < length <= len(payload):
+            return None
+        at = 4 + 12 + length + (-(12 + length) % 8) + 16  # the count
+        (n,) = _U32.unpack_from(payload, at)
+        if not 0 < n <= (len(payload) - at) // 8:
+            return None
+        st = _glr_layout(length - 1, n)
+        if not 0 <= len(payload) - st.size < 8 or payload[15 + length] != 0:
+            return None
+        _, sec, nsec, _, frame, glr, jump_time, _, *rest = st.unpack_from(payload)
+        alarm, threshold = rest[n], rest[n + 1]
+        if nsec >= 1_000_000_000 or alarm > 1:
+            return None
+        return GlrSample(glr, jump_time, np.array(rest[:n]), alarm == 1, threshold,
+                         Header(stamp=sec + nsec / 1e9, frame_id=frame.decode("utf-8")))
+    except (struct.error, IndexError, UnicodeDecodeError):
+        return None
+
+
 def _enc_wrench(m: Wrench) -> bytes:
     return _enc_stamped(m.header, m.force.tolist() + m.torque.tolist())
 
@@ -325,6 +359,13 @@ def _enc_tick(m: ClockTick) -> bytes:
 
 
 def _enc_glr(m: GlrSample) -> bytes:
+    n = len(m.jump)
+    if n:  # the detector's 1 kHz output: one struct call (same bytes as below, tested)
+        sec, nsec = _stamp_parts(m.header)
+        frame = m.header.frame_id.encode("utf-8")
+        return _glr_layout(len(frame), n).pack(
+            ENCAPSULATION, sec, nsec, len(frame) + 1, frame, m.glr, m.jump_time, n, *m.jump,
+            1 if m.alarm else 0, m.threshold)
     w = _Writer()
     w.header(m.header)
     w.f64(m.glr)
@@ -705,6 +746,10 @@ def decode(msg_type: type | str, payload: bytes | bytearray | memoryview) -> Any
         got = _dec_stamped(payload, fast[0])
         if got is not None:
             return fast[1](*got)
+    elif cls is GlrSample:
+        glr = _dec_glr_fast(payload)
+        if glr is not None:
+            return glr
     name, dec = _DECODERS[cls]
     try:
         r = _Reader(payload, name)
