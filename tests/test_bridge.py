@@ -270,3 +270,34 @@ def test_the_bridge_joins_no_multicast_group(tmp_path):
     finally:
         bridge.close()
         session.close()
+
+
+def test_a_closing_bridge_writes_nothing_more_to_dds():
+    """Once close() has begun, samples still queued in zenoh are dropped rather than written:
+    a reliable DDS write to a reader that went away blocks up to its max_blocking_time, and
+    undeclaring the subscription waits for the callback (Ctrl-C hung 60 s on a loaded
+    machine with a backlog)."""
+    import threading
+
+    from vfd_hal.bridge.ros2 import Ros2Bridge
+    from vfd_hal.types import Header, Wrench
+
+    class _Sample:
+        key_expr = "vfd/cell1/ft/wrench"
+        encoding = f"application/cdr;{codec.type_name(Wrench)}"
+        payload = type("P", (), {"to_bytes": staticmethod(
+            lambda: codec.encode(Wrench(np.zeros(3), np.zeros(3), Header(1.0))))})
+
+    writes: list = []
+    b = Ros2Bridge.__new__(Ros2Bridge)
+    b.estop_key, b._latest_stamp, b.errors = "vfd/cell1/estop", 0.0, 0
+    b.forwarded = __import__("collections").Counter()
+    dds_type = type("WrenchStamped", (), {})
+    b._writer = lambda k, t: (type("W", (), {"write": lambda self, s: writes.append(s)})(),
+                              dds_type)
+    b._stop = threading.Event()
+    b._on_sample(_Sample())
+    assert len(writes) == 1 and b.errors == 0  # the fake is sound: a running bridge writes
+    b._stop.set()
+    b._on_sample(_Sample())
+    assert len(writes) == 1

@@ -162,6 +162,10 @@ class Ros2Bridge:
 
     # -- zenoh → DDS -----------------------------------------------------------------------
     def _on_sample(self, sample) -> None:
+        if self._stop.is_set():
+            # closing: a backlog queued behind a DDS reader that went away would block each
+            # reliable write up to its max_blocking_time, and undeclaring waits for it
+            return
         try:
             k = str(sample.key_expr)
             if any(s in k for s in SKIP_KEYS) or k == self.estop_key:

@@ -5,6 +5,7 @@ docs/ros2.md."""
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import sys
 import time
 
@@ -68,9 +69,12 @@ def run(args) -> int:
         except KeyboardInterrupt:
             pass
     finally:
+        # a shutdown that hangs says where (every thread's stack on stderr after 20 s)
+        faulthandler.dump_traceback_later(20.0)
         if bridge is not None:
             bridge.close()
         session.close()
+        faulthandler.cancel_dump_traceback_later()
     n = sum(bridge.forwarded.values()) if bridge is not None else 0
     print(f"bridge ros2: {n} messages on {len(bridge.forwarded)} topics, "
           f"{bridge.estops} e-stop(s) forwarded", file=sys.stderr)
