@@ -1,5 +1,5 @@
 # Hardware in the loop at the devices' real timing: the real drivers (their real protocols)
-# against device emulators that start with the run (`emulate: true`), one process per node
+# against device emulators that start with the run (`emulator: {...}`), one process per node
 # under the supervisor (clock: wall). The PA-10 emulator runs in a process of its own with
 # the controller's real 10 ms watchdog and 2 ms cycle and integrates the commanded joint
 # speeds; the ATI Net CAN emulator (python-can virtual bus, in the F/T node's process)
@@ -16,8 +16,8 @@ devices:
     backend: pa10
     rate_hz: 500
     timeout_ms: 100
-    params: {link: "udp://127.0.0.1:0", emulate: true, emulate_process: true,
-             emulate_watchdog_s: 0.010, timeout_s: 0.05, command_timeout_s: 0.1}
+    params: {link: "udp://127.0.0.1:0", emulator: {process: true, watchdog_s: 0.010},
+             timeout_s: 0.05, command_timeout_s: 0.1}
     # the arm's process (and the emulator it starts) preempts the rest: SCHED_FIFO where
     # permitted (root, CAP_SYS_NICE or an rtprio limit), reported where not
     realtime: {priority: 80}
@@ -27,7 +27,7 @@ devices:
     timeout_ms: 250
     # the emulator is a Python thread of this process that computes the scenario's contact
     # wrench for every request: a real sensor answers within 1 ms, this one may need more
-    params: {interface: virtual, channel: vfd-hil, emulate: true, emulator_source: shared,
+    params: {interface: virtual, channel: vfd-hil, emulator: {source: shared},
              timeout_s: 0.2}
 
   camera:

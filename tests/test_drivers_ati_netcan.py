@@ -267,7 +267,7 @@ def test_old_firmware_needs_configured_units(channel):
 def test_driver_reads_the_emulated_wrench(channel):
     wrench = np.array([12.5, -4.0, 30.0, 0.8, -0.3, 0.05])
     with vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel,
-                             emulate=True, timeout_s=T_OK, emulator_wrench=wrench) as ft:
+                             emulator={"wrench": wrench}, timeout_s=T_OK) as ft:
         assert ft.state is State.ACTIVE
         assert ft.serial == "FT27182" and ft.firmware == (3, 8, 1)
         assert (ft.force_unit, ft.torque_unit) == ("N", "N-mm")
@@ -297,7 +297,7 @@ def test_emulator_in_other_units_still_reads_si(channel, units):
 def test_tare_removes_gauge_offset(channel):
     target = np.array([10.0, 0.0, -20.0, 0.0, 0.5, 0.0])
     with vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel,
-                             emulate=True, timeout_s=T_OK) as ft:
+                             emulator={}, timeout_s=T_OK) as ft:
         emu = ft.emulator
         emu.gauge_offset = np.array([800.0, -650.0, 1200.0, 300.0, -900.0, 50.0])
         emu.set_wrench(target)
@@ -340,11 +340,11 @@ def test_calibration_index_refused(channel):
 def test_shared_wrench_source(channel):
     ctx = DeviceContext(shared={"ft.wrench_source": lambda: [1.0, 2.0, 3.0, 0.0, 0.0, 0.0]})
     with vfd_hal.open_device("ft", "ati-netcan", context=ctx, interface="virtual",
-                             channel=channel, emulate=True, timeout_s=T_OK,
-                             emulator_source="shared") as ft:
+                             channel=channel, emulator={"source": "shared"},
+                             timeout_s=T_OK) as ft:
         np.testing.assert_allclose(ft.read().force, [1.0, 2.0, 3.0], atol=F_TOL)
     ft2 = vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel + "b",
-                              emulate=True, timeout_s=T_OK, emulator_source="shared")
+                              emulator={"source": "shared"}, timeout_s=T_OK)
     with pytest.raises(DeviceFault, match="context.shared\\['ft.wrench_source'\\]"):
         ft2.configure()
     ft2.close()
@@ -357,8 +357,8 @@ def test_flood_on_the_sensor_ids_neither_breaks_reads_nor_recover(channel):
     attacker = open_can_bus("virtual", channel)
     try:
         with vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel,
-                                 emulate=True, timeout_s=T_OK,
-                                 emulator_wrench=(5.0, 0, 0, 0, 0, 0)) as ft:
+                                 emulator={"wrench": (5.0, 0, 0, 0, 0, 0)},
+                                 timeout_s=T_OK) as ft:
             junk = can.Message(arbitration_id=0x001, data=bytes(6), is_extended_id=False)
             for _ in range(5000):
                 attacker.send(junk)
@@ -376,7 +376,7 @@ def test_flood_on_the_sensor_ids_neither_breaks_reads_nor_recover(channel):
 
 def test_critical_status_bits_become_fault_with_names(channel):
     with vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel,
-                             emulate=True, timeout_s=T_OK) as ft:
+                             emulator={}, timeout_s=T_OK) as ft:
         ft.emulator.set_status((1 << 5) | (1 << 11) | (1 << 15))
         with pytest.raises(DeviceFault) as info:
             ft.read()
@@ -389,8 +389,8 @@ def test_critical_status_bits_become_fault_with_names(channel):
 
 def test_non_critical_status_is_a_warning(channel, caplog):
     with vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel,
-                             emulate=True, timeout_s=T_OK,
-                             emulator_wrench=(0, 0, 7.0, 0, 0, 0)) as ft:
+                             emulator={"wrench": (0, 0, 7.0, 0, 0, 0)},
+                             timeout_s=T_OK) as ft:
         ft.emulator.set_status(1 << 14)
         assert abs(ft.read().force[2] - 7.0) <= F_TOL
         assert ft.status_warnings == ["CAN_BUS_ERROR"] and ft.state is State.ACTIVE
@@ -399,7 +399,7 @@ def test_non_critical_status_is_a_warning(channel, caplog):
 
 def test_bus_error_frame_faults(channel):
     with vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel,
-                             emulate=True, timeout_s=T_OK) as ft:
+                             emulator={}, timeout_s=T_OK) as ft:
         ft.emulator.bus_error_next(1)
         with pytest.raises(DeviceFault, match="CAN error frame"):
             ft.read()
@@ -408,7 +408,7 @@ def test_bus_error_frame_faults(channel):
 
 def test_tare_fault_enters_fault_state(channel):
     with vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel,
-                             emulate=True, timeout_s=T_OK) as ft:
+                             emulator={}, timeout_s=T_OK) as ft:
         ft.emulator.silence()
         with pytest.raises(DeviceTimeout):
             ft.tare(n_samples=5)
@@ -429,10 +429,10 @@ class TestAtiNetCanContract(BackendContract):
     """Silence, malformed frames, bad params, failing hooks, leftovers (vfd_hal.testing)."""
 
     KIND, BACKEND = "ft", "ati-netcan"
-    PARAMS = {"interface": "virtual", "channel": "ati-contract", "emulate": True,
+    PARAMS = {"interface": "virtual", "channel": "ati-contract", "emulator": {},
               "timeout_s": 1.0}
     BAD_PARAMS = [({"interface": "udp_multicast"}, "not loopback-only"),
-                  ({"interface": "pcan", "emulate": True}, "emulate: true needs interface"),
+                  ({"interface": "pcan", "emulator": {}}, "emulator needs interface"),
                   ({"base_id": 0x80}, "base_id"), ({"calibration": 16}, "calibration"),
                   ({"timeout_s": 0.0}, "timeout_s"), ({"force_unit": "stone"}, "force_unit")]
 
@@ -455,8 +455,8 @@ VCAN = Path("/sys/class/net/vcan0")
 def test_socketcan_vcan_round_trip():
     wrench = np.array([3.0, -2.0, 25.0, 0.1, 0.0, -0.2])
     with vfd_hal.open_device("ft", "ati-netcan", interface="socketcan", channel="vcan0",
-                             base_id=0x21, emulate=True, timeout_s=T_OK,
-                             emulator_wrench=wrench) as ft:
+                             base_id=0x21, emulator={"wrench": wrench},
+                             timeout_s=T_OK) as ft:
         w = ft.read()
         assert np.all(np.abs(w.force - wrench[:3]) <= F_TOL)
         assert np.all(np.abs(w.torque - wrench[3:]) <= T_TOL)

@@ -134,7 +134,8 @@ def test_interpreter_exit_switches_laser_off(tmp_path, ending):
         import sys
         from vfd_hal import open_device
         from vfd_hal.types import LaserCommand
-        laser = open_device("laser", "lasiris", line="emulated", emulator_log={str(log_file)!r})
+        laser = open_device("laser", "lasiris", line="emulated",
+                            emulator={{"log": {str(log_file)!r}}})
         laser.configure(); laser.activate()
         laser.write(LaserCommand(on=True))
         {ending}
@@ -201,7 +202,11 @@ class TestLasirisContract(BackendContract):
     KIND, BACKEND = "laser", "lasiris"
     BAD_PARAMS = [({"line": "usb:1"}, "unknown laser line"),
                   ({"line": "serial:/dev/ttyUSB0:cts"}, "expected serial:PORT:rts"),
-                  ({"line": "gpio:/dev/gpiochip0:x"}, "gpio:/dev/gpiochipN:OFFSET")]
+                  ({"line": "gpio:/dev/gpiochip0:x"}, "gpio:/dev/gpiochipN:OFFSET"),
+                  ({"emulator_log": "x.log"}, "`emulator_log` moved to `emulator: {log: …}`"),
+                  ({"line": "gpio:/dev/gpiochip0:17", "emulator": {}},
+                   "emulator: applies to emulated lines only"),
+                  ({"emulator": {"log": 3}}, "emulator.log")]
     _names = itertools.count()
 
     def params(self, mode):

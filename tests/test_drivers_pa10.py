@@ -28,7 +28,7 @@ from vfd_drivers.pa10.model import PA10, READY_Q
 from vfd_hal import open_device
 from vfd_hal.device import State
 from vfd_hal.emulation import ManualClock
-from vfd_hal.errors import DeviceFault
+from vfd_hal.errors import DeviceFault, ParamsError
 from vfd_hal.testing import BackendContract
 from vfd_hal.types import Header, Twist
 
@@ -463,10 +463,11 @@ def test_link_takes_only_the_controllers_datagrams_and_drains_a_bounded_number(e
         assert n == 100  # none of the stranger's 2000 datagrams was queued
 
 
-def test_emulate_param_runs_in_process_and_remote_needs_allow_remote():
-    arm = open_device("arm", "pa10", emulate=True, emulate_watchdog_s=0.5, timeout_s=0.5)
+def test_emulator_param_runs_in_process_and_remote_needs_allow_remote():
+    arm = open_device("arm", "pa10", emulator={"watchdog_s": 0.5}, timeout_s=0.5)
     with arm:
         assert arm.emulator is not None
+        assert arm.identity()["emulated"] is True
         assert np.allclose(arm.read().joints.position, READY_Q, atol=1e-5)
         with pytest.raises(ValueError, match="base frame"):
             arm.write(Twist([0, 0, 0], [0, 0, 0], header=Header(frame_id="camera")))
@@ -476,15 +477,40 @@ def test_emulate_param_runs_in_process_and_remote_needs_allow_remote():
         remote.configure()
 
 
+def test_emulator_starts_at_the_given_angles():
+    q0 = [0.3, -0.2, 0.1, 1.2, -0.4, 0.5, 0.25]  # within every joint's limits
+    with open_device("arm", "pa10", emulator={"q0": q0, "watchdog_s": 0.5},
+                     timeout_s=0.5) as arm:
+        np.testing.assert_allclose(arm.read().joints.position, q0, atol=1e-5)
+
+
+@pytest.mark.parametrize(("flat", "hint"), [
+    ({"emulate": True}, "`emulate: true` is now `emulator: {}`"),
+    ({"emulate": False}, "`emulate: false` is no `emulator` key"),
+    ({"emulate_q0": [0.0] * 7}, "`emulate_q0` moved to `emulator: {q0: …}`"),
+    ({"emulate_watchdog_s": 0.5}, "`emulate_watchdog_s` moved to `emulator: {watchdog_s: …}`"),
+    ({"emulate_process": True}, "`emulate_process` moved to `emulator: {process: …}`"),
+])
+def test_old_flat_emulator_keys_are_refused_with_what_replaced_them(flat, hint):
+    key = next(iter(flat))
+    with pytest.raises(ParamsError) as exc:
+        open_device("arm", "pa10", **flat)
+    assert f"arm backend 'pa10': {key}: " in str(exc.value)
+    assert hint in str(exc.value)
+    assert "unknown parameter" not in str(exc.value)
+
+
 class TestPA10Contract(BackendContract):
     """Silence, truncated replies, bad params, failing hooks, leftovers (vfd_hal.testing)."""
 
     KIND, BACKEND = "arm", "pa10"
-    PARAMS = {"emulate": True, "emulate_watchdog_s": 0.5, "timeout_s": 0.5,
-              "command_timeout_s": 2.0}
+    PARAMS = {"emulator": {"watchdog_s": 0.5}, "timeout_s": 0.5, "command_timeout_s": 2.0}
     BAD_PARAMS = [({"qdot_limits": [1.0] * 6}, "qdot_limits"),
                   ({"angle_margin_rad": 0.0}, "angle_margin_rad"),
-                  ({"cycle_s": 0.01}, "cycle_s")]
+                  ({"cycle_s": 0.01}, "cycle_s"),
+                  ({"emulator": {"watchdog_s": 0.0}}, "emulator.watchdog_s: .*greater than 0"),
+                  ({"emulator": {"q0": [0.0] * 6}}, "emulator.q0: .*7 joint angles"),
+                  ({"emulator": {"no_such": 1}}, "emulator.no_such: unknown parameter")]
 
     def silence(self, dev):
         dev.emulator.silence()

@@ -170,7 +170,7 @@ def test_fit_to_crops_centre_or_resizes():
 
 
 def test_drop_count_from_frame_id_gaps():
-    cam = PhotonfocusCamera(PhotonfocusCamera.Params(emulate=True))
+    cam = PhotonfocusCamera(PhotonfocusCamera.Params(emulator={}))
     for fid in (0, 1, 4, 5, 9):
         cam._to_image(RawFrame(np.zeros((2, 2), np.uint8), fid, 0, "Mono8"))
     assert (cam.stats.frames, cam.stats.id_gaps, cam.stats.dropped) == (5, 5, 5)
@@ -197,7 +197,7 @@ def test_gentl_underruns_are_counted():
 
 
 def test_camera_streams_tlsimu_frames_with_settings_in_its_node_map():
-    with open_device("camera", "photonfocus", emulate=True, width=320, height=240,
+    with open_device("camera", "photonfocus", emulator={}, width=320, height=240,
                      pixel_format="Mono8", fx=400.0, fy=401.0, cx=160.0, cy=120.0,
                      frame_timeout_s=10.0) as cam:
         seqs, img = _wait_frames(cam, 5)
@@ -221,7 +221,7 @@ def test_camera_streams_tlsimu_frames_with_settings_in_its_node_map():
     ({"frame_time_us": 10_000}, "AcquisitionFrameRate"),
 ])
 def test_tlsimu_lacks_features_and_says_so(params, feature):
-    cam = open_device("camera", "photonfocus", emulate=True, **params)
+    cam = open_device("camera", "photonfocus", emulator={}, **params)
     with pytest.raises(BackendError, match=f"needs the GenICam feature {feature}.*it offers: "
                                            "Width, Height, PixelFormat, TriggerMode"):
         cam.configure()
@@ -230,7 +230,7 @@ def test_tlsimu_lacks_features_and_says_so(params, feature):
 
 
 def test_software_trigger_through_tlsimu():
-    with open_device("camera", "photonfocus", emulate=True, width=64, height=64,
+    with open_device("camera", "photonfocus", emulator={}, width=64, height=64,
                      trigger="software", frame_timeout_s=30.0) as cam:
         nm = cam.acquisition.ia.remote_device.node_map
         assert (nm.TriggerMode.value, nm.TriggerSource.value) == ("On", "Software")
@@ -240,13 +240,13 @@ def test_software_trigger_through_tlsimu():
         _, img = _wait_frames(cam, 1)
         assert (img.width, img.height) == (64, 64)
     with pytest.raises(BackendError, match=r"trigger\(\) needs trigger: software"):
-        with open_device("camera", "photonfocus", emulate=True) as cam:
+        with open_device("camera", "photonfocus", emulator={}) as cam:
             cam.trigger()
 
 
 def test_size_the_producer_cannot_set_is_resized():
     # TLSimu's Width moves in steps of 4: 322 is delivered as 320 and resized to 322
-    with open_device("camera", "photonfocus", emulate=True, width=322, height=240,
+    with open_device("camera", "photonfocus", emulator={}, width=322, height=240,
                      frame_timeout_s=10.0) as cam:
         _, img = _wait_frames(cam, 2)
         assert (img.width, img.height) == (322, 240)
@@ -258,7 +258,7 @@ def test_colour_producer_is_converted_to_mono8(tmp_path):
     calib.write_text("camera_matrix: {rows: 3, cols: 3, data: [500, 0, 64, 0, 510, 48, 0, 0, 1]}"
                      "\nimage_width: 128\nimage_height: 96\n")
     with open_device("camera", "photonfocus", context=DeviceContext(base_dir=tmp_path),
-                     emulate=True, device_serial="SN_InterfaceA_1", pixel_format="RGB8",
+                     emulator={}, device_serial="SN_InterfaceA_1", pixel_format="RGB8",
                      width=128, height=96, calibration="cam.yaml",
                      frame_timeout_s=10.0) as cam:
         _, img = _wait_frames(cam, 2)
@@ -268,7 +268,7 @@ def test_colour_producer_is_converted_to_mono8(tmp_path):
 
 
 def test_frame_timeout_faults_and_recovers():
-    cam = open_device("camera", "photonfocus", emulate=True, width=64, height=64,
+    cam = open_device("camera", "photonfocus", emulator={}, width=64, height=64,
                       trigger="software", frame_timeout_s=3.0)
     cam.configure()
     cam.activate()  # software trigger and nobody triggers: the producer delivers nothing
@@ -298,9 +298,11 @@ class TestPhotonfocusContract(BackendContract):
     frame timeout is tested above with a software trigger nobody fires."""
 
     KIND, BACKEND = "camera", "photonfocus"
-    PARAMS = {"emulate": True, "width": 64, "height": 64,
+    PARAMS = {"emulator": {}, "width": 64, "height": 64,
               "frame_timeout_s": 10.0}  # a fault threshold: generous on a loaded machine
-    BAD_PARAMS = [({"emulate": False}, "cti .* is required unless emulate"),
+    BAD_PARAMS = [({"emulator": None}, r"cti .* is required unless `emulator: \{\}`"),
+                  ({"emulate": True}, "`emulate: true` is now `emulator: {}`"),
+                  ({"emulator": {"producer": "x"}}, "emulator.producer: unknown parameter"),
                   ({"fx": 1.0}, "all of fx, fy, cx, cy"),
                   ({"clser_library": "/x.so"}, "clser_library"),
                   ({"width": None, "height": None, "offset_x": 4},

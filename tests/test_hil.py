@@ -30,8 +30,8 @@ def hil(tmp_path_factory):
     cfg = yaml.safe_load((CONFIGS / "hil.yaml").read_text())
     cfg["scenario"] = str(CONFIGS / "scenarios" / "step_3mm.yaml")
     pa10 = cfg["devices"]["arm"]["params"]
-    assert pa10["emulate_watchdog_s"] == 0.010  # what the config ships: the real watchdog
-    pa10["emulate_watchdog_s"] = 0.050
+    assert pa10["emulator"] == {"process": True, "watchdog_s": 0.010}  # the real watchdog
+    pa10["emulator"]["watchdog_s"] = 0.050
     cfg["devices"]["ft"]["rate_hz"] = FT_HZ
     cfg["devices"]["ft"]["params"]["timeout_s"] = 0.5
     cfg["devices"]["camera"]["rate_hz"] = 25

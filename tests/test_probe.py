@@ -79,9 +79,10 @@ def test_real_drivers_against_their_emulators(tmp_path, no_arm_writes):
     loaded = load_config(CONFIGS / "hil.yaml")
     # the emulator in this process, so that the test can look at it; timeouts that a busy
     # 2-core machine cannot trip (stalls of 0.5 s were seen under load)
-    loaded.device_params["arm"] = loaded.device_params["arm"].model_copy(update={
-        "emulate_process": False, "emulate_watchdog_s": 2.0, "timeout_s": 2.0,
-        "command_timeout_s": 2.0})
+    arm = loaded.device_params["arm"]
+    loaded.device_params["arm"] = arm.model_copy(update={
+        "emulator": arm.emulator.model_copy(update={"process": False, "watchdog_s": 2.0}),
+        "timeout_s": 2.0, "command_timeout_s": 2.0})
     loaded.device_params["ft"] = loaded.device_params["ft"].model_copy(
         update={"timeout_s": 2.0})
     seen = {}
@@ -118,7 +119,7 @@ def test_photonfocus_against_tlsimu(tmp_path):
     save_calibration(Calibration(camera=CameraCalibration(
         width=320, height=240, fx=401.5, fy=402.5, cx=158.0, cy=121.0)), tmp_path / "cam.yaml")
     cfg = _config(tmp_path, camera={"backend": "photonfocus", "rate_hz": 20, "timeout_ms": 2000,
-                                    "params": {"emulate": True, "width": 320, "height": 240,
+                                    "params": {"emulator": {}, "width": 320, "height": 240,
                                                "calibration": str(tmp_path / "cam.yaml")}})
     (r,) = probe_config(load_config(cfg), ("camera",), duration_s=1.0, frame_dir=tmp_path)
     assert r.verdict == "ok", r.reason
@@ -144,7 +145,7 @@ def test_wrong_can_channel_is_a_timeout_and_a_non_zero_exit(tmp_path, capsys):
 
 def test_emulator_told_to_go_silent_mid_probe_is_a_timeout(tmp_path):
     cfg = _config(tmp_path, ft={"backend": "ati-netcan", "rate_hz": 100, "params": {
-        "interface": "virtual", "channel": f"quiet-{uuid.uuid4().hex[:8]}", "emulate": True,
+        "interface": "virtual", "channel": f"quiet-{uuid.uuid4().hex[:8]}", "emulator": {},
         "timeout_s": 0.5}})
     (r,) = probe_config(load_config(cfg), ("ft",), duration_s=0.3,
                         after_configure={"ft": lambda dev: dev.emulator.silence()})
@@ -156,8 +157,7 @@ def test_emulator_told_to_go_silent_mid_probe_is_a_timeout(tmp_path):
 
 def test_silent_pa10_controller_is_a_timeout(tmp_path, no_arm_writes):
     cfg = _config(tmp_path, arm={"backend": "pa10", "rate_hz": 50, "params": {
-        "link": "udp://127.0.0.1:0", "emulate": True, "timeout_s": 0.3,
-        "emulate_watchdog_s": 2.0}})
+        "link": "udp://127.0.0.1:0", "emulator": {"watchdog_s": 2.0}, "timeout_s": 0.3}})
 
     def hush(dev):
         dev.emulator.silence()

@@ -49,10 +49,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, model_validator
 
 from vfd_hal.errors import LifecycleError, as_device_fault
 from vfd_hal.types import ArmState, Image, LaserCommand, LaserState, Twist, Wrench
+from vfd_hal.validation import FieldError
 
 log = logging.getLogger(__name__)
 
@@ -66,9 +67,24 @@ class State(enum.Enum):
 
 
 class Params(BaseModel):
-    """Base of every backend's params model: unknown keys are errors."""
+    """Base of every backend's params model: unknown keys are errors.
+
+    `moved_keys` maps a key the model no longer has to what replaced it (e.g. `emulate` →
+    the nested `emulator` model): such a key is refused with that hint rather than as an
+    unknown key, blamed on the key itself.
+    """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
+    moved_keys: ClassVar[dict[str, str]] = {}
+
+    @model_validator(mode="before")
+    @classmethod
+    def _refuse_moved_keys(cls, data: Any) -> Any:
+        if isinstance(data, dict) and cls.moved_keys:
+            for key in data:
+                if key in cls.moved_keys and key not in cls.model_fields:
+                    raise FieldError((key,), cls.moved_keys[key])
+        return data
 
 
 @dataclass

@@ -7,8 +7,13 @@
   `last_error`) and the emulator keeps serving, as a device's firmware does with a frame it
   cannot parse. Subclasses implement `_step()`, which waits for at most a few tens of ms.
 * `CanEmulator`: a `ThreadedEmulator` on a python-can bus; subclasses implement `_handle`.
+* `EmulatorParams`: base of a backend's emulator-only params, the nested model under the
+  key `emulator` (`emulator: {}` = emulate with defaults; absent or null = the real device).
+  `moved_to_emulator()` builds the hints that refuse the old flat keys (`emulate`,
+  `emulate_*`, `emulator_*`) with what replaced them; `emulates(params)` says whether a
+  backend's params start its emulator.
 * `CanBusParams`: the params every CAN backend shares (interface, channel, bitrate,
-  answer timeout, `emulate`) and their validation (no `udp_multicast`; an in-process
+  answer timeout, `emulator`) and their validation (no `udp_multicast`; an in-process
   emulator needs a bus it can open twice: `virtual` or `socketcan`, e.g. vcan).
 * `ManualClock`: a clock that moves only when told, to drive an emulator's timing logic
   (watchdogs, integration) deterministically in tests.
@@ -23,7 +28,7 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
 from pydantic import Field, field_validator, model_validator
 
@@ -203,8 +208,48 @@ class CanEmulator(ThreadedEmulator):
             self._owns_bus = False
 
 
+class EmulatorParams(Params):
+    """Base of a backend's emulator-only params: the nested model under the key `emulator`.
+
+    A backend declares its emulator's params in a subclass (every field with a description
+    and the bounds a flat param would have) and the field `emulator: Sub | None =
+    Field(None, ...)` in its params model; `emulator: {}` starts the emulator with the
+    defaults, no `emulator` (or `emulator: null`) talks to the real device.
+
+    `plant`: a cell with a scenario whose backend runs this emulator gets the
+    hardware-in-the-loop plant (`sim/hil.py`), which feeds emulators from the scenario's
+    models. False for emulator options that start no emulator of their own.
+    """
+
+    plant: ClassVar[bool] = True
+
+
+EMULATE_MOVED = ("`emulate` moved to `emulator`: `emulate: true` is now `emulator: {}` "
+                 "(the emulator's params go inside it), `emulate: false` is no `emulator` key")
+
+
+def moved_to_emulator(**renamed: str) -> dict[str, str]:
+    """`Params.moved_keys` for flat emulator params now in the nested `emulator` model:
+    `old_key="new_field"` each; the hint for `emulate` itself is always included."""
+    hints = {"emulate": EMULATE_MOVED}
+    hints.update({old: f"`{old}` moved to `emulator: {{{new}: …}}`"
+                  for old, new in renamed.items()})
+    return hints
+
+
+def emulates(params: Any) -> bool:
+    """Whether a backend's params start its device's emulator (an `emulator` model given
+    whose class wants the hardware-in-the-loop plant)."""
+    emulator = getattr(params, "emulator", None)
+    return isinstance(emulator, EmulatorParams) and emulator.plant
+
+
 class CanBusParams(Params):
-    """Params shared by CAN backends; subclasses add their own and may change defaults."""
+    """Params shared by CAN backends; subclasses add their own and may change defaults.
+
+    A subclass with emulator params narrows `emulator` to its own `EmulatorParams`
+    subclass (and extends `moved_keys` with `moved_to_emulator(...)`).
+    """
 
     interface: str = Field("socketcan", description="python-can interface: socketcan, pcan, "
                            "kvaser, virtual, ...")
@@ -212,8 +257,10 @@ class CanBusParams(Params):
     bitrate: int = Field(1_000_000, gt=0, description="bit/s; for socketcan set it with "
                          "`ip link` (python-can ignores it there)")
     timeout_s: float = Field(0.05, gt=0.0, le=5.0, description="answer timeout per request, s")
-    emulate: bool = Field(False, description="start the device's emulator in-process on the "
-                          "same bus (interface virtual or socketcan)")
+    emulator: EmulatorParams | None = Field(
+        None, description="start the device's emulator in-process on the same bus (interface "
+        "virtual or socketcan); absent or null: the real device")
+    moved_keys = moved_to_emulator()
 
     @field_validator("interface")
     @classmethod
@@ -224,9 +271,9 @@ class CanBusParams(Params):
 
     @model_validator(mode="after")
     def _emulate_needs_shared_bus(self):
-        if self.emulate and self.interface not in EMULATOR_CAN_INTERFACES:
+        if self.emulator is not None and self.interface not in EMULATOR_CAN_INTERFACES:
             raise ValueError(
-                f"emulate: true needs interface virtual or socketcan (a vcan device), not "
+                f"emulator needs interface virtual or socketcan (a vcan device), not "
                 f"{self.interface!r}: the emulator must open the same bus a second time")
         return self
 

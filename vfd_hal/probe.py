@@ -35,6 +35,7 @@ import numpy as np
 from vfd_hal import registry
 from vfd_hal.config import LoadedConfig
 from vfd_hal.device import Device, DeviceContext, State
+from vfd_hal.emulation import emulates
 from vfd_hal.errors import BackendError, DeviceFault, DeviceTimeout, LifecycleError
 from vfd_hal.types import ArmState, Image, LaserState, Wrench
 
@@ -279,8 +280,7 @@ def cell_context(loaded: LoadedConfig, clock: Callable[[], float]) -> DeviceCont
         scenario = load_scenario(loaded.scenario_path)
     ctx = DeviceContext(clock=clock, scenario=scenario, base_dir=loaded.base_dir,
                         seed=loaded.model.seed)
-    if scenario is not None and any(getattr(p, "emulate", False)
-                                    for p in loaded.device_params.values()):
+    if scenario is not None and any(emulates(p) for p in loaded.device_params.values()):
         registry.load_plant("hil")(ctx, loaded.device_params)
     return ctx
 

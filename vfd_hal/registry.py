@@ -19,6 +19,7 @@ from pydantic import ValidationError
 
 from vfd_hal.device import KINDS, Device, DeviceContext
 from vfd_hal.errors import BackendError, ParamsError
+from vfd_hal.validation import FieldError
 
 ENTRY_POINT_GROUP = "vfd_hal.backends"
 
@@ -197,9 +198,12 @@ def make_params(cls: type[Device], params: dict[str, Any]):
     except ValidationError as exc:
         lines = []
         for err in exc.errors():
-            loc = ".".join(str(p) for p in err["loc"])
+            loc = tuple(err["loc"])
             msg = "unknown parameter" if err["type"] == "extra_forbidden" else err["msg"]
-            lines.append(f"{loc}: {msg}")
+            origin = err.get("ctx", {}).get("error")
+            if isinstance(origin, FieldError):  # a validator blamed a key below the model
+                loc, msg = loc + origin.loc, str(origin)
+            lines.append(f"{'.'.join(str(p) for p in loc)}: {msg}" if loc else msg)
         name = getattr(cls, "backend_name", cls.__name__)
         raise ParamsError(f"{cls.kind} backend {name!r}: " + "; ".join(lines)) from exc
 
@@ -261,15 +265,19 @@ def _nested_model(ann):
 
 
 def _type_name(ann) -> str:
+    import types
     import typing
 
+    if ann is type(None):
+        return "None"
     if isinstance(ann, type):
         return ann.__name__
-    text = str(ann).replace("typing.", "")
     origin = typing.get_origin(ann)
     if origin is typing.Literal:
         return " | ".join(repr(a) for a in typing.get_args(ann))
-    return text
+    if origin in (typing.Union, types.UnionType):  # a nested model by its name, not its path
+        return " | ".join(_type_name(a) for a in typing.get_args(ann))
+    return str(ann).replace("typing.", "")
 
 
 def create(kind: str, backend: str, params: dict[str, Any] | None = None,

@@ -8,7 +8,7 @@ silent and send garbage (after python-can's back2back_test, one base case per in
 
     class TestAtiContract(BackendContract):
         KIND, BACKEND = "ft", "ati-netcan"
-        PARAMS = {"interface": "virtual", "channel": "contract", "emulate": True,
+        PARAMS = {"interface": "virtual", "channel": "contract", "emulator": {},
                   "timeout_s": 1.0}
         BAD_PARAMS = [({"base_id": 0x80}, "base_id")]
 

@@ -21,9 +21,9 @@ reply to an earlier, timed-out request) are skipped; at most `_DRAIN_LIMIT` queu
 dropped before each request, so a flood delays a read by a bounded amount, and `recover()`
 empties the receive queue before it checks the sensor.
 
-With `emulate: true` the driver starts an `AtiNetCanEmulator` on the same interface and
-channel in-process (only `virtual` and `socketcan`, e.g. a vcan interface), so a config runs
-the whole loop through this driver with no sensor attached.
+With `emulator: {...}` (`AtiNetCanEmulatorParams`) the driver starts an `AtiNetCanEmulator`
+on the same interface and channel in-process (only `virtual` and `socketcan`, e.g. a vcan
+interface), so a config runs the whole loop through this driver with no sensor attached.
 """
 
 from __future__ import annotations
@@ -40,7 +40,13 @@ from pydantic import Field
 from vfd_drivers.ati_netcan import protocol as p
 from vfd_drivers.ati_netcan.emulator import AtiNetCanEmulator
 from vfd_hal.device import ForceTorqueSensor, State
-from vfd_hal.emulation import CanBusParams, drain_can, open_can_bus
+from vfd_hal.emulation import (
+    CanBusParams,
+    EmulatorParams,
+    drain_can,
+    moved_to_emulator,
+    open_can_bus,
+)
 from vfd_hal.errors import DeviceFault, DeviceTimeout, LifecycleError
 from vfd_hal.types import Header, Wrench
 
@@ -53,6 +59,18 @@ ForceUnit = Literal["lbf", "N", "klbf", "kN", "kgf", "gf"]
 TorqueUnit = Literal["lbf-in", "lbf-ft", "N-m", "N-mm", "kgf-cm", "kN-m"]
 
 
+class AtiNetCanEmulatorParams(EmulatorParams):
+    """The `AtiNetCanEmulator` the driver starts on its own interface and channel."""
+
+    source: Literal["constant", "shared"] = Field(
+        "constant", description="constant: serve `wrench`; shared: call "
+        "context.shared[shared_key]() for each sample")
+    wrench: tuple[float, float, float, float, float, float] = Field(
+        (0.0,) * 6, description="the emulator's constant wrench (N, N·m)")
+    shared_key: str = Field("ft.wrench_source", description="context.shared key of the "
+                            "emulator's wrench source (source: shared)")
+
+
 class AtiNetCanParams(CanBusParams):
     base_id: int = Field(0, ge=0, le=p.MAX_BASE_ID, description="sensor base CAN ID (7 bits; "
                          "the board's default is 0x20)")
@@ -62,13 +80,12 @@ class AtiNetCanParams(CanBusParams):
     torque_unit: TorqueUnit | None = Field(None, description="torque unit of the calibration, "
                                            "for firmware before 3.7")
     frame_id: str = Field("ft_sensor", description="frame_id of the published wrenches")
-    emulator_source: Literal["constant", "shared"] = Field(
-        "constant", description="constant: serve emulator_wrench; shared: call "
-        "context.shared[emulator_shared_key]() for each sample")
-    emulator_wrench: tuple[float, float, float, float, float, float] = Field(
-        (0.0,) * 6, description="the emulator's constant wrench (N, N·m)")
-    emulator_shared_key: str = Field("ft.wrench_source", description="context.shared key of "
-                                     "the emulator's wrench source")
+    emulator: AtiNetCanEmulatorParams | None = Field(
+        None, description="start an ATI Net CAN emulator in-process on the same bus "
+        "(interface virtual or socketcan); absent or null: the real sensor")
+
+    moved_keys = moved_to_emulator(emulator_source="source", emulator_wrench="wrench",
+                                   emulator_shared_key="shared_key")
 
 
 class AtiNetCanSensor(ForceTorqueSensor):
@@ -98,7 +115,7 @@ class AtiNetCanSensor(ForceTorqueSensor):
     # -- public extras -------------------------------------------------------------------
     @property
     def emulator(self) -> AtiNetCanEmulator | None:
-        """The in-process emulator when `emulate: true` (for tests and HIL wiring)."""
+        """The in-process emulator when `emulator` is given (for tests and HIL wiring)."""
         return self._emulator
 
     def tare(self, n_samples: int = 100) -> np.ndarray:
@@ -131,7 +148,7 @@ class AtiNetCanSensor(ForceTorqueSensor):
         except (can.CanError, OSError, ValueError, ImportError) as exc:
             raise DeviceFault(f"{self._where()}: cannot open the CAN bus: {exc}") from exc
         # a failure below is undone by the base class (_on_close releases what is open)
-        if prm.emulate:
+        if prm.emulator is not None:
             self._emulator = self._start_emulator()
         self._handshake()
 
@@ -162,7 +179,7 @@ class AtiNetCanSensor(ForceTorqueSensor):
         prm = self.params
         out = {**super().identity(), "model": "ATI F/T sensor, Net CAN OEM",
                "bus": f"{prm.interface}:{prm.channel}", "base_id": f"0x{prm.base_id:02X}",
-               "emulated": prm.emulate, "serial": self.serial or None,
+               "emulated": prm.emulator is not None, "serial": self.serial or None,
                "firmware": ".".join(map(str, self.firmware)) if any(self.firmware) else None,
                "calibration": prm.calibration,
                "counts_per_force": self.counts_per_force,
@@ -309,17 +326,18 @@ class AtiNetCanSensor(ForceTorqueSensor):
 
     def _start_emulator(self) -> AtiNetCanEmulator:
         prm = self.params
+        assert prm.emulator is not None
         source = None
-        if prm.emulator_source == "shared":
-            fn = self.context.shared.get(prm.emulator_shared_key)
+        if prm.emulator.source == "shared":
+            fn = self.context.shared.get(prm.emulator.shared_key)
             if not callable(fn):
                 raise DeviceFault(
-                    f"{self._where()}: emulator_source 'shared' needs a callable returning "
-                    f"6 floats at context.shared[{prm.emulator_shared_key!r}]")
+                    f"{self._where()}: emulator source 'shared' needs a callable returning "
+                    f"6 floats at context.shared[{prm.emulator.shared_key!r}]")
             source = fn
         emu = AtiNetCanEmulator(prm.channel, prm.base_id, interface=prm.interface,
                                 wrench_source=source, n_calibrations=16)
-        emu.set_wrench(prm.emulator_wrench)
+        emu.set_wrench(prm.emulator.wrench)
         return emu.start()
 
     def _release(self) -> None:

@@ -2,7 +2,8 @@
 
 The SNF's modulation input takes a TTL level; this driver drives it through one line (see
 `drivers.lasiris.lines`): `line: "gpio:/dev/gpiochip0:17"`, `"serial:/dev/ttyUSB0:rts"` or
-`"emulated"`. `active_low: true` when the laser emits on a low level.
+`"emulated"` (options of the emulated line, e.g. its log file, under `emulator:`).
+`active_low: true` when the laser emits on a low level.
 
 Safety: the line is driven to "off" as soon as it is opened (configure), on deactivate,
 close, fault, when the driver object is garbage-collected, and at interpreter exit (an
@@ -19,30 +20,54 @@ import atexit
 import logging
 import threading
 import weakref
+from typing import ClassVar
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from vfd_drivers.lasiris.lines import TtlLine, open_line, parse_line_spec
 from vfd_hal.device import Laser, Params
+from vfd_hal.emulation import EmulatorParams
 from vfd_hal.errors import DeviceFault
 from vfd_hal.types import Header, LaserCommand, LaserState
+from vfd_hal.validation import FieldError
 
 log = logging.getLogger(__name__)
+
+
+class LasirisEmulatorParams(EmulatorParams):
+    """Options of an emulated line (`line: emulated[:NAME]`, `vfd_drivers.lasiris.emulator`).
+
+    The line spec chooses the emulated line (it is the line's address), so these start no
+    emulator of their own and need no hardware-in-the-loop plant."""
+
+    plant: ClassVar[bool] = False
+
+    log: str | None = Field(None, description="append each level change (with its time) to "
+                            "this file")
 
 
 class LasirisParams(Params):
     line: str = Field("emulated", description="TTL enable line: gpio:/dev/gpiochipN:OFFSET, "
                       "serial:PORT:rts|dtr, or emulated[:NAME]")
     active_low: bool = Field(False, description="the laser is on when the line is low")
-    emulator_log: str | None = Field(None, description="emulated lines only: append each "
-                                     "level change to this file")
+    emulator: LasirisEmulatorParams | None = Field(
+        None, description="options of an emulated line (line: emulated[:NAME] only)")
     frame_id: str = Field("laser", description="frame_id of the published laser states")
+
+    moved_keys = {"emulator_log": "`emulator_log` moved to `emulator: {log: …}`"}
 
     @field_validator("line")
     @classmethod
     def _check_line(cls, v: str) -> str:
         parse_line_spec(v)
         return v
+
+    @model_validator(mode="after")
+    def _emulator_needs_emulated_line(self) -> LasirisParams:
+        if self.emulator is not None and parse_line_spec(self.line)[0] != "emulated":
+            raise FieldError(("emulator",), f"applies to emulated lines only (line: emulated "
+                             f"or emulated:NAME), not {self.line!r}")
+        return self
 
 
 _OPEN: weakref.WeakSet[LasirisLaser] = weakref.WeakSet()
@@ -109,7 +134,8 @@ class LasirisLaser(Laser):
 
     # -- lifecycle hooks -------------------------------------------------------------------
     def _on_configure(self) -> None:
-        self.line = open_line(self.params.line, emulator_log=self.params.emulator_log)
+        emu = self.params.emulator
+        self.line = open_line(self.params.line, emulator_log=emu.log if emu else None)
         self._drive(False)
         with _OPEN_LOCK:
             _OPEN.add(self)

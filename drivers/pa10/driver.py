@@ -4,10 +4,11 @@ Frames, their sources (mhipa10arc in naderman/orca-robotics; Linux arc-rawmode.c
 scaling are in `vfd_drivers.pa10.protocol`; the links in `vfd_drivers.pa10.link`.
 
 Lifecycle (the start-up and shut-down sequences of mhipa10arc's driver.cpp):
-* configure: open the link (and, with `emulate: true`, start the emulator in-process on a
-  free loopback port), clear every axis' alarm ('A' for axes 1…7), start control ('S'), then
-  start the sender thread. The thread sends a 'C' packet every `cycle_s` (2 ms), because the
-  controller stops and brakes after 10 ms without one. Until activation those packets hold:
+* configure: open the link (with `emulator: {...}`, first start the emulator on a free
+  loopback port: a thread of this process, or its own process with `process: true`), clear
+  every axis' alarm ('A' for axes 1…7), start control ('S'), then start the sender thread.
+  The thread sends a 'C' packet every `cycle_s` (2 ms), because the controller stops and
+  brakes after 10 ms without one. Until activation those packets hold:
   servo power on, brake bit set, speed zero.
 * activate: setpoint reset to zero speed at the current angles; the next 'C' packets clear
   the brake bit. No 'T' (brake release) is ever sent: mhipa10arc releases the brakes through
@@ -46,11 +47,31 @@ from vfd_drivers.pa10 import protocol as P
 from vfd_drivers.pa10.link import Link, open_link
 from vfd_drivers.pa10.model import JOINT_NAMES, PA10, QDOT_MAX
 from vfd_hal.device import Arm, Params
+from vfd_hal.emulation import EmulatorParams, moved_to_emulator
 from vfd_hal.errors import DeviceFault, DeviceTimeout
 from vfd_hal.kinematics import matrix_to_quaternion
 from vfd_hal.types import ArmState, Header, JointState, Pose, Twist
 
 BASE_FRAMES = ("", "base", "base_link", "pa10_base")
+
+
+class PA10EmulatorParams(EmulatorParams):
+    """The PA-10 emulator (`vfd_drivers.pa10.emulator`) the driver starts on a free loopback
+    port."""
+
+    q0: list[float] | None = Field(None, description="start angles, rad (7); else the "
+                                   "hardware-in-the-loop plant's, else the ready pose")
+    watchdog_s: float = Field(0.010, gt=0, description="the emulated controller's command "
+                              "watchdog, s (the real one: 10 ms)")
+    process: bool = Field(False, description="run the emulator in its own process (keeps "
+                          "its 2 ms cycle under a busy interpreter)")
+
+    @field_validator("q0")
+    @classmethod
+    def _seven(cls, v: list[float] | None) -> list[float] | None:
+        if v is not None and len(v) != 7:
+            raise ValueError("needs 7 joint angles (rad)")
+        return v
 
 
 class PA10Params(Params):
@@ -69,25 +90,19 @@ class PA10Params(Params):
     controller_id: int = Field(P.CONTROLLER_ID, ge=1, le=255,
                                description="ARCNET node ID of the controller")
     host_id: int = Field(P.HOST_ID, ge=1, le=255, description="ARCNET node ID of this host")
-    emulate: bool = Field(False, description="start the PA-10 emulator in-process")
-    emulate_q0: list[float] | None = Field(None, description="emulator start angles (rad)")
-    emulate_watchdog_s: float = Field(0.010, gt=0, description="emulator watchdog")
-    emulate_process: bool = Field(False, description="run the emulator in its own process "
-                                  "(keeps its 2 ms cycle under a busy interpreter)")
+    emulator: PA10EmulatorParams | None = Field(
+        None, description="serve the link with the PA-10 emulator (`link` is then unused); "
+        "absent or null: the real controller")
     frame_id: str = Field("base_link", description="base frame of states and twists")
+
+    moved_keys = moved_to_emulator(emulate_q0="q0", emulate_watchdog_s="watchdog_s",
+                                   emulate_process="process")
 
     @field_validator("qdot_limits")
     @classmethod
     def _seven_positive(cls, v: list[float]) -> list[float]:
         if len(v) != 7 or any(x <= 0 for x in v):
             raise ValueError("needs 7 positive joint speed limits (rad/s)")
-        return v
-
-    @field_validator("emulate_q0")
-    @classmethod
-    def _seven(cls, v: list[float] | None) -> list[float] | None:
-        if v is not None and len(v) != 7:
-            raise ValueError("needs 7 joint angles (rad)")
         return v
 
 
@@ -214,21 +229,21 @@ class PA10Arm(Arm):
     # -- lifecycle hooks ------------------------------------------------------------------
     def _on_configure(self) -> None:
         link = self.params.link
-        if self.params.emulate:
+        emu = self.params.emulator
+        if emu is not None:
             from vfd_drivers.pa10.emulator import PA10Emulator
 
             # a hardware-in-the-loop plant (sim/hil.py) may give the start angles and wants
             # the emulator's joints
-            q0 = self.params.emulate_q0
+            q0 = emu.q0
             if q0 is None:
                 q0 = self.context.shared.get("pa10.emulate_q0")
-            if self.params.emulate_process:
+            if emu.process:
                 from vfd_drivers.pa10.emulator import EmulatorProcess
 
-                self.emulator = EmulatorProcess(q0, self.params.emulate_watchdog_s)
+                self.emulator = EmulatorProcess(q0, emu.watchdog_s)
             else:
-                self.emulator = PA10Emulator(q0=q0,
-                                             watchdog_s=self.params.emulate_watchdog_s).start()
+                self.emulator = PA10Emulator(q0=q0, watchdog_s=emu.watchdog_s).start()
             self.context.shared["pa10.joints"] = self._joints_now
             link = self.emulator.url
         # a failure from here on is undone by the base class (_on_close tears down)
@@ -336,7 +351,7 @@ class PA10Arm(Arm):
             reply = self._reply
         out = {**super().identity(), "model": "Mitsubishi PA-10-7C servo controller",
                "link": self._link.description if self._link is not None else self.params.link,
-               "emulated": self.params.emulate, "cycle_s": self.params.cycle_s,
+               "emulated": self.params.emulator is not None, "cycle_s": self.params.cycle_s,
                "cycles": self.cycles, "max_cycle_gap_ms": round(self.max_cycle_gap_s * 1e3, 3),
                "units": {"position": "rad", "velocity": "rad/s",
                          "effort": "N·m at the motor (rated torque × counts/4096)",

@@ -17,7 +17,7 @@ message naming the feature and what the device offers. Where the camera rounds t
 its increment, frames are centre-cropped (larger) or resized (smaller) to the configured
 size, so downstream code always sees `width` × `height`.
 
-`emulate: true` uses TLSimu.cti from the genicam 1.5.0 wheel (the GenTL reference producer:
+`emulator: {}` uses TLSimu.cti from the genicam 1.5.0 wheel (the GenTL reference producer:
 Width, Height, PixelFormat, TriggerMode, TriggerSource, TriggerSoftware; no offsets, no
 exposure, no frame rate).
 Intrinsics: `fx, fy, cx, cy` or `calibration` (YAML/JSON with those keys, or
@@ -40,6 +40,7 @@ from pydantic import Field, model_validator
 from vfd_drivers.photonfocus import features
 from vfd_drivers.photonfocus.genicam_acq import GenTLAcquisition, RawFrame, fit_to
 from vfd_hal.device import Camera, Params
+from vfd_hal.emulation import EmulatorParams, moved_to_emulator
 from vfd_hal.errors import BackendError, DeviceFault
 from vfd_hal.types import CameraIntrinsics, Header, Image
 
@@ -53,7 +54,7 @@ def tlsimu_path() -> Path:
     try:
         import genicam
     except ModuleNotFoundError as exc:
-        raise BackendError("emulate: true needs the Python package 'genicam' (pip install "
+        raise BackendError("`emulator` needs the Python package 'genicam' (pip install "
                            "genicam==1.5.0)") from exc
     path = Path(genicam.__file__).parent / "TLSimu.cti"
     if not path.is_file():
@@ -62,9 +63,17 @@ def tlsimu_path() -> Path:
     return path
 
 
+class PhotonfocusEmulatorParams(EmulatorParams):
+    """GenTL's reference producer TLSimu in place of the frame grabber's: it has no
+    settings of its own (`emulator: {}`)."""
+
+
 class PhotonfocusParams(Params):
     cti: str | None = Field(None, description="the frame grabber's GenTL producer (.cti)")
-    emulate: bool = Field(False, description="use TLSimu.cti (genicam 1.5.0) as producer")
+    emulator: PhotonfocusEmulatorParams | None = Field(
+        None, description="use TLSimu.cti (genicam 1.5.0) as producer (unless `cti` is "
+        "given) and its mono camera (unless `device_serial` / `device_index` say otherwise); "
+        "absent or null: the frame grabber's producer")
     device_serial: str | None = Field(None, description="GenTL device serial number; else "
                                       "device_index")
     device_index: int = Field(0, ge=0, description="GenTL device index")
@@ -91,11 +100,13 @@ class PhotonfocusParams(Params):
     num_buffers: int = Field(8, ge=1, description="GenTL buffers")
     frame_id: str = Field("camera", description="frame_id of the published images")
 
+    moved_keys = moved_to_emulator()
+
     @model_validator(mode="after")
     def _check(self):
-        if not self.emulate and not self.cti:
+        if self.emulator is None and not self.cti:
             raise ValueError("cti (the frame grabber's GenTL producer .cti) is required "
-                             "unless emulate: true")
+                             "unless `emulator: {}` (TLSimu) is given")
         given = [k for k in ("fx", "fy", "cx", "cy") if getattr(self, k) is not None]
         if given and len(given) != 4:
             raise ValueError(f"give all of fx, fy, cx, cy or none (got {given})")
@@ -184,7 +195,7 @@ class PhotonfocusCamera(Camera):
     def _selector(self) -> int | dict[str, str]:
         if self.params.device_serial:
             return {"serial_number": self.params.device_serial}
-        if self.params.emulate and self.params.device_index == 0:
+        if self.params.emulator is not None and self.params.device_index == 0:
             return dict(TLSIMU_MONO)
         return self.params.device_index
 
@@ -218,7 +229,7 @@ class PhotonfocusCamera(Camera):
 
     def _open_acquisition(self) -> None:
         p = self.params
-        cti = tlsimu_path() if p.emulate and not p.cti else self._path(p.cti or "")
+        cti = tlsimu_path() if p.emulator is not None and not p.cti else self._path(p.cti or "")
         self.acquisition = GenTLAcquisition(cti, self._selector(), p.num_buffers)
         self.acquisition.open()
         self.nodes = features.NodeMap(self.acquisition.node_map)
@@ -345,7 +356,7 @@ class PhotonfocusCamera(Camera):
     def identity(self) -> dict[str, Any]:
         """The GenTL device's SFNC identity nodes, the settings read back from its node map,
         the intrinsics and the acquisition counters."""
-        out: dict[str, Any] = {**super().identity(), "emulated": self.params.emulate,
+        out: dict[str, Any] = {**super().identity(), "emulated": self.params.emulator is not None,
                                "pixel_format": self.params.pixel_format}
         nm = self.nodes
         if nm is not None:  # the remote device's SFNC identity features, where it has them

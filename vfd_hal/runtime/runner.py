@@ -30,6 +30,7 @@ from pydantic import ValidationError
 from vfd_hal import registry
 from vfd_hal.config import LoadedConfig
 from vfd_hal.device import DeviceContext
+from vfd_hal.emulation import emulates
 from vfd_hal.errors import ConfigError
 from vfd_hal.runtime.app_nodes import ControllerNode, DetectorNode
 from vfd_hal.runtime.clock import SimClock, WallClock
@@ -231,8 +232,7 @@ class CellRun:
         if self.split:
             self._remote_state()
         if (self.scenario is not None and any(n in DEVICE_NODES for n in self.hosted)
-                and any(getattr(p, "emulate", False)
-                        for p in self.loaded.device_params.values())):
+                and any(emulates(p) for p in self.loaded.device_params.values())):
             # the emulators of the real drivers are fed by the scenario's models; a process
             # hosting only the (mock) camera needs the plant too: it wires the mock world to
             # the arm's joints and the laser's state from the bus (else it renders a frozen

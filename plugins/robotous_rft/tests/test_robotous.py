@@ -121,7 +121,7 @@ def test_found_through_entry_point_only():
 def test_open_device_reads_emulated_wrench(channel):
     wrench = (4.2, -1.3, 25.0, 0.25, -0.05, 0.011)
     with vfd_hal.open_device("ft", "robotous-rft", interface="virtual", channel=channel,
-                             emulate=True, timeout_s=T_OK, emulator_wrench=wrench) as ft:
+                             emulator={"wrench": wrench}, timeout_s=T_OK) as ft:
         assert ft.state is State.ACTIVE
         assert wait_until(lambda: ft.emulator.streaming)
         w = ft.read()
@@ -174,7 +174,7 @@ def test_a_reader_slower_than_the_stream_gets_the_current_sample(channel):
 
 def test_samples_are_stamped_at_arrival(channel):
     with vfd_hal.open_device("ft", "robotous-rft", interface="virtual", channel=channel,
-                             emulate=True, timeout_s=T_OK) as ft:
+                             emulator={}, timeout_s=T_OK) as ft:
         emu = ft.emulator
         assert wait_until(lambda: emu.samples_sent > 3)
         emu.silence()
@@ -191,7 +191,7 @@ def test_samples_are_stamped_at_arrival(channel):
 
 def test_overload_faults_with_axes(channel):
     with vfd_hal.open_device("ft", "robotous-rft", interface="virtual", channel=channel,
-                             emulate=True, timeout_s=T_OK) as ft:
+                             emulator={}, timeout_s=T_OK) as ft:
         ft.emulator.set_overload(0x24)
         with pytest.raises(DeviceFault, match=r"overload on Fx, Tx \(status 0x24\)"):
             read_for(ft, 2.0)
@@ -211,12 +211,18 @@ class TestRobotousRftContract(BackendContract):
     found through the entry point only."""
 
     KIND, BACKEND, PLUGIN = "ft", "robotous-rft", True
-    PARAMS = {"interface": "virtual", "channel": "rft-contract", "emulate": True,
+    PARAMS = {"interface": "virtual", "channel": "rft-contract", "emulator": {},
               "timeout_s": 1.0}
     BAD_PARAMS = [({"interface": "udp_multicast"}, "not loopback-only"),
                   ({"response_ids": (1, 1)}, "two different"),
                   ({"command_id": 0x01}, "must differ"),
-                  ({"interface": "kvaser", "emulate": True}, "emulate: true needs")]
+                  ({"interface": "kvaser", "emulator": {}}, "emulator needs interface"),
+                  ({"emulator": {"rate_hz": 0}}, "emulator.rate_hz"),
+                  ({"emulate": True}, "`emulate` moved to `emulator`"),
+                  ({"emulator_wrench": (1, 2, 3, 0, 0, 0)},
+                   "`emulator_wrench` moved to `emulator: {wrench: …}`"),
+                  ({"emulator_rate_hz": 100},
+                   "`emulator_rate_hz` moved to `emulator: {rate_hz: …}`")]
 
     def silence(self, dev):
         dev.emulator.silence()
@@ -232,7 +238,6 @@ class TestRobotousRftContract(BackendContract):
                     reason="no vcan0 interface here (ip link add dev vcan0 type vcan)")
 def test_socketcan_vcan():
     with vfd_hal.open_device("ft", "robotous-rft", interface="socketcan", channel="vcan0",
-                             command_id=0x50, response_ids=(0x51, 0x52), emulate=True,
-                             timeout_s=T_OK,
-                             emulator_wrench=(1, 2, 3, 0, 0, 0)) as ft:
+                             command_id=0x50, response_ids=(0x51, 0x52),
+                             emulator={"wrench": (1, 2, 3, 0, 0, 0)}, timeout_s=T_OK) as ft:
         assert np.all(np.abs(ft.read().force - [1, 2, 3]) <= F_RES)

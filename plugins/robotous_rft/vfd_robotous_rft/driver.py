@@ -10,8 +10,9 @@ clock), and the staleness check uses that arrival time: when the newest sample i
 than `timeout_s`, `read()` waits at most `timeout_s` for a new one, then raises
 `DeviceTimeout`. `deactivate()` and `close()` stop the output (0x0C). Overload bits,
 malformed frames and bus failures raise `DeviceFault`. Protocol sources:
-`vfd_robotous_rft.protocol`. Params and the bus come from vfd-hal's shared CAN helpers
-(`vfd_hal.emulation`), which any plugin may use.
+`vfd_robotous_rft.protocol`. Params (the nested `emulator` model on `EmulatorParams`) and
+the bus come from vfd-hal's shared CAN helpers (`vfd_hal.emulation`), which any plugin may
+use.
 """
 
 from __future__ import annotations
@@ -22,7 +23,13 @@ import can
 from pydantic import Field, field_validator, model_validator
 
 from vfd_hal.device import ForceTorqueSensor
-from vfd_hal.emulation import CanBusParams, drain_can, open_can_bus
+from vfd_hal.emulation import (
+    CanBusParams,
+    EmulatorParams,
+    drain_can,
+    moved_to_emulator,
+    open_can_bus,
+)
 from vfd_hal.errors import DeviceFault, DeviceTimeout
 from vfd_hal.types import Header, Wrench
 from vfd_robotous_rft import protocol as p
@@ -30,6 +37,15 @@ from vfd_robotous_rft.emulator import RftEmulator
 
 _DRAIN_LIMIT = 4096  # frames taken at most per read (a flood cannot hold a read)
 _PARTIAL = ("partial",)  # _recv_field: a frame arrived but completes no response yet
+
+
+class RftEmulatorParams(EmulatorParams):
+    """The `RftEmulator` the driver starts on its own interface and channel."""
+
+    wrench: tuple[float, float, float, float, float, float] = Field(
+        (0.0,) * 6, description="the emulator's constant wrench (N, N·m)")
+    rate_hz: float = Field(200.0, gt=0.0, le=1000.0,
+                           description="the emulator's streaming rate, Hz")
 
 
 class RobotousRftParams(CanBusParams):
@@ -41,10 +57,11 @@ class RobotousRftParams(CanBusParams):
     force_divider: float = Field(p.FORCE_DIVIDER, gt=0.0, description="counts per N")
     torque_divider: float = Field(p.TORQUE_DIVIDER, gt=0.0, description="counts per N·m")
     frame_id: str = Field("ft_sensor", description="frame_id of the published wrenches")
-    emulator_wrench: tuple[float, float, float, float, float, float] = Field(
-        (0.0,) * 6, description="the emulator's constant wrench (N, N·m)")
-    emulator_rate_hz: float = Field(200.0, gt=0.0, le=1000.0,
-                                    description="the emulator's streaming rate")
+    emulator: RftEmulatorParams | None = Field(
+        None, description="start an RFT emulator in-process on the same bus (interface "
+        "virtual or socketcan); absent or null: the real sensor")
+
+    moved_keys = moved_to_emulator(emulator_wrench="wrench", emulator_rate_hz="rate_hz")
 
     @field_validator("response_ids")
     @classmethod
@@ -95,11 +112,11 @@ class RobotousRft(ForceTorqueSensor):
         except (can.CanError, OSError, ValueError, ImportError) as exc:
             raise DeviceFault(f"{self._where()}: cannot open the CAN bus: {exc}") from exc
         # a failure below is undone by the base class (_on_close releases what is open)
-        if prm.emulate:
+        if prm.emulator is not None:
             self._emulator = RftEmulator(
                 prm.channel, prm.command_id, prm.response_ids, interface=prm.interface,
-                rate_hz=prm.emulator_rate_hz)
-            self._emulator.set_wrench(prm.emulator_wrench)
+                rate_hz=prm.emulator.rate_hz)
+            self._emulator.set_wrench(prm.emulator.wrench)
             self._emulator.start()
         self._send(p.CMD_FT_CONT_STOP)  # a sensor left streaming by a crashed client
         try:
