@@ -17,11 +17,13 @@ silent and send garbage (after python-can's back2back_test, one base case per in
         def malform(self, dev): dev.emulator.malform_next(1)
 
 What it checks: the registry loads the backend (through its entry point for a plugin); bad
-params are refused with a `ParamsError` naming them; `with` reads a sample of the kind's type
-and closes; silence → `DeviceTimeout` → FAULT with the safe stop run → `recover()` once the
-device answers again → active again; malformed input → `DeviceFault` → FAULT with the safe
-stop; any exception from a hook (an `OSError` from the link) faults the device, keeps its
-type and runs the safe stop; closing leaves no thread and no file descriptor behind.
+params are refused with a `ParamsError` naming them (a key in the model's `moved_keys`, such
+as a flat emulator param now under `emulator`, with what replaced it); `with` reads a sample
+of the kind's type and closes; silence → `DeviceTimeout` → FAULT with the safe stop run →
+`recover()` once the device answers again → active again; malformed input → `DeviceFault` →
+FAULT with the safe stop; any exception from a hook (an `OSError` from the link) faults the
+device, keeps its type and runs the safe stop; closing leaves no thread and no file
+descriptor behind.
 
 On a bench, the same contract runs against real hardware: set `VFD_TEST_<KIND>_<BACKEND>`
 (upper case, `-` → `_`, e.g. `VFD_TEST_FT_ATI_NETCAN='{"channel": "can0"}'`) to a JSON
@@ -35,6 +37,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import threading
 import time
 from typing import Any, ClassVar
@@ -158,6 +161,15 @@ class BackendContract:
         with pytest.raises(ParamsError, match="no_such_param: unknown parameter"):
             registry.open_device(self.KIND, self.BACKEND, context=self.context(),
                                  **{**self.PARAMS, "no_such_param": 1})
+
+    def test_moved_keys_are_refused_with_what_replaced_them(self):
+        """Each key in the params model's `moved_keys` (e.g. a flat `emulate` now in the
+        nested `emulator`) is refused by name with its hint, never as an unknown key."""
+        cls = registry.load(self.KIND, self.BACKEND)
+        for key, hint in cls.Params.moved_keys.items():
+            with pytest.raises(ParamsError, match=re.escape(f"{key}: {hint}")):
+                registry.open_device(self.KIND, self.BACKEND, context=self.context(),
+                                     **{**self.PARAMS, key: True})
 
     def test_with_reads_a_sample_and_closes(self, mode):
         dev = self.open(mode)
