@@ -196,6 +196,27 @@ def test_publisher_checks_the_message_type(bus: Bus) -> None:
     assert bus.pending() == 0
 
 
+@pytest.mark.parametrize("accounting", [False, True])
+def test_commands_and_events_are_never_dropped_streams_may_be(accounting: bool) -> None:
+    """On the wall clock a congested link drops a stream's sample (its next one replaces
+    it) but blocks a command, a detection or a run event, in a priority queue of their own;
+    lockstep never drops anything."""
+    import zenoh
+
+    from vfd_hal.messages import DetectionEvent, RunEvent
+    from vfd_hal.types import LaserCommand, Twist
+
+    with Bus(cell="t", accounting=accounting) as b:
+        for cls, must in ((LaserCommand, True), (DetectionEvent, True), (RunEvent, True),
+                          (Wrench, False), (Twist, False), (Image, False)):
+            z = b.publisher(f"vfd/t/x/{cls.__name__.lower()}", cls)._pub
+            blocks = must or accounting
+            assert z.congestion_control == (zenoh.CongestionControl.BLOCK if blocks
+                                            else zenoh.CongestionControl.DROP), cls
+            assert z.priority == (zenoh.Priority.INTERACTIVE_HIGH if must
+                                  else zenoh.Priority.DEFAULT), cls
+
+
 def test_liveliness_token(bus: Bus) -> None:
     bus.declare_alive("detector")
     replies = list(bus.session.liveliness().get("vfd/t/alive/**", timeout=2.0))

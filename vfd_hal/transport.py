@@ -292,6 +292,13 @@ class StampPolicy:
     max_future_s: float = 0.05
 
 
+# Wire types that must arrive even on a congested wall-clock link: commands (the laser's,
+# the e-stop's), detections and run events. Streams (wrench, pose, joints, images, GLR,
+# lines, the controller's twists) may lose a sample under congestion: the next replaces it.
+MUST_ARRIVE = frozenset({"vfd_msgs/msg/LaserCommand", "vfd_msgs/msg/DetectionEvent",
+                         "vfd_msgs/msg/RunEvent"})
+
+
 class Publisher:
     """Encodes messages of one type and puts them on one key."""
 
@@ -300,14 +307,19 @@ class Publisher:
         self.type_name = codec.type_name(msg_type)
         self._cls = codec.message_class(msg_type)
         self._ke = zenoh.KeyExpr(key_expr)
+        must_arrive = self.type_name in MUST_ARRIVE
         self._pub = bus.session.declare_publisher(
             self._ke, encoding=zenoh.Encoding.APPLICATION_CDR.with_schema(self.type_name),
             # lockstep never drops (the barrier counts every message); on the wall clock a
-            # congested link drops instead of blocking: a real-time stream's next sample
+            # congested link drops a stream's sample instead of blocking: its next sample
             # replaces it, and a blocked router would stall every other link behind a dead
-            # one (seen: a cut link to another host froze the local nodes' keep-alives)
-            congestion_control=(zenoh.CongestionControl.BLOCK if bus.accounting
+            # one (seen: a cut link to another host froze the local nodes' keep-alives).
+            # Commands and events are rare and have no next sample: they block, in a
+            # priority queue of their own that a congested stream cannot fill.
+            congestion_control=(zenoh.CongestionControl.BLOCK if bus.accounting or must_arrive
                                 else zenoh.CongestionControl.DROP),
+            priority=(zenoh.Priority.INTERACTIVE_HIGH if must_arrive
+                      else zenoh.Priority.DEFAULT),
             express=True)  # no batching: latency over throughput
         self.count = 0  # messages put (lets a lockstep peer check it received them all)
         self._local: tuple[int, int] = (-1, 0)  # (the bus's subscription version, matches)
