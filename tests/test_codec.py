@@ -426,18 +426,6 @@ def test_the_fast_stamped_path_matches_the_generic_cdr_writer_and_reader() -> No
             _assert_same(fast, slow)
 
 
-def _generic_glr(m: GlrSample) -> bytes:
-    """The GlrSample layout written field by field (the generic writer's steps)."""
-    w = codec._Writer()
-    w.header(m.header)
-    w.f64(m.glr)
-    w.f64(m.jump_time)
-    w.f64_seq(m.jump)
-    w.u8(1 if m.alarm else 0)
-    w.f64(m.threshold)
-    return w.result()
-
-
 def test_the_fast_glr_path_matches_the_generic_cdr_writer_and_reader() -> None:
     """GlrSample (the detector's 1 kHz output) in one struct: the same bytes as the generic
     writer for every frame length and jump size, the same message back, and what the fast
@@ -451,7 +439,7 @@ def test_the_fast_glr_path_matches_the_generic_cdr_writer_and_reader() -> None:
                       rng.normal(size=n), bool(rng.integers(2)), 1000.0,
                       Header(float(rng.uniform(-5e4, 5e4)), 0, frame))
         raw = encode(m)
-        assert raw == _generic_glr(m), (frame, n)
+        assert raw == codec._enc_glr_fields(m), (frame, n)
         name, generic = codec._DECODERS[GlrSample]
         _assert_same(decode(GlrSample, raw), generic(codec._Reader(raw, name)))
     m = GlrSample(5.0, 1.0, [1.0, 2.0, 3.0], True, 1000.0, Header(2.0, 0, "ft"))

@@ -219,14 +219,21 @@ def _enc_stamped(h: Header, values: list[float]) -> bytes:
         ENCAPSULATION, sec, nsec, len(frame) + 1, frame, *values)
 
 
+def _frame_length(payload) -> int | None:
+    """The header's frame_id length field (with its NUL) of a CDR little-endian payload,
+    or None where the fast readers must leave it to the generic one."""
+    if payload[:2] != ENCAPSULATION[:2]:
+        return None
+    (length,) = _U32.unpack_from(payload, 12)
+    return length if 0 < length <= len(payload) else None
+
+
 def _dec_stamped(payload, n: int) -> tuple[Header, tuple] | None:
     """(header, values) of a well-formed stamped message, or None: then the generic
     reader decodes it, or says exactly what is wrong."""
     try:
-        if payload[:2] != ENCAPSULATION[:2]:
-            return None
-        (length,) = _U32.unpack_from(payload, 12)
-        if not 0 < length <= len(payload):
+        length = _frame_length(payload)
+        if length is None:
             return None
         st = _stamped_layout(length - 1, n)
         extra = len(payload) - st.size
@@ -252,10 +259,8 @@ def _dec_glr_fast(payload) -> GlrSample | None:
     """A well-formed GlrSample with a non-empty jump in one unpack, or None (then the
     generic reader decodes it or says what is wrong)."""
     try:
-        if payload[:2] != ENCAPSULATION[:2]:
-            return None
-        (length,) = _U32.unpack_from(payload, 12)
-        if not 0 < length <= len(payload):
+        length = _frame_length(payload)
+        if length is None:
             return None
         at = 4 + 12 + length + (-(12 + length) % 8) + 16  # the count
         (n,) = _U32.unpack_from(payload, at)
@@ -366,6 +371,11 @@ def _enc_glr(m: GlrSample) -> bytes:
         return _glr_layout(len(frame), n).pack(
             ENCAPSULATION, sec, nsec, len(frame) + 1, frame, m.glr, m.jump_time, n, *m.jump,
             1 if m.alarm else 0, m.threshold)
+    return _enc_glr_fields(m)
+
+
+def _enc_glr_fields(m: GlrSample) -> bytes:
+    """GlrSample field by field (an empty jump; the reference of the fast path's bytes)."""
     w = _Writer()
     w.header(m.header)
     w.f64(m.glr)
