@@ -81,7 +81,16 @@ def bridged(tmp_path_factory):
             sub.kill()
         if bridge.poll() is None:
             bridge.send_signal(signal.SIGINT)  # Ctrl-C: the bridge stops and reports
-        bridge_err = bridge.communicate(timeout=60)[1]
+        try:
+            bridge_err = bridge.communicate(timeout=60)[1]
+        except subprocess.TimeoutExpired:  # say where it hangs: its threads' stacks, its mask
+            status = Path(f"/proc/{bridge.pid}/status").read_text()
+            bridge.send_signal(signal.SIGUSR1)
+            time.sleep(2.0)
+            bridge.kill()
+            err = bridge.communicate()[1]
+            masks = [ln for ln in status.splitlines() if ln.startswith(("SigBlk", "SigCgt"))]
+            pytest.fail(f"the bridge did not stop within 60 s of Ctrl-C; {masks}; stderr:\n{err}")
     return cell, summary, received, tmp / "bag", bridge_err
 
 

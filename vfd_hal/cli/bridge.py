@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import argparse
 import faulthandler
+import signal
 import sys
+import threading
 import time
 
 
@@ -32,6 +34,12 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
+    # before any thread exists (threads inherit the mask): a parent that had these blocked
+    # must not leave the bridge deaf to Ctrl-C; `kill -USR1 PID` prints every thread's stack
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, signal.default_int_handler)  # as Ctrl-C: orderly stop
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
     from vfd_hal.bridge.ros2 import ESTOP_TOPIC, Ros2Bridge
     from vfd_hal.errors import InputError
     from vfd_hal.transport import DEFAULT_ENDPOINT, TransportConfig, open_session
