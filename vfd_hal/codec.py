@@ -144,13 +144,7 @@ class _Writer:
             self.buf += bytes(pad)
 
     def header(self, h: Header) -> None:
-        stamp = h.stamp
-        if not math.isfinite(stamp):
-            raise CodecError(f"header.stamp must be finite, got {stamp!r}")
-        sec, nsec = divmod(round(stamp * 1e9), 1_000_000_000)
-        if not -(2**31) <= sec < 2**31:
-            raise CodecError(f"header.stamp {stamp!r} s does not fit builtin_interfaces/Time")
-        self.buf += _TIME.pack(sec, nsec)  # offset 0: always aligned
+        self.buf += _TIME.pack(*_stamp_parts(h))  # offset 0: always aligned
         self.string(h.frame_id)
 
     def string(self, s: str) -> None:

@@ -69,6 +69,18 @@ def header_stamp_ns(payload: bytes) -> int | None:
     return sec * 1_000_000_000 + nsec
 
 
+def cdr_sample(sample) -> tuple[str, bytes, int] | None:
+    """(wire type name, CDR bytes, header stamp in ns) of a zenoh sample that carries one of
+    the project's messages (encoding "application/cdr;<type>"), else None. The bytes are
+    passed on as they are: recorder, live view and ROS 2 bridge never decode them."""
+    type_name = str(sample.encoding).partition(";")[2]
+    if type_name not in codec.MESSAGE_TYPES:
+        return None
+    data = sample.payload.to_bytes()
+    stamp = header_stamp_ns(data)
+    return None if stamp is None else (type_name, data, stamp)
+
+
 # --------------------------------------------------------------------------- writing
 
 
@@ -214,15 +226,11 @@ class BagRecorder:
         key = str(sample.key_expr)
         if any(s in key for s in SKIP_KEYS):
             return
-        type_name = str(sample.encoding).partition(";")[2]  # "application/cdr;<type>"
-        if type_name not in codec.MESSAGE_TYPES:
+        got = cdr_sample(sample)
+        if got is None:
             self.skipped += 1
             return
-        data = sample.payload.to_bytes()
-        stamp = header_stamp_ns(data)
-        if stamp is None:
-            self.skipped += 1
-            return
+        type_name, data, stamp = got
         self.bag.write("/" + key, type_name, stamp, data)
 
     def close(self, settle_s: float = 0.3) -> None:

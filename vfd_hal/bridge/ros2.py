@@ -38,7 +38,7 @@ from typing import Any
 
 from vfd_hal import codec
 from vfd_hal.errors import VfdError
-from vfd_hal.recording import SKIP_KEYS, header_stamp_ns, typestore
+from vfd_hal.recording import SKIP_KEYS, cdr_sample, typestore
 from vfd_hal.transport import Bus, key
 from vfd_hal.types import Header, LaserCommand
 
@@ -170,13 +170,10 @@ class Ros2Bridge:
             k = str(sample.key_expr)
             if any(s in k for s in SKIP_KEYS) or k == self.estop_key:
                 return
-            type_name = str(sample.encoding).partition(";")[2]
-            if type_name not in codec.MESSAGE_TYPES:
+            got = cdr_sample(sample)
+            if got is None:
                 return
-            data = sample.payload.to_bytes()
-            stamp = header_stamp_ns(data)
-            if stamp is None:
-                return
+            type_name, data, stamp = got
             self._latest_stamp = max(self._latest_stamp, stamp * 1e-9)
             writer, T = self._writer(k, type_name)
             writer.write(_serialized(T, data))

@@ -40,7 +40,7 @@ import numpy as np
 from vfd_hal import codec
 from vfd_hal.errors import InputError, VfdError
 from vfd_hal.messages import CameraInfo, DetectionEvent, GlrSample, LineObservation
-from vfd_hal.recording import SKIP_KEYS, header_stamp_ns, typestore
+from vfd_hal.recording import SKIP_KEYS, cdr_sample, typestore
 from vfd_hal.types import Image, LaserState, Pose, Wrench
 
 log = logging.getLogger(__name__)
@@ -219,13 +219,10 @@ class LiveView:
             k = str(sample.key_expr)
             if any(s in k for s in SKIP_KEYS):
                 return
-            type_name = str(sample.encoding).partition(";")[2]
-            if type_name not in codec.MESSAGE_TYPES:
+            got = cdr_sample(sample)
+            if got is None:
                 return
-            data = sample.payload.to_bytes()
-            stamp = header_stamp_ns(data)
-            if stamp is None:
-                return
+            type_name, data, stamp = got
             stamp = max(0, stamp)
             topic = "/" + k
             self._raw_channel(topic, type_name).log(data, log_time=stamp)
