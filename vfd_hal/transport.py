@@ -195,6 +195,22 @@ class TransportConfig(BaseModel):
             raise FieldError(("connect",), "mode client needs at least one `connect` endpoint")
         return self
 
+    @property
+    def endpoints(self) -> list[str]:
+        """Where a tool attaching to this cell connects: its listeners, then its connects."""
+        return list(dict.fromkeys(self.listen + self.connect))
+
+    @classmethod
+    def attaching(cls, endpoints: list[str], allow_remote: bool, what: str) -> TransportConfig:
+        """A peer that connects to `endpoints` (`vfd echo`, `view`, `bridge`); a bad endpoint
+        is an InputError blamed on `what` (the option or key it came from)."""
+        from vfd_hal.errors import InputError
+
+        try:
+            return cls(connect=endpoints, allow_remote=allow_remote)
+        except ValueError as exc:  # pydantic's ValidationError is a ValueError
+            raise InputError(f"{what}: {exc}") from exc
+
     def zenoh_config(self, *, mode: str | None = None, credential: Any = None,
                      access_control: dict | None = None,
                      lease_ms: int | None = None) -> zenoh.Config:

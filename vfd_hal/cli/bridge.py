@@ -50,7 +50,7 @@ def run(args) -> int:
 
         loaded = load_config(args.config, load_backends=False)
         t = loaded.model.transport
-        endpoints = list(dict.fromkeys(t.listen + t.connect)) or [DEFAULT_ENDPOINT]
+        endpoints = t.endpoints or [DEFAULT_ENDPOINT]
         cell = args.cell or loaded.model.cell
         estop_key = loaded.model.safety.estop_key
         allow_remote = allow_remote or t.allow_remote
@@ -59,10 +59,7 @@ def run(args) -> int:
         cell = args.cell or "cell1"
     if not 0 <= args.domain <= 232:
         raise InputError(f"--domain {args.domain}: a DDS domain id is 0..232")
-    try:
-        cfg = TransportConfig(connect=endpoints, allow_remote=allow_remote)
-    except ValueError as exc:
-        raise InputError(f"endpoint: {exc}") from exc
+    cfg = TransportConfig.attaching(endpoints, allow_remote, "endpoint")
     session = open_session(cfg)
     bridge = None
     try:

@@ -116,14 +116,11 @@ def transport_for(args: argparse.Namespace) -> TransportConfig:
         from vfd_hal.config import load_config
 
         t = load_config(args.config, load_backends=False).model.transport
-        endpoints = list(dict.fromkeys(t.listen + t.connect)) or [DEFAULT_ENDPOINT]
+        endpoints = t.endpoints or [DEFAULT_ENDPOINT]
         allow_remote = allow_remote or t.allow_remote
     else:
         endpoints = [DEFAULT_ENDPOINT]
-    try:
-        return TransportConfig(connect=endpoints, allow_remote=allow_remote)
-    except ValueError as exc:  # pydantic's ValidationError is a ValueError
-        raise InputError(f"--connect: {exc}") from exc
+    return TransportConfig.attaching(endpoints, allow_remote, "--connect")
 
 
 def run(args: argparse.Namespace) -> int:

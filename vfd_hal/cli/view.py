@@ -42,7 +42,7 @@ def run(args) -> int:
 
         loaded = load_config(target, load_backends=False)
         t = loaded.model.transport
-        endpoints = list(dict.fromkeys(t.listen + t.connect))
+        endpoints = t.endpoints
         if not endpoints:
             raise InputError(f"{target}: the config has no transport endpoint to connect to "
                              "(a one-process run has no listener: use `vfd run --view`, or "
@@ -53,10 +53,7 @@ def run(args) -> int:
     else:
         endpoints, cell, ctx, allow_remote = [target], args.cell or "cell1", None, \
             args.allow_remote
-    try:
-        cfg = TransportConfig(connect=endpoints, allow_remote=allow_remote)
-    except ValueError as exc:
-        raise InputError(f"endpoint: {exc}") from exc
+    cfg = TransportConfig.attaching(endpoints, allow_remote, "endpoint")
     session = open_session(cfg)
     view = None
     try:
