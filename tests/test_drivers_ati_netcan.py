@@ -31,7 +31,7 @@ from vfd_drivers.ati_netcan.emulator import AtiNetCanEmulator
 from vfd_hal.device import DeviceContext, State
 from vfd_hal.emulation import CanEmulator, open_can_bus
 from vfd_hal.errors import DeviceFault, DeviceTimeout
-from vfd_hal.testing import BackendContract
+from vfd_hal.testing import BackendContract, EmulatorFaults
 
 _counter = itertools.count()
 T_OK = 2.0  # answer timeout where success is expected: holds on a loaded 2-core machine
@@ -425,7 +425,7 @@ def test_no_sensor_on_bus_fails_configure(channel):
     assert ft.state is State.FINALIZED
 
 
-class TestAtiNetCanContract(BackendContract):
+class TestAtiNetCanContract(EmulatorFaults, BackendContract):
     """Silence, malformed frames, bad params, failing hooks, leftovers (vfd_hal.testing)."""
 
     KIND, BACKEND = "ft", "ati-netcan"
@@ -435,15 +435,6 @@ class TestAtiNetCanContract(BackendContract):
                   ({"interface": "pcan", "emulator": {}}, "emulator needs interface"),
                   ({"base_id": 0x80}, "base_id"), ({"calibration": 16}, "calibration"),
                   ({"timeout_s": 0.0}, "timeout_s"), ({"force_unit": "stone"}, "force_unit")]
-
-    def silence(self, dev):
-        dev.emulator.silence()
-
-    def resume(self, dev):
-        dev.emulator.resume()
-
-    def malform(self, dev):
-        dev.emulator.malform_next(1)
 
 
 # -- socketcan ---------------------------------------------------------------------------

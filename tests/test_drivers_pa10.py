@@ -29,7 +29,7 @@ from vfd_hal import open_device
 from vfd_hal.device import State
 from vfd_hal.emulation import ManualClock
 from vfd_hal.errors import DeviceFault, ParamsError
-from vfd_hal.testing import BackendContract
+from vfd_hal.testing import BackendContract, EmulatorFaults
 from vfd_hal.types import Header, Twist
 
 
@@ -500,7 +500,7 @@ def test_old_flat_emulator_keys_are_refused_with_what_replaced_them(flat, hint):
     assert "unknown parameter" not in str(exc.value)
 
 
-class TestPA10Contract(BackendContract):
+class TestPA10Contract(EmulatorFaults, BackendContract):
     """Silence, truncated replies, bad params, failing hooks, leftovers (vfd_hal.testing)."""
 
     KIND, BACKEND = "arm", "pa10"
@@ -511,12 +511,3 @@ class TestPA10Contract(BackendContract):
                   ({"emulator": {"watchdog_s": 0.0}}, "emulator.watchdog_s: .*greater than 0"),
                   ({"emulator": {"q0": [0.0] * 6}}, "emulator.q0: .*7 joint angles"),
                   ({"emulator": {"no_such": 1}}, "emulator.no_such: unknown parameter")]
-
-    def silence(self, dev):
-        dev.emulator.silence()
-
-    def resume(self, dev):
-        dev.emulator.resume()
-
-    def malform(self, dev):
-        dev.emulator.malform_next(1)

@@ -61,6 +61,21 @@ def _fds() -> set[str]:
         return set()
 
 
+class EmulatorFaults:
+    """Fault injection through a `vfd_hal.emulation.ThreadedEmulator` the device runs at
+    `dev.emulator` (the built-in drivers' `emulator:` param). Mix in before the contract:
+    `class TestMine(EmulatorFaults, BackendContract)`."""
+
+    def silence(self, dev: Device) -> None:
+        dev.emulator.silence()
+
+    def resume(self, dev: Device) -> None:
+        dev.emulator.resume()
+
+    def malform(self, dev: Device) -> None:
+        dev.emulator.malform_next(1)
+
+
 class BackendContract:
     """Base class of a backend's contract tests (see the module docstring)."""
 

@@ -24,7 +24,7 @@ import vfd_hal
 from vfd_hal import registry
 from vfd_hal.device import State
 from vfd_hal.errors import DeviceFault, DeviceTimeout
-from vfd_hal.testing import BackendContract
+from vfd_hal.testing import BackendContract, EmulatorFaults
 
 _counter = itertools.count()
 T_OK = 2.0  # answer timeout where success is expected: holds on a loaded 2-core machine
@@ -206,7 +206,7 @@ def test_no_sensor_times_out(channel):
     ft.close()
 
 
-class TestRobotousRftContract(BackendContract):
+class TestRobotousRftContract(EmulatorFaults, BackendContract):
     """Silence, malformed frames, bad params, failing hooks, leftovers (vfd_hal.testing),
     found through the entry point only."""
 
@@ -223,15 +223,6 @@ class TestRobotousRftContract(BackendContract):
                    "`emulator_wrench` moved to `emulator: {wrench: …}`"),
                   ({"emulator_rate_hz": 100},
                    "`emulator_rate_hz` moved to `emulator: {rate_hz: …}`")]
-
-    def silence(self, dev):
-        dev.emulator.silence()
-
-    def resume(self, dev):
-        dev.emulator.resume()
-
-    def malform(self, dev):
-        dev.emulator.malform_next(1)
 
 
 @pytest.mark.skipif(not Path("/sys/class/net/vcan0").exists(),
