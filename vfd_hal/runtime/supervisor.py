@@ -486,7 +486,9 @@ class Supervisor:
             self._check_heartbeats(now)
             for p in self.procs:
                 code = p.popen.poll() if p.popen is not None else None
-                if code is not None and now < end and p.identity not in self._exited:
+                # the clock read after the poll: an exit seen late is never judged early
+                if (code is not None and time.monotonic_ns() < end
+                        and p.identity not in self._exited):
                     self._exited.add(p.identity)
                     rep = p.read_report()
                     if rep.get("status") == "fault":
