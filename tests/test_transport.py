@@ -125,28 +125,29 @@ def test_round_trip_in_one_process(bus: Bus) -> None:
 
 
 def test_pending_counts_every_matching_local_subscription(bus: Bus) -> None:
-    release = threading.Event()
-    exact: list[Wrench] = []
-    wild: list[object] = []
+    """A local put is delivered on the publishing thread, before put returns (zenoh's
+    direct callbacks: no thread hop, the lockstep barrier finds nothing left to wait for);
+    while it is, pending() counts each matching subscription not yet served."""
+    seen: list[tuple[str, int]] = []
+    publisher_thread = threading.get_ident()
 
-    def slow(m: Wrench) -> None:
-        release.wait(10.0)
-        exact.append(m)
+    def record(name: str):
+        def cb(m: object) -> None:
+            assert threading.get_ident() == publisher_thread
+            seen.append((name, bus.pending()))
+        return cb
 
-    bus.subscribe("vfd/t/ft/wrench", Wrench, slow)
-    bus.subscribe("vfd/t/**", Wrench, wild.append)
-    bus.subscribe("vfd/t/camera/image", Image, wild.append)  # does not match: not counted
+    bus.subscribe("vfd/t/ft/wrench", Wrench, record("exact"))
+    bus.subscribe("vfd/t/**", Wrench, record("wild"))
+    bus.subscribe("vfd/t/camera/image", Image, record("image"))  # does not match: not counted
     pub = bus.publisher("vfd/t/ft/wrench", Wrench)
     for i in range(3):
         pub.put(_wrench(i))
-    # The slow callback holds its deliveries back: 3 puts x 2 matching subscriptions,
-    # minus at most the 3 the wildcard subscription may already have handled.
-    assert 3 <= bus.pending() <= 6
-    assert not bus.wait_delivered(0.05)
-    release.set()
-    assert bus.wait_delivered(10.0)
-    assert bus.pending() == 0
-    assert len(exact) == 3 and len(wild) == 3
+        assert bus.pending() == 0  # delivered to both before put returned
+    assert sorted(n for n, _ in seen) == ["exact"] * 3 + ["wild"] * 3
+    # per put: the first callback sees both deliveries outstanding, the second its own
+    assert [p for _, p in seen] == [2, 1] * 3
+    assert bus.wait_delivered(0.0)
 
 
 def test_malformed_payload_is_counted_dropped_and_does_not_stop_delivery(bus: Bus,

@@ -374,6 +374,17 @@ class Publisher:
         self._pub.undeclare()
 
 
+def direct_callback(fn: Callable[[zenoh.Sample], Any]) -> zenoh.handlers.Callback:
+    """`fn` as a zenoh callback run on the thread that delivers the sample: for a put in
+    this session the publisher's own thread, before put returns; for a remote one zenoh's
+    receiving thread. zenoh-python's default (indirect) hands each sample to a Python
+    thread of its own first: one thread wake-up and one interpreter-lock hand-over per
+    delivery, measured as 35 % of a lockstep run's wall time (`vfd bench sim`). Callbacks
+    run this way must be short (decode, check, enqueue), as the Bus's are.
+    (zenoh.handlers.Callback(..., indirect=False), zenoh-python >= 1.4, marked unstable.)"""
+    return zenoh.handlers.Callback(fn, indirect=False)
+
+
 class _Fanout:
     """One zenoh subscriber per key expression of a Bus, shared by every subscription on it.
 
@@ -387,7 +398,8 @@ class _Fanout:
     def __init__(self, bus: Bus, key_expr: str) -> None:
         self.bus, self.key = bus, key_expr
         self.subs: tuple[Subscription, ...] = ()  # replaced, never mutated: no lock to read
-        self._sub = bus.session.declare_subscriber(zenoh.KeyExpr(key_expr), self._on_sample)
+        self._sub = bus.session.declare_subscriber(zenoh.KeyExpr(key_expr),
+                                                   direct_callback(self._on_sample))
 
     def _check(self, sub: Subscription, sample: zenoh.Sample, k: str, cache: dict):
         """The decoded message for `sub`'s type, or (reason, detail) to drop it."""

@@ -25,7 +25,8 @@ receiver) listens on tcp/127.0.0.1:<free port>, the detector runs in a child pro
 connects to it.
 
 Baseline, measured in the same run and in the same topology: the detector is replaced by a
-bare zenoh echo (``declare_subscriber`` callback → ``put`` on another key), with raw bytes
+bare zenoh echo (``declare_subscriber`` callback → ``put`` on another key; the callbacks
+run as the Bus runs its own, ``transport.direct_callback``), with raw bytes
 (seq, stamp) padded to the size of the encoded ``Wrench``, no codec and no ``Bus``. Ratios
 are pipeline ÷ baseline, p50 by p50 and p99 by p99. The runtime's ``DetectorNode`` drains
 its inbox at its own step instead of in the callback, which adds up to one period of its
@@ -66,7 +67,14 @@ from vfd_hal.fusion.force import ForceDetectorConfig, ForceJumpDetector
 from vfd_hal.messages import DetectionEvent, GlrSample
 from vfd_hal.runtime.clock import WallClock
 from vfd_hal.runtime.scheduler import period_ns
-from vfd_hal.transport import Bus, TransportConfig, TransportError, key, open_session
+from vfd_hal.transport import (
+    Bus,
+    TransportConfig,
+    TransportError,
+    direct_callback,
+    key,
+    open_session,
+)
 from vfd_hal.types import Header, Wrench
 
 HELP = "1 kHz wall-clock loop, and sensor sample → detection latency through zenoh (JSON)"
@@ -312,14 +320,18 @@ def _publisher(session: zenoh.Session, k: str) -> zenoh.Publisher:
                                      express=True)
 
 
-def start_echo(session: zenoh.Session, cell: str) -> list[Any]:
+def _handler(fn: Callable[[zenoh.Sample], None], direct: bool) -> Any:
+    return direct_callback(fn) if direct else fn  # a bare callable: zenoh's default, indirect
+
+
+def start_echo(session: zenoh.Session, cell: str, direct: bool = True) -> list[Any]:
     """Bare zenoh echo: every payload on bench/ping is put back unchanged on bench/pong."""
     pub = _publisher(session, key(cell, "bench", "pong"))
 
     def on_ping(sample: zenoh.Sample) -> None:
         pub.put(sample.payload.to_bytes())
 
-    sub = session.declare_subscriber(key(cell, "bench", "ping"), on_ping)
+    sub = session.declare_subscriber(key(cell, "bench", "ping"), _handler(on_ping, direct))
     return [sub, pub]
 
 
@@ -346,7 +358,8 @@ def start_detector(bus: Bus) -> ForceJumpDetector:
     return det
 
 
-def measure_baseline(session: zenoh.Session, cell: str, n: int) -> dict[str, Any]:
+def measure_baseline(session: zenoh.Session, cell: str, n: int,
+                     direct: bool = True) -> dict[str, Any]:
     """Bare put → echo → subscriber latency, raw bytes the size of an encoded Wrench."""
     rec = Latencies(n)
     size = _wrench_size()
@@ -355,7 +368,7 @@ def measure_baseline(session: zenoh.Session, cell: str, n: int) -> dict[str, Any
         seq, stamp = _RAW.unpack_from(sample.payload.to_bytes())
         rec.record(seq, stamp)
 
-    sub = session.declare_subscriber(key(cell, "bench", "pong"), on_pong)
+    sub = session.declare_subscriber(key(cell, "bench", "pong"), _handler(on_pong, direct))
     pub = _publisher(session, key(cell, "bench", "ping"))
     try:
         _sensor_loop(lambda seq, st: pub.put(_raw_payload(seq, st, size)), n, rec.warm.is_set)
@@ -424,12 +437,20 @@ def bench_one_process(cell: str, signal: Signal) -> dict[str, Any]:
             baseline = measure_baseline(session, cell, len(signal.forces))
             for e in echo:
                 e.undeclare()
+            # beside it, for reference: the same echo with zenoh-python's default callbacks
+            # (each sample handed to a Python thread first), what a plain zenoh node pays
+            echo = start_echo(session, cell, direct=False)
+            default = measure_baseline(session, cell, len(signal.forces), direct=False)
+            for e in echo:
+                e.undeclare()
             with Bus(cell=cell, session=session, accounting=False) as bus:  # as on the wall clock
                 start_detector(bus)
                 pipeline = measure_pipeline(bus, signal)
         finally:
             session.close()
     out = _with_ratios(baseline, pipeline)
+    out["baseline_indirect_callbacks"] = default
+    out["ratio_to_indirect_baseline"] = _with_ratios(default, pipeline)["ratio_to_baseline"]
     ratio = out["ratio_to_baseline"]["sample_to_event"]["p99"]
     out["budget_event_p99_ratio"] = LATENCY_BUDGET_RATIO
     out["meets_budget"] = bool(np.isfinite(ratio) and ratio <= LATENCY_BUDGET_RATIO)
