@@ -48,16 +48,15 @@ def dark_blobs(gray: np.ndarray, threshold: int = 32, min_area: int = 6,
     n, labels, stats, centroids = cv2.connectedComponentsWithStats(mask, connectivity=8)
     h, w = gray.shape
     max_area = max_area if max_area is not None else (h * w) // 20
-    keep = []
-    for i in range(1, n):
-        x, y, bw, bh, area = stats[i]
-        if not min_area <= area <= max_area:
-            continue
-        if x < border_px or y < border_px or x + bw > w - border_px or y + bh > h - border_px:
-            continue  # a mark cut by the border has a biased centroid
-        keep.append((int(area), centroids[i]))
-    keep.sort(key=lambda a: -a[0])
-    return keep
+    # vectorised over the components: a noisy image has hundreds of one-pixel ones
+    x, y, bw, bh, area = stats[1:].T
+    ok = ((area >= min_area) & (area <= max_area)
+          # a mark cut by the border has a biased centroid
+          & (x >= border_px) & (y >= border_px)
+          & (x + bw <= w - border_px) & (y + bh <= h - border_px))
+    idx = np.flatnonzero(ok) + 1
+    idx = idx[np.argsort(-stats[idx, 4], kind="stable")]  # largest first, ties by label
+    return [(int(stats[i, 4]), centroids[i]) for i in idx]
 
 
 _KERNELS: dict[int, np.ndarray] = {}
