@@ -24,8 +24,10 @@ from vfd_hal.runtime.supervisor import Supervisor, plan, use_supervisor
 pytestmark = pytest.mark.slow
 
 
-def wall_mock_config(tmp_path, **supervisor) -> object:
+def wall_mock_config(tmp_path, health: dict | None = None, **supervisor) -> object:
     cfg = yaml.safe_load((CONFIGS / "mock.yaml").read_text())
+    if health:
+        cfg.setdefault("health", {}).update(health)
     cfg["clock"] = "wall"
     cfg["scenario"] = str(CONFIGS / "scenarios" / "step_3mm.yaml")
     # a small camera keeps the simulated world's process light on a shared 2-core machine
@@ -66,6 +68,21 @@ def test_a_supervised_run_has_a_process_per_node_and_one_summary(tmp_path):
     assert {("controller", "features"), ("controller", "contact")} <= kinds
     assert s["shutdown"]["arm_stopped"] and s["shutdown"]["laser_off"]
     assert len(sup.recorder.wrench) > 500  # the supervisor recorded the run over the bus
+
+
+def test_a_nodes_fatal_event_names_the_run_and_the_teardown_loses_no_node(tmp_path):
+    """A fatal event (here: no contact within 50 ms) ends the run with its own status; the
+    tokens that go while the processes stop are not lost nodes (they once masked the
+    event's status with `node_lost`)."""
+    sup = Supervisor(wall_mock_config(tmp_path, health={"contact_timeout_s": 0.05}),
+                     duration_s=20.0, progress=False, work_dir=tmp_path / "work")
+    s = sup.run()
+    assert s["status"] == "no_contact", (s["reason"], s["processes"])
+    assert "node" not in (s["reason"] or "").split(":")[0]
+    assert s["duration_s"] < 10.0  # ended by the event, not by the run's end
+    for p in s["processes"].values():
+        assert p["exit_code"] == 0, p
+    assert s["shutdown"]["arm_stopped"] and s["shutdown"]["laser_off"]
 
 
 def test_killing_a_node_process_stops_the_arm_and_the_laser_and_names_it(tmp_path):

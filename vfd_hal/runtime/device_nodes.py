@@ -110,18 +110,35 @@ class CameraNode(DeviceNode):
 
 
 class LaserNode(DeviceNode):
-    """Switches the laser on `laser/cmd`; publishes `laser/state`. Off on shutdown."""
+    """Switches the laser on `laser/cmd`; publishes `laser/state`. Off on shutdown.
+
+    On the wall clock an off command acts when it arrives, not at the node's next step (at
+    the usual 10 Hz up to 100 ms later): the safe direction never waits. On commands, and
+    everything in lockstep, take effect at the step (deterministic).
+    """
 
     def __init__(self, *args, initial_on: bool = True, **kw) -> None:
         super().__init__(*args, **kw)
         self.inbox = Inbox()
         self.initial_on = initial_on
+        self._device_lock = threading.Lock()  # the step and an immediate off
 
     def setup(self, bus, clock) -> None:
         super().setup(bus, clock)
         self.pub = bus.publisher(self.key("state"), LaserState)
-        bus.subscribe(self.key("cmd"), LaserCommand, self.inbox.put,
+        self._off_at_once = getattr(clock, "kind", "sim") == "wall"
+        bus.subscribe(self.key("cmd"), LaserCommand, self._on_cmd,
                       stamps=StampPolicy(clock.now))
+
+    def _on_cmd(self, cmd: LaserCommand) -> None:
+        self.inbox.put(cmd)
+        if self._off_at_once and not cmd.on:
+            with self._device_lock:
+                if self.device.state is State.ACTIVE:
+                    self.device.write(LaserCommand(False))
+                    st = self.device.read()
+                    st.header = self.header(self.clock.now(), "laser")
+                    self.pub.put(st)
 
     def start_device(self) -> None:
         super().start_device()
@@ -136,12 +153,13 @@ class LaserNode(DeviceNode):
             self.emit(t, "node_lost", f"{', '.join(lost)} gone: laser switched off", "fatal")
         if getattr(self, "_orphaned", False):
             cmd = LaserCommand(False)
-        if cmd is not None:
-            self.device.write(LaserCommand(bool(cmd.on)))
-        st = self.device.read()
-        self.sample_arrived(t, st is not None)
-        st.header = self.header(t, "laser")
-        self.pub.put(st)
+        with self._device_lock:
+            if cmd is not None:
+                self.device.write(LaserCommand(bool(cmd.on)))
+            st = self.device.read()
+            self.sample_arrived(t, st is not None)
+            st.header = self.header(t, "laser")
+            self.pub.put(st)
 
     def shutdown(self) -> None:
         try:

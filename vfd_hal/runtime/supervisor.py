@@ -274,10 +274,12 @@ class Supervisor:
             self._fail_safe(f"node {node} lost")
 
     def _ending(self) -> bool:
-        """The run is over (stopped, or at its end: the nodes stop by themselves)."""
+        """The run is over (stopped, a node's fatal event, or at its end: the nodes stop by
+        themselves). Tokens that go then are the teardown's, not lost nodes (counted as
+        lost, they masked a fatal event's status with `node_lost`)."""
         end = getattr(self, "_end_ns", None)
-        return self._stop.is_set() or (end is not None and time.monotonic_ns() >= end
-                                       - END_SLACK_NS)
+        return (self._stop.is_set() or self._fatal_seen.is_set()
+                or (end is not None and time.monotonic_ns() >= end - END_SLACK_NS))
 
     def _fail_safe(self, why: str) -> None:
         """E-stop and laser off now; the run stops right after."""
