@@ -85,6 +85,42 @@ def test_a_nodes_fatal_event_names_the_run_and_the_teardown_loses_no_node(tmp_pa
     assert s["shutdown"]["arm_stopped"] and s["shutdown"]["laser_off"]
 
 
+def test_a_node_whose_process_faulted_ends_the_run_fault_with_its_reason(tmp_path):
+    """A node process that faults writes its report, then closes its session: its token
+    goes before the supervisor sees the process exit. The run's status is the fault, with
+    the device's own words (a HIL run said `node_lost` for a PA-10 controller alarm)."""
+    import json
+
+    from vfd_hal.runtime.supervisor import Proc
+
+    sup = Supervisor(wall_mock_config(tmp_path), duration_s=5.0, progress=False,
+                     work_dir=tmp_path / "work")
+    reason = "node 'arm' failed: DeviceFault: arm:pa10: controller alarm 0x0050"
+    proc = Proc("arm", ("arm",), tmp_path / "arm.spec.json", tmp_path / "arm.report.json",
+                tmp_path / "arm.log")
+    proc.report_path.write_text(json.dumps({"identity": "arm", "status": "fault",
+                                            "reason": reason}))
+    sup.procs.append(proc)
+    sent = []
+
+    class Pub:
+        def put(self, m) -> None:
+            sent.append(m)
+
+    class NoTokens:  # the liveliness query finds no token: the node is really gone
+        def token_alive(self, key, timeout_s=1.0) -> bool:
+            return False
+
+    sup.bus, sup._estop_pub, sup._laser_pub = NoTokens(), Pub(), Pub()
+    sup._t0_ns = time.monotonic_ns()
+    sup._end_ns = sup._t0_ns + int(5e9)
+    sup._alive["arm"] = "checking"
+    sup._confirm_lost("arm", "vfd/cell1/alive/arm")
+    assert sup.failure == f"node process arm: {reason}"
+    assert sup.lost == []
+    assert len(sent) == 2 and sup._stop.is_set()  # e-stop and laser off all the same
+
+
 def test_killing_a_node_process_stops_the_arm_and_the_laser_and_names_it(tmp_path):
     sup = Supervisor(wall_mock_config(tmp_path), duration_s=30.0, progress=False,
                      work_dir=tmp_path / "work")

@@ -270,8 +270,22 @@ class Supervisor:
                 return
             self._alive[node] = "lost" if gone else "alive"
         if gone and not self._ending():
-            self.lost.append(f"node {node}: its liveliness token went away")
+            fault = self._fault_of(node)
+            if fault is not None:  # its process failed and said why: that is the run's end
+                self.failure = fault
+            else:
+                self.lost.append(f"node {node}: its liveliness token went away")
             self._fail_safe(f"node {node} lost")
+
+    def _fault_of(self, node: str) -> str | None:
+        """The fault a node's process reported, if it did (its report is written before its
+        session closes, so it is there when its token goes)."""
+        for p in self.procs:
+            if node in p.nodes:
+                rep = p.read_report() or self._reports.get(p.identity, {})
+                if rep.get("status") == "fault":
+                    return f"node process {p.identity}: {rep.get('reason')}"
+        return None
 
     def _ending(self) -> bool:
         """The run is over (stopped, a node's fatal event, or at its end: the nodes stop by
