@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
+import threading
 
 from vfd_hal.errors import BackendError, ConfigError, InputError, VfdError
 from vfd_hal.keys import KeysError
@@ -38,9 +40,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _interruptible() -> None:
+    """SIGINT (Ctrl-C) stops every command in order, however it was started. A job that a
+    non-interactive shell starts in the background inherits SIGINT ignored, and Python then
+    installs no KeyboardInterrupt handler: such a `vfd bridge` or `vfd view` ignored Ctrl-C
+    and hung until killed (the ROS 2 bridge test's rare hang, in suites run in the
+    background). `vfd run` installs its own handlers on top (runtime.runner)."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    _interruptible()
     try:
         rc = args.func(args)
     except (ConfigError, InputError, BackendError, KeysError) as exc:
