@@ -566,6 +566,7 @@ class Bus:
         self._stats: dict[str, KeyStats] = {}
         self._pending = 0
         self._cv = threading.Condition()
+        self._declare_lock = threading.Lock()  # zenoh (un)declarations; callbacks never take it
         self._stats_lock = threading.Lock()
         self._tokens: dict[str, Any] = {}
         self.publishers: list[Publisher] = []
@@ -600,16 +601,19 @@ class Bus:
             st.received += 1
 
     def _forget(self, sub: Subscription) -> None:
-        with self._cv:
-            if sub in self._subs:
-                self._subs.remove(sub)
-                self._subs_version += 1
-            fan = self._fanouts.get(sub.key)
-            if fan is not None:
-                fan.subs = tuple(s for s in fan.subs if s is not sub)
-                if not fan.subs:
-                    del self._fanouts[sub.key]
-                    fan.undeclare()
+        with self._declare_lock:
+            gone = None
+            with self._cv:
+                if sub in self._subs:
+                    self._subs.remove(sub)
+                    self._subs_version += 1
+                fan = self._fanouts.get(sub.key)
+                if fan is not None:
+                    fan.subs = tuple(s for s in fan.subs if s is not sub)
+                    if not fan.subs:
+                        gone = self._fanouts.pop(sub.key)
+            if gone is not None:
+                gone.undeclare()  # outside _cv, which a callback delivering may be waiting for
 
     # -- public API
     def key(self, device: str, stream: str) -> str:
@@ -634,13 +638,17 @@ class Bus:
         `msg_type=None` subscribes raw: `callback(sample)` for any payload.
         """
         sub = Subscription(self, key_expr, msg_type, callback, stamps)
-        with self._cv:
-            self._subs.append(sub)
-            self._subs_version += 1
+        # zenoh declares outside _cv: a callback that another thread's put is running (and
+        # that zenoh may hold its routing tables for) can be waiting for _cv
+        with self._declare_lock:
             fan = self._fanouts.get(key_expr)
             if fan is None:
-                fan = self._fanouts[key_expr] = _Fanout(self, key_expr)
-            fan.subs = fan.subs + (sub,)
+                fan = _Fanout(self, key_expr)
+            with self._cv:
+                self._fanouts[key_expr] = fan
+                self._subs.append(sub)
+                self._subs_version += 1
+                fan.subs = fan.subs + (sub,)
         return sub
 
     def declare_alive(self, node: str) -> Any:
