@@ -380,7 +380,8 @@ def direct_callback(fn: Callable[[zenoh.Sample], Any]) -> zenoh.handlers.Callbac
     receiving thread. zenoh-python's default (indirect) hands each sample to a Python
     thread of its own first: one thread wake-up and one interpreter-lock hand-over per
     delivery, measured as 35 % of a lockstep run's wall time (`vfd bench sim`). Callbacks
-    run this way must be short (decode, check, enqueue), as the Bus's are.
+    run this way must be short (decode, check, enqueue), as the Bus's are. A Bus uses them
+    in lockstep (`Bus(direct_callbacks=...)` chooses).
     (zenoh.handlers.Callback(..., indirect=False), zenoh-python >= 1.4, marked unstable.)"""
     return zenoh.handlers.Callback(fn, indirect=False)
 
@@ -398,8 +399,9 @@ class _Fanout:
     def __init__(self, bus: Bus, key_expr: str) -> None:
         self.bus, self.key = bus, key_expr
         self.subs: tuple[Subscription, ...] = ()  # replaced, never mutated: no lock to read
-        self._sub = bus.session.declare_subscriber(zenoh.KeyExpr(key_expr),
-                                                   direct_callback(self._on_sample))
+        self._sub = bus.session.declare_subscriber(
+            zenoh.KeyExpr(key_expr),
+            direct_callback(self._on_sample) if bus.direct else self._on_sample)
 
     def _check(self, sub: Subscription, sample: zenoh.Sample, k: str, cache: dict):
         """The decoded message for `sub`'s type, or (reason, detail) to drop it."""
@@ -550,7 +552,7 @@ class Bus:
 
     def __init__(self, cfg: TransportConfig | None = None, *, cell: str = "cell1",
                  session: zenoh.Session | None = None, accounting: bool = True,
-                 **secure: Any) -> None:
+                 direct_callbacks: bool | None = None, **secure: Any) -> None:
         self.cell = _segment(cell, "cell")
         self._owns = session is None
         self.session = open_session(cfg, **secure) if session is None else session
@@ -563,6 +565,10 @@ class Bus:
         self._subs_version = 0
         # the lockstep barrier's delivery accounting; wall-clock runs need none of it
         self.accounting = accounting
+        # direct callbacks (see direct_callback) by default in lockstep, where a step's puts
+        # are delivered before the barrier anyway; on the wall clock zenoh's threaded
+        # callbacks, the configuration the node processes were verified with under load
+        self.direct = accounting if direct_callbacks is None else bool(direct_callbacks)
         self._stats: dict[str, KeyStats] = {}
         self._pending = 0
         self._cv = threading.Condition()

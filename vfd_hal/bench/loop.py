@@ -25,8 +25,8 @@ receiver) listens on tcp/127.0.0.1:<free port>, the detector runs in a child pro
 connects to it.
 
 Baseline, measured in the same run and in the same topology: the detector is replaced by a
-bare zenoh echo (``declare_subscriber`` callback → ``put`` on another key; the callbacks
-run as the Bus runs its own, ``transport.direct_callback``), with raw bytes
+bare zenoh echo (``declare_subscriber`` callback → ``put`` on another key; zenoh's threaded
+callbacks, as a wall-clock Bus runs its own), with raw bytes
 (seq, stamp) padded to the size of the encoded ``Wrench``, no codec and no ``Bus``. Ratios
 are pipeline ÷ baseline, p50 by p50 and p99 by p99. The runtime's ``DetectorNode`` drains
 its inbox at its own step instead of in the callback, which adds up to one period of its
@@ -324,7 +324,7 @@ def _handler(fn: Callable[[zenoh.Sample], None], direct: bool) -> Any:
     return direct_callback(fn) if direct else fn  # a bare callable: zenoh's default, indirect
 
 
-def start_echo(session: zenoh.Session, cell: str, direct: bool = True) -> list[Any]:
+def start_echo(session: zenoh.Session, cell: str, direct: bool = False) -> list[Any]:
     """Bare zenoh echo: every payload on bench/ping is put back unchanged on bench/pong."""
     pub = _publisher(session, key(cell, "bench", "pong"))
 
@@ -359,7 +359,7 @@ def start_detector(bus: Bus) -> ForceJumpDetector:
 
 
 def measure_baseline(session: zenoh.Session, cell: str, n: int,
-                     direct: bool = True) -> dict[str, Any]:
+                     direct: bool = False) -> dict[str, Any]:
     """Bare put → echo → subscriber latency, raw bytes the size of an encoded Wrench."""
     rec = Latencies(n)
     size = _wrench_size()
@@ -433,14 +433,14 @@ def bench_one_process(cell: str, signal: Signal) -> dict[str, Any]:
     with _switch_interval(5e-4):
         session = open_session(TransportConfig())
         try:
-            echo = start_echo(session, cell)
-            baseline = measure_baseline(session, cell, len(signal.forces))
+            # the baseline with the callbacks of a wall-clock Bus (zenoh's threaded ones);
+            # beside it, for reference, the same echo with direct callbacks (a lockstep Bus's)
+            echo = start_echo(session, cell, direct=False)
+            baseline = measure_baseline(session, cell, len(signal.forces), direct=False)
             for e in echo:
                 e.undeclare()
-            # beside it, for reference: the same echo with zenoh-python's default callbacks
-            # (each sample handed to a Python thread first), what a plain zenoh node pays
-            echo = start_echo(session, cell, direct=False)
-            default = measure_baseline(session, cell, len(signal.forces), direct=False)
+            echo = start_echo(session, cell, direct=True)
+            direct = measure_baseline(session, cell, len(signal.forces), direct=True)
             for e in echo:
                 e.undeclare()
             with Bus(cell=cell, session=session, accounting=False) as bus:  # as on the wall clock
@@ -449,8 +449,8 @@ def bench_one_process(cell: str, signal: Signal) -> dict[str, Any]:
         finally:
             session.close()
     out = _with_ratios(baseline, pipeline)
-    out["baseline_indirect_callbacks"] = default
-    out["ratio_to_indirect_baseline"] = _with_ratios(default, pipeline)["ratio_to_baseline"]
+    out["baseline_direct_callbacks"] = direct
+    out["ratio_to_direct_baseline"] = _with_ratios(direct, pipeline)["ratio_to_baseline"]
     ratio = out["ratio_to_baseline"]["sample_to_event"]["p99"]
     out["budget_event_p99_ratio"] = LATENCY_BUDGET_RATIO
     out["meets_budget"] = bool(np.isfinite(ratio) and ratio <= LATENCY_BUDGET_RATIO)
