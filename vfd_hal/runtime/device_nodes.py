@@ -121,12 +121,12 @@ class LaserNode(DeviceNode):
         super().__init__(*args, **kw)
         self.inbox = Inbox()
         self.initial_on = initial_on
-        self._device_lock = threading.Lock()  # the step and an immediate off
+        self._device_lock = threading.RLock()  # the step and an immediate off
 
     def setup(self, bus, clock) -> None:
         super().setup(bus, clock)
         self.pub = bus.publisher(self.key("state"), LaserState)
-        self._off_at_once = getattr(clock, "kind", "sim") == "wall"
+        self._off_at_once = clock.kind == "wall"
         bus.subscribe(self.key("cmd"), LaserCommand, self._on_cmd,
                       stamps=StampPolicy(clock.now))
 
@@ -135,10 +135,17 @@ class LaserNode(DeviceNode):
         if self._off_at_once and not cmd.on:
             with self._device_lock:
                 if self.device.state is State.ACTIVE:
-                    self.device.write(LaserCommand(False))
-                    st = self.device.read()
-                    st.header = self.header(self.clock.now(), "laser")
-                    self.pub.put(st)
+                    self._apply(self.clock.now(), LaserCommand(False))
+
+    def _apply(self, t: float, cmd: LaserCommand | None) -> None:
+        """Switch the laser as `cmd` says (if any), then publish its state at t."""
+        with self._device_lock:
+            if cmd is not None:
+                self.device.write(LaserCommand(bool(cmd.on)))
+            st = self.device.read()
+            self.sample_arrived(t, st is not None)
+            st.header = self.header(t, "laser")
+            self.pub.put(st)
 
     def start_device(self) -> None:
         super().start_device()
@@ -153,13 +160,7 @@ class LaserNode(DeviceNode):
             self.emit(t, "node_lost", f"{', '.join(lost)} gone: laser switched off", "fatal")
         if getattr(self, "_orphaned", False):
             cmd = LaserCommand(False)
-        with self._device_lock:
-            if cmd is not None:
-                self.device.write(LaserCommand(bool(cmd.on)))
-            st = self.device.read()
-            self.sample_arrived(t, st is not None)
-            st.header = self.header(t, "laser")
-            self.pub.put(st)
+        self._apply(t, cmd)
 
     def shutdown(self) -> None:
         try:

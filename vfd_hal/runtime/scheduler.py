@@ -126,11 +126,9 @@ class Scheduler:
             # a slow node's last cycle falls up to one period before the end (a 10 Hz laser:
             # 100 ms): the run, and a node process, lasts until the end all the same, or a
             # supervisor would take the early exit for a lost node
-            while not self.stop_event.is_set() and self.failure is None:
-                left = end_ns - self.clock.now_ns()
-                if left <= 0:
-                    break
-                self.stop_event.wait(min(left * 1e-9, 0.1))
+            left = end_ns - self.clock.now_ns()
+            if left > 0 and self.failure is None:  # a failure or a stop sets stop_event
+                self.stop_event.wait(left * 1e-9)
         finally:
             self.stop_event.set()
             for th in threads:

@@ -280,12 +280,15 @@ class Supervisor:
     def _fault_of(self, node: str) -> str | None:
         """The fault a node's process reported, if it did (its report is written before its
         session closes, so it is there when its token goes)."""
-        for p in self.procs:
-            if node in p.nodes:
-                rep = p.read_report() or self._reports.get(p.identity, {})
-                if rep.get("status") == "fault":
-                    return f"node process {p.identity}: {rep.get('reason')}"
-        return None
+        return next((f for p in self.procs if node in p.nodes
+                     if (f := self._proc_fault(p)) is not None), None)
+
+    def _proc_fault(self, p: Proc) -> str | None:
+        """`node process NAME: reason` if the process reported a fault (file, or over the
+        bus for an external one), else None."""
+        rep = p.read_report() or self._reports.get(p.identity, {})
+        return f"node process {p.identity}: {rep.get('reason')}" \
+            if rep.get("status") == "fault" else None
 
     def _ending(self) -> bool:
         """The run is over (stopped, a node's fatal event, or at its end: the nodes stop by
@@ -506,10 +509,10 @@ class Supervisor:
                 if (code is not None and time.monotonic_ns() < end
                         and p.identity not in self._exited):
                     self._exited.add(p.identity)
-                    rep = p.read_report()
-                    if rep.get("status") == "fault":
-                        self.failure = f"node process {p.identity}: {rep.get('reason')}"
-                        self._fail_safe(self.failure)
+                    fault = self._proc_fault(p)
+                    if fault is not None:
+                        self.failure = fault
+                        self._fail_safe(fault)
                     elif not any(f"node {n}:" in x for n in p.nodes for x in self.lost):
                         self.lost.append(f"node process {p.identity} exited (code {code})")
                         self._fail_safe(f"{p.identity} exited")
