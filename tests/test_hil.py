@@ -39,7 +39,10 @@ def hil(tmp_path_factory):
     cfg["devices"]["camera"]["rate_hz"] = 25
     cfg["detector"]["rate_hz"] = FT_HZ
     cfg["detector"]["force"].update(rate_hz=FT_HZ, window=40)
-    cfg["supervisor"] = {"keys_dir": str(tmp / "keys"), "start_timeout_s": 120}
+    # heartbeats: a node process beside CPU hogs may go unheard for a while (the supervisor
+    # judges silence by what it hears, worker.silence_ns); losing one is tested elsewhere
+    cfg["supervisor"] = {"keys_dir": str(tmp / "keys"), "start_timeout_s": 120,
+                         "heartbeat_timeout_s": 5.0}
     path = tmp / "hil.yaml"
     path.write_text(yaml.safe_dump(cfg))
     sup = Supervisor(load_config(path), duration_s=DURATION_S, progress=False,

@@ -20,6 +20,7 @@ import yaml
 from tests.paths import CONFIGS
 from vfd_hal.config import load_config
 from vfd_hal.runtime.supervisor import Supervisor, plan, use_supervisor
+from vfd_hal.runtime.worker import silence_ns
 
 pytestmark = pytest.mark.slow
 
@@ -150,4 +151,47 @@ def test_killing_a_node_process_stops_the_arm_and_the_laser_and_names_it(tmp_pat
     lost = [e for e in s["events"] if e["source"] == "laser" and e["kind"] == "node_lost"]
     assert lost and "detector" in lost[0]["detail"]
     assert not any(on for t, on in sup.recorder.laser if t >= lost[0]["t_s"])
+    assert s["shutdown"]["arm_stopped"] and s["shutdown"]["laser_off"]
+
+
+def test_silence_is_judged_by_what_the_process_hears():
+    """A peer is silent from its last heartbeat to the latest heartbeat this process heard
+    (its own included), not to now: a process starved of CPU beside hogs once took every
+    peer for lost (`node camera: no heartbeat from its process for 2.0 s` in a loaded HIL
+    test), though it was itself that heard nothing."""
+    s = 1_000_000_000
+    # healthy: our own heartbeat came 0.1 s ago, the peer's 2.5 s before it → 2.5 s silent
+    assert silence_ns(0, [0, int(2.5 * s)], int(2.6 * s)) == int(2.5 * s)
+    # starved: for 3 s this process heard nobody, itself included → the peer is not judged
+    assert silence_ns(int(0.05 * s), [int(0.05 * s), int(0.1 * s)], 3 * s) == int(0.05 * s)
+    # nothing heard at all yet: judged against now
+    assert silence_ns(0, [], 3 * s) == 3 * s
+
+
+def test_a_frozen_node_process_is_lost_by_its_heartbeat_and_the_arm_and_laser_stop(tmp_path):
+    """SIGSTOP: the process lives, its liveliness token stays (zenoh's lease is 10 s), only
+    its heartbeat stops. The supervisor names it after heartbeat_timeout_s and fails safe."""
+    sup = Supervisor(wall_mock_config(tmp_path, heartbeat_timeout_s=1.0, stop_timeout_s=2.0),
+                     duration_s=30.0, progress=False, work_dir=tmp_path / "work")
+    frozen: dict = {}
+
+    def freeze_detector() -> None:
+        while getattr(sup, "_t0_ns", None) is None or time.monotonic_ns() < sup._t0_ns + 2e9:
+            time.sleep(0.05)
+        det = next(p for p in sup.procs if p.identity == "detector")
+        frozen["t"] = (time.monotonic_ns() - sup._t0_ns) * 1e-9
+        os.kill(det.popen.pid, signal.SIGSTOP)
+
+    threading.Thread(target=freeze_detector, daemon=True).start()
+    s = sup.run()
+    assert s["status"] == "node_lost", (s["reason"], s["processes"])
+    assert s["reason"].startswith("node detector: no heartbeat from its process"), s["reason"]
+    assert s["exit_code"] == 3
+    estop = next(e for e in s["safety"] if e["kind"] == "estop")
+    # silent for the 1 s timeout, judged within a few of its 0.1 s beats (loose: a busy CI)
+    assert frozen["t"] + 0.9 < estop["t_s"] < frozen["t"] + 6.0, (frozen, estop)
+    path = np.array(sup.recorder.path)
+    after = path[path[:, 0] > estop["t_s"] + 0.003]
+    assert np.ptp(after[:, 1:], axis=0).max() < 1e-9 if len(after) > 1 else True
+    assert not any(on for t, on in sup.recorder.laser if t >= estop["t_s"] + 0.5)
     assert s["shutdown"]["arm_stopped"] and s["shutdown"]["laser_off"]

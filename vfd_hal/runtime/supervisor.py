@@ -56,7 +56,7 @@ from vfd_hal.runtime.runner import (
 )
 from vfd_hal.runtime.summary import assemble
 from vfd_hal.runtime.timebase import serve_time
-from vfd_hal.runtime.worker import START, start_key, stop_key
+from vfd_hal.runtime.worker import START, silence_ns, start_key, stop_key
 from vfd_hal.transport import Bus, TransportConfig
 from vfd_hal.types import Header, LaserCommand
 
@@ -472,14 +472,16 @@ class Supervisor:
         even while its liveliness token has not gone yet (zenoh keeps a link with traffic
         queued on it open until its lease, and longer)."""
         limit = int(self.cfg.supervisor.heartbeat_timeout_s * 1e9)
+        heard = list(self._beats.values())  # our own heartbeat among them: see silence_ns
         for p in self.procs:
             beat = self._beats.get(p.nodes[0])
             if beat is None or p.identity in self._exited:
                 continue
-            if now - beat > limit:
+            silent = silence_ns(beat, heard, now)
+            if silent > limit:
                 self._exited.add(p.identity)
                 self.lost.append(f"node {', '.join(p.nodes)}: no heartbeat from its process "
-                                 f"for {(now - beat) / 1e9:.1f} s (link down or process "
+                                 f"for {silent / 1e9:.1f} s (link down or process "
                                  "frozen)")
                 self._fail_safe(f"{p.identity} silent")
 

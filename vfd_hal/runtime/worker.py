@@ -35,6 +35,16 @@ SWITCH_INTERVAL_S = 5e-5  # see Scheduler.run_wall: few threads, request/reply d
 START = struct.Struct("<qq")  # the start instant (supervisor clock, ns), the duration (ns)
 
 
+def silence_ns(last_ns: int, heard_ns, now_ns: int) -> int:
+    """How long a peer has been silent, as this process can judge it: from the peer's last
+    heartbeat to the latest heartbeat this process heard from anyone, its own included (a
+    local put, delivered through the same subscription), not to `now_ns`. A process starved
+    of CPU, beside hogs on a shared core, hears nobody for a while, itself included, and so
+    judges nobody lost until it runs again; a cut link or a frozen peer still shows, as the
+    others (or this process itself) go on being heard."""
+    return min(now_ns, max(heard_ns, default=now_ns)) - last_ns
+
+
 def start_key(cell: str) -> str:
     return f"vfd/{cell}/supervisor/start"
 
@@ -119,9 +129,12 @@ def run(spec: dict[str, Any]) -> int:
     beat_pub = bus.session.declare_publisher(
         f"vfd/{cell}/{nodes[0]}/heartbeat", congestion_control=zenoh.CongestionControl.DROP)
 
-    last_sup_beat = [time.monotonic()]
-    bus.subscribe(f"vfd/{cell}/supervisor/heartbeat", None,
-                  lambda sample: last_sup_beat.__setitem__(0, time.monotonic()))
+    beats = {"supervisor": time.monotonic_ns()}  # sender → when its last heartbeat came
+
+    def on_beat(sample) -> None:
+        beats[str(sample.key_expr).split("/")[-2]] = time.monotonic_ns()
+
+    bus.subscribe(f"vfd/{cell}/*/heartbeat", None, on_beat)  # ours too: see silence_ns
 
     quit_beat = threading.Event()
 
@@ -133,7 +146,9 @@ def run(spec: dict[str, Any]) -> int:
                 beat_pub.put(START.pack(time.monotonic_ns(), 0)[:8])
             except Exception:  # noqa: BLE001 - a closing session
                 return
-            if time.monotonic() - last_sup_beat[0] > sup.heartbeat_timeout_s:
+            silent = silence_ns(beats["supervisor"], list(beats.values()),
+                                time.monotonic_ns())
+            if silent > sup.heartbeat_timeout_s * 1e9:
                 sup_alive["lost"] = True
                 print(f"vfd node {spec['identity']}: no heartbeat from the supervisor for "
                       f"{sup.heartbeat_timeout_s:g} s", file=sys.stderr, flush=True)
