@@ -8,6 +8,7 @@ suite itself ran in the background). The child here is started exactly so.
 
 from __future__ import annotations
 
+import select
 import signal
 import socket
 import subprocess
@@ -44,8 +45,17 @@ def test_ctrl_c_stops_a_command_that_inherited_sigint_ignored():
             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
             preexec_fn=_ignore_sigint)
         try:
-            time.sleep(3.0)  # started and waiting for messages
-            assert echo.poll() is None, echo.communicate()
+            # wait until it listens (its SIGINT handler is installed by then): beside CPU
+            # hogs start-up took longer than a fixed 3 s sleep, and a SIGINT that comes
+            # while the inherited SIG_IGN still holds is lost, whatever the code does
+            deadline, seen = time.monotonic() + 60.0, ""
+            while "listening" not in seen and time.monotonic() < deadline:
+                if select.select([echo.stderr], [], [], 1.0)[0]:
+                    line = echo.stderr.readline()
+                    if not line:
+                        break
+                    seen += line
+            assert "listening" in seen and echo.poll() is None, (seen, echo.poll())
             echo.send_signal(signal.SIGINT)
             out, err = echo.communicate(timeout=60)
         finally:
