@@ -601,24 +601,25 @@ class AnalyticRenderer:
         the line × the face's height (the reference paints by the hit point's x, y)."""
         surf = self.surface
         p0, d = np.asarray(surf.point), surf.direction
-        quads = []
-        for o, so in zip(outlines, s, strict=True):
-            s2 = np.roll(so, -1)
-            cr = (so >= 0) != (s2 >= 0)
-            if not cr.any():
-                continue
-            lam = (o - p0) @ d
-            lam2 = np.roll(lam, -1)
-            lc = lam[cr] + so[cr] / (so[cr] - s2[cr]) * (lam2[cr] - lam[cr])
-            l0, l1 = float(lc.min()), float(lc.max())
-            base = np.array([p0[0], p0[1], 0.0])
-            d3 = np.array([d[0], d[1], 0.0])
-            z0, z1 = np.array([0, 0, part.lo]), np.array([0, 0, part.hi])
-            quads.append([base + l0 * d3 + z0, base + l1 * d3 + z0, base + l1 * d3 + z1,
-                          base + l0 * d3 + z1])
-        if not quads:
+        # all outlines at once (np.roll per outline was 5 % of a frame)
+        s2 = np.concatenate((s[:, 1:], s[:, :1]), axis=1)
+        cr = (s >= 0) != (s2 >= 0)
+        rows = cr.any(axis=1)
+        if not rows.any():
             return None
-        uv, z = self._project((np.array(quads) - C) @ R)
+        cr, so, s2 = cr[rows], s[rows], s2[rows]
+        lam = (outlines[rows] - p0) @ d
+        lam2 = np.concatenate((lam[:, 1:], lam[:, :1]), axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lc = lam + so / (so - s2) * (lam2 - lam)
+        l0 = np.where(cr, lc, _INF).min(axis=1)[:, None]
+        l1 = np.where(cr, lc, -_INF).max(axis=1)[:, None]
+        base = np.array([p0[0], p0[1], 0.0])
+        d3 = np.array([d[0], d[1], 0.0])
+        z0, z1 = np.array([0, 0, part.lo]), np.array([0, 0, part.hi])
+        quads = np.stack([base + l0 * d3 + z0, base + l1 * d3 + z0, base + l1 * d3 + z1,
+                          base + l0 * d3 + z1], axis=1)
+        uv, z = self._project((quads - C) @ R)
         return uv[(z > _NEAR_M).all(axis=1)]
 
     # -- rendering ------------------------------------------------------------------------------
