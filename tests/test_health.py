@@ -146,5 +146,37 @@ def test_the_issue_8_early_start_layout_is_refused_before_moving(tmp_path):
                                   ("center_m: [0.0125, 0.0], spacing",
                                    "center_m: [0.0025, 0.0], spacing")], duration_s=1.0)
     assert s["status"] == "no_features"
-    assert "mark 0 at t = 8.01 s would be at (12, 180) px" in s["reason"]
+    assert "mark 0 at t = 8.00 s would be at (12, 180) px" in s["reason"]
     assert np.ptp(np.array(cell.recorder.path)[:, 1:], axis=0).max() < 1e-6
+
+
+def test_a_stale_force_holds_the_arm_until_fresh_data_comes(tmp_path, monkeypatch):
+    """F/T samples stamped 2.0–2.5 s never reach the controller (a stalled sensor, or its
+    process starved beside CPU hogs, where a wall-clock run once drove the tool 12 mm into the
+    surface on a force seen 0.6 s before): after controller.max_force_age_ms (50 ms) the arm
+    is held still, a warning says why, and the run goes on when data is fresh again."""
+    from vfd_hal.runtime.app_nodes import ControllerNode
+
+    subscribe = ControllerNode._subscribe_inputs
+
+    def lossy(self, bus, cell):
+        put = self.wrench_inbox.put
+        self.wrench_inbox.put = lambda w: None if 2.0 <= w.header.stamp < 2.5 else put(w)
+        subscribe(self, bus, cell)
+
+    monkeypatch.setattr(ControllerNode, "_subscribe_inputs", lossy)
+    s, cell = mock_run(tmp_path)
+    assert s["status"] == "ok", s["reason"]
+    ev = [e for e in s["events"] if e["source"] == "controller" and e["kind"] in
+          ("force_stale", "force")]
+    assert [(e["kind"], e["severity"]) for e in ev] == [("force_stale", "warning"),
+                                                         ("force", "info")], ev
+    assert 2.05 <= ev[0]["t_s"] <= 2.07 and "ms old" in ev[0]["detail"]
+    assert 2.5 <= ev[1]["t_s"] <= 2.52
+    path = np.array(cell.recorder.path)
+    held = path[(path[:, 0] > 2.08) & (path[:, 0] < 2.49), 1:]
+    moving = path[(path[:, 0] > 3.0) & (path[:, 0] < 3.4), 1:]
+    assert np.ptp(held, axis=0).max() < 1e-6                   # still while the force is stale
+    assert np.ptp(moving[:, 0]) > 0.003                          # and on its way after
+    fused = s["evaluation"]["fused"]
+    assert (fused["tp"], fused["fp"], fused["fn"]) == (1, 0, 0), s["detections"]

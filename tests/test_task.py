@@ -87,6 +87,50 @@ def test_view_check_names_the_mark_that_leaves_the_image():
         assert (one.view_problems(K, W, H, T_TOOL_CAM, samples=2) == []) is fits, x
 
 
+def _step_up_scenario(height_mm: float, line_x: float = 0.0) -> Scenario:
+    return Scenario.model_validate({
+        "surface": {"discontinuity": {"kind": "step", "height_mm": height_mm,
+                                      "point_m": [line_x, 0.0], "direction_deg": 270}},
+        "marks": {"center_m": [-0.005, 0.0], "spacing_m": 0.06},
+        "path": {"start_m": [-0.045, 0.0], "end_m": [0.01, 0.0], "speed_mps": 0.01},
+        "robot_base_m": [0.0, 0.0, 0.0]})
+
+
+def test_a_scenario_plans_its_path_level_at_the_touch_down_height():
+    # the plan does not know the discontinuity: a step up 8 mm ahead leaves it level
+    sc = _step_up_scenario(8.0)
+    surf = sc.surface_model()
+    z0, z1 = float(surf.height(-0.045, 0.0)), float(surf.height(0.01, 0.0))
+    assert z1 - z0 == pytest.approx(0.008, abs=1e-9)          # the surface does step up
+    task = Task.from_scenario(sc)
+    assert task.start_m[2] == pytest.approx(z0) and task.end_m[2] == pytest.approx(z0)
+    for t in (0.0, 3.0, task.duration_s):
+        assert task.tip(t)[2] == pytest.approx(z0, abs=1e-12)
+
+
+def test_the_view_check_puts_the_tool_on_the_surface_it_will_touch():
+    # configs/scenarios/suite/crease_45deg's layout: the far side rises at 45°. The force loop
+    # carries the tool up it, and the camera with it (21 mm at the path's end), away from mark 0
+    # left on the low side: seen from there it fits. Seen from the level plan it would leave
+    # the image (the check used the plan, and refused this layout, when the plan went level).
+    sc = Scenario.model_validate({
+        "surface": {"discontinuity": {"kind": "crease", "angle_deg": 45.0, "point_m": [0.0, 0.0],
+                                      "direction_deg": 270}},
+        "marks": {"center_m": [-0.005, 0.0], "spacing_m": 0.06},
+        "path": {"start_m": [-0.045, 0.0], "end_m": [0.01, 0.0], "speed_mps": 0.01},
+        "robot_base_m": [0.0, 0.0, 0.0]})
+    task = Task.from_scenario(sc)
+    assert task.end_m[2] == pytest.approx(0.0) and task.surface_height(0.01, 0.0) > 0.009
+    assert task.view_problems(K, W, H, T_TOOL_CAM) == []
+    level = Task(marks_world=task.marks_world, mark_size_m=task.mark_size_m,
+                 start_m=task.start_m, end_m=task.end_m, speed_mps=task.speed_mps,
+                 settle_s=task.settle_s, contact_force_n=task.contact_force_n)
+    problems = level.view_problems(K, W, H, T_TOOL_CAM)
+    assert problems and problems[0].startswith("mark 0 at t = "), problems
+    t = float(re.search(r"at t = ([0-9.]+) s", problems[0]).group(1))
+    assert task.tip(t)[0] > 0.0        # past the line, where the surface has risen
+
+
 def test_a_task_section_is_the_same_task_as_the_scenario():
     sc = Scenario.model_validate({
         "surface": {"discontinuity": {"kind": "flat"}},

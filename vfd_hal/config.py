@@ -155,6 +155,10 @@ class ControllerConfig(_Model):
     control: ControlConfig = ControlConfig()
     feature_threshold: int = Field(
         32, ge=1, le=254, description="the grey marks are the blobs darker than this")
+    max_force_age_ms: float = Field(
+        50.0, gt=0, le=1000, description="the arm is held (zero twist) while the newest F/T "
+        "sample is older than this: a stalled sensor or a starved process would have the "
+        "force loop push on with a stale force")
     realtime: RealtimeConfig = RealtimeConfig()
 
     @model_validator(mode="after")

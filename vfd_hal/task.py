@@ -19,12 +19,18 @@ the task gives
 * whether the marks are in the camera's view, with their size, all along the path
   (`view_problems`): the pre-flight check that a layout can work at all.
 
+The plan is a straight segment: it does not know the discontinuity the run is there to
+find (the paper's premise). Where the surface is known (a simulated cell's scenario), the
+pre-flight view check places the tool where the force loop will hold it, on the surface
+under the planned tip, rather than on the plan.
+
 Pure numpy; frames as in `vfd_hal.calibration` (`T_a_b` maps b coordinates to a).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -92,6 +98,9 @@ class Task:
     settle_s: float
     contact_force_n: float
     T_world_base: np.ndarray = field(default_factory=lambda: np.eye(4))
+    # the surface's height z(x, y) (world, m) where it is known (simulation): where the
+    # tool will really be in contact, for the view check; None: the plan's height
+    surface_height: Callable[[float, float], float] | None = None
 
     def __post_init__(self) -> None:
         m = np.asarray(self.marks_world, dtype=np.float64)
@@ -100,17 +109,23 @@ class Task:
 
     @classmethod
     def from_scenario(cls, sc) -> Task:
-        """The task of a simulated cell: its scenario's marks, path and force (the path's
-        end points at the surface's height there)."""
+        """The task of a simulated cell: its scenario's marks, path and force. The path is
+        planned level at the height where the tool touches down, as a plan made without
+        knowing the discontinuity would be (one that climbed to the far side's height over
+        the whole path had the visual loop lift the tool off before a big step up); the
+        force loop keeps the tool on the surface."""
         surf = sc.surface_model()
 
-        def on_surface(xy) -> np.ndarray:
-            return np.array([xy[0], xy[1], float(surf.height(xy[0], xy[1]))])
+        def height(x: float, y: float) -> float:
+            return float(surf.height(x, y))
 
+        (x0, y0), (x1, y1) = sc.path.start_m, sc.path.end_m
+        z0 = height(x0, y0)
         return cls(marks_world=sc.marks_world(), mark_size_m=sc.marks.size_m,
-                   start_m=on_surface(sc.path.start_m), end_m=on_surface(sc.path.end_m),
+                   start_m=np.array([x0, y0, z0]), end_m=np.array([x1, y1, z0]),
                    speed_mps=sc.path.speed_mps, settle_s=sc.path.settle_s,
-                   contact_force_n=sc.contact_force_n, T_world_base=sc.base_transform())
+                   contact_force_n=sc.contact_force_n, T_world_base=sc.base_transform(),
+                   surface_height=height)
 
     # -- the path ------------------------------------------------------------------------
     @property
@@ -149,6 +164,14 @@ class Task:
         T[:3, 3] = self.tip(t) + clearance_m * _UP
         return T
 
+    def _contact_pose(self, t: float, T_tool_cam: np.ndarray) -> np.ndarray:
+        """The tool's pose at time t as the force loop will hold it: on the surface under
+        the planned tip where the surface is known, else on the plan."""
+        T = self.tool_pose(t, T_tool_cam)
+        if self.surface_height is not None:
+            T[2, 3] = self.surface_height(T[0, 3], T[1, 3])
+        return T
+
     def ready_pose(self, T_tool_cam: np.ndarray, clearance_m: float) -> np.ndarray:
         """World pose of the tool where the run starts: above the path's start."""
         return self.tool_pose(0.0, T_tool_cam, clearance_m)
@@ -173,7 +196,7 @@ class Task:
         K = np.asarray(K, dtype=np.float64)
         T_tool_cam = np.asarray(T_tool_cam, dtype=np.float64)
         times = [(-1.0, self.ready_pose(T_tool_cam, clearance_m))] + [
-            (float(t), self.tool_pose(float(t), T_tool_cam))
+            (float(t), self._contact_pose(float(t), T_tool_cam))
             for t in np.linspace(0.0, self.duration_s, max(samples, 2))]
         problems: list[str] = []
         for t, T_tool in times:

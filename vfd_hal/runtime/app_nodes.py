@@ -127,6 +127,9 @@ class ControllerNode(Node, PlannerMixin):
         self._view_checked = False
         self._last_gray: np.ndarray | None = None
         self._seq = 0
+        self._force_stamp: float | None = None   # of the newest F/T sample
+        self._stale_since: float | None = None   # F/T data too old since (s)
+        self.stale_holds = 0                      # steps held for want of fresh F/T data
 
     @property
     def force_desired_n(self) -> float:
@@ -147,6 +150,7 @@ class ControllerNode(Node, PlannerMixin):
         if wrenches:  # mean over the samples since the last step: less noise in the loop
             self.force_n = float(np.mean([contact_force(w) for w in wrenches]))
             self.max_force_n = max(self.max_force_n, self.force_n)
+            self._force_stamp = wrenches[-1].header.stamp
         img = self.image_inbox.latest(t)
         traj = self.trajectory
         if self.health.failed:
@@ -176,7 +180,7 @@ class ControllerNode(Node, PlannerMixin):
         if self.s is None or not self.health.watch("features").acquired:
             return
         self._watch_contact_and_path(t)
-        if self.health.failed:
+        if self.health.failed or self._force_stale(t):
             return self._hold(t)
         R_base_tool = self.pose.rotation_matrix()
         twist = self.law.compute(self.s, s_d, traj.ds_d(t), traj.depths(t), self.force_n,
@@ -187,6 +191,30 @@ class ControllerNode(Node, PlannerMixin):
         v_tip = v_cam + np.cross(w_cam, r_cam_to_tip)
         self._seq += 1
         self.pub.put(Twist(v_tip, w_cam, Header(t, self._seq, "base")))
+
+    def _force_stale(self, t: float) -> bool:
+        """Whether the newest F/T sample is older than `max_force_age_ms`: then the loop
+        must not move the arm (with a force seen 0.6 s ago, before contact, it drove the
+        tool 12 mm into the surface in a wall-clock run beside CPU hogs). A warning event
+        per episode, an info when fresh data is back."""
+        max_age = self.cfg.max_force_age_ms * 1e-3
+        age = math.inf if self._force_stamp is None else t - self._force_stamp
+        if age <= max_age:
+            if self._stale_since is not None and self._force_stamp is not None:
+                self._report(self.health.emit(
+                    t, "force", f"F/T data fresh again after {t - self._stale_since:.3f} s "
+                    "held", "info"))
+            self._stale_since = None
+            return False
+        self.stale_holds += 1
+        if self._stale_since is None:
+            self._stale_since = t
+            if self._force_stamp is not None:  # none yet: the contact watch says it
+                self._report(self.health.emit(
+                    t, "force_stale", f"the newest F/T sample is {1e3 * age:.0f} ms old "
+                    f"(controller.max_force_age_ms = {self.cfg.max_force_age_ms:g}): the arm "
+                    "is held until fresh data comes", "warning"))
+        return True
 
     def _hold(self, t: float) -> None:
         """After a fatal event: command zero velocity (the arm stops now, not at its
