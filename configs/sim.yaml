@@ -14,8 +14,10 @@ detector:
   # constant-velocity Kalman model: the GLR sees slope changes (creases) as well as steps;
   # all three force axes: at a crease the contact normal tilts, so the force along the path
   # changes by about F_d·sin(angle) where f_z changes by only v·tan(angle)/lambda_f; alone
-  # the GLR raises many false alarms (friction), which fusion removes (paper §III, §V)
-  force: {threshold: 1000, window: 100, model: velocity, axes: xyz, refractory_s: 0.5}
+  # the GLR raises many false alarms (friction), which fusion removes (paper §III, §V).
+  # U = 500, not the paper's 1000: at 1000 PyBullet's force path missed convex creases of
+  # 12-25 deg (GLR peaks 560-600), and fusion keeps the added alarms off the lines
+  force: {threshold: 500, window: 100, model: velocity, axes: xyz, refractory_s: 0.5}
   # the laser sits on the image's +v side of the camera (pa10_model: flange +y): where a step
   # face casts a shadow, the line is the row of ring ends on the laser's side (the top edge);
   # creases are found by triangulating the rings (the laser's mount comes from pa10_model);

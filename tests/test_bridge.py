@@ -109,7 +109,7 @@ def test_the_cells_streams_arrive_with_ros2_types(bridged):
         assert xyz == poses[stamp]
     glr = {round(t * 1e9): (g, a) for t, g, a in cell.recorder.glr}
     for stamp, g, alarm, threshold in got["glr"]:
-        assert (g, alarm) == glr[stamp] and threshold == 1000.0
+        assert (g, alarm) == glr[stamp] and threshold == cell.cfg.detector.force.threshold == 500
     assert len(got["glr"]) > 900
 
 

@@ -87,7 +87,7 @@ def test_the_glr_statistic_and_its_threshold(watched):
     got = [store.deserialize_cdr(p, "vfd_msgs/msg/GlrSample") for _, p in client.payloads(GLR)]
     assert len(got) > 500
     for m in got:
-        assert m.threshold == cell.cfg.detector.force.threshold == 1000
+        assert m.threshold == cell.cfg.detector.force.threshold == 500
         stamp = m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
         assert (m.glr, m.alarm) == recorded[stamp]
 

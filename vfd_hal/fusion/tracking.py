@@ -287,6 +287,10 @@ class LineMapConfig(BaseModel):
     along_tol_m: float = Field(0.002, gt=0, description="two detections are the same line "
                                "if they cross the path this close ...")
     angle_tol_deg: float = Field(6.0, gt=0, description="... and this close in direction")
+    same_discontinuity_m: float = Field(
+        0.015, ge=0, description="after a fused detection, lines crossing the path within "
+        "this of its line are the same discontinuity (a step's edge and the edge of its "
+        "cast shadow on the lower side pool as two lines, about the step's height apart)")
     min_support: int = Field(8, ge=1, description="frames a line must be seen in before it "
                              "counts")
     min_crossing_deg: float = Field(

@@ -312,6 +312,7 @@ class DetectorNode(Node, PlannerMixin):
         self.line: tuple[np.ndarray, np.ndarray] | None = None  # for the current frame
         self._predicted: tuple[np.ndarray, np.ndarray] | None = None  # for the next frame
         self._line_confirmed = False  # a fused detection has used the current line
+        self._confirmed_s: float | None = None  # where that line crosses the path (m)
         self.s: np.ndarray | None = None
         self._pose_t: list[float] = []
         self._pose_p: list[np.ndarray] = []
@@ -418,9 +419,9 @@ class DetectorNode(Node, PlannerMixin):
         if best is None:
             self.line, self.plane_line = None, None
             return
-        if self.plane_line is None or abs(best.s_m - self.plane_line.s_m) > \
-                self.line_map.config.along_tol_m:
-            self._line_confirmed = False  # another line than the one a detection used
+        if self._line_confirmed and (self._confirmed_s is None or abs(
+                best.s_m - self._confirmed_s) > self.line_map.config.same_discontinuity_m):
+            self._line_confirmed = False  # another discontinuity than the one detected
         self.plane_line = best
         self.line = LineMap.image_line(best, self._H)
         kind = "detected" if added else "tracked"
@@ -490,7 +491,7 @@ class DetectorNode(Node, PlannerMixin):
             # no new alarm there, and is a detection all the same.
             if (decision.near_line and g.glr > self.force.config.threshold
                     and not self._line_confirmed and self.plane_line is not None):
-                self._line_confirmed = True
+                self._confirm_line()
                 self._fused(t, t_jump, (g.glr, np.atleast_1d(g.jump_vector),
                                         float(decision.distance_px)), w.header.seq)
             return
@@ -498,11 +499,17 @@ class DetectorNode(Node, PlannerMixin):
         # One discontinuity, one detection: once an alarm has confirmed the tracked line,
         # later alarms on it (the force loop settling after the step) stay force-only.
         fused = decision.detection and not self._line_confirmed
-        self._line_confirmed |= fused
+        if fused:
+            self._confirm_line()
         event = (g.glr, np.atleast_1d(g.jump_vector), float("nan") if dist is None else dist)
         self._emit_detection("force_only", t_jump, event, t, w.header.seq)
         if fused:
             self._fused(t, t_jump, event, w.header.seq)
+
+    def _confirm_line(self) -> None:
+        """The current line has its detection: one discontinuity, one detection."""
+        self._line_confirmed = True
+        self._confirmed_s = self.plane_line.s_m if self.plane_line is not None else None
 
     def _fused(self, t: float, t_jump: float, event, seq: int) -> None:
         """Report a fused detection where the laser put the discontinuity: the moment the

@@ -1,0 +1,39 @@
+"""One discontinuity, one detection (vfd_hal/runtime/app_nodes.py, DetectorNode): after a
+fused detection, lines that cross the path within `line_map.same_discontinuity_m` of its
+line are the same discontinuity.
+
+Scenario 6 of the randomised suite's seed 9001, a 7.7 mm step down: on the lower side the
+edge of the step's cast shadow pools as a second line 6.7 mm past the step, and the force
+loop settling there raised a GLR alarm beside it (GLR 571, over configs/mock.yaml's U = 500),
+which was fused as a second detection, a false positive.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tests.paths import CONFIGS
+from vfd_hal.bench.random_suite import cell_camera, draw_scenario, scenario_text
+from vfd_hal.config import load_config
+from vfd_hal.runtime.runner import CellRun
+
+
+def test_a_step_and_the_edge_of_its_shadow_are_one_detection(tmp_path):
+    loaded = load_config(CONFIGS / "mock.yaml")
+    K, w, h = cell_camera(loaded)
+    doc = draw_scenario(9001, 6, K, w, h, loaded.geometry.T_tool_camera())
+    assert doc["surface"]["discontinuity"]["kind"] == "step"
+    path = tmp_path / "random9001_006.yaml"
+    path.write_text(scenario_text(doc, 9001, 6))
+    loaded.scenario_path = path
+    s = CellRun(loaded, progress=False).run()
+    assert s["status"] == "ok", s["reason"]
+    (truth,) = s["ground_truth"]
+    fused = [d for d in s["detections"]]
+    assert len(fused) == 1, fused
+    assert abs(fused[0]["position_m"][0] - truth["position_m"][0]) < 0.003
+    # the second alarm is still there, force-only, past the step on the lower side
+    late = [a for a in s["force_only_alarms"] if a["t_s"] > fused[0]["t_s"] + 0.5]
+    assert late and np.all([a["t_s"] < s["duration_s"] for a in late])
+    e = s["evaluation"]["fused"]
+    assert (e["tp"], e["fp"], e["fn"]) == (1, 0, 0)
