@@ -72,6 +72,7 @@ FORCE_BOUNDS: Bounds = {
 }
 LINE_MAP_BOUNDS: Bounds = {
     "along_tol_m": (0.0, 1.0), "angle_tol_deg": (0.0, 90.0), "min_support": (1, 10_000),
+    "same_discontinuity_m": (0.0, 1.0),
     "min_crossing_deg": (0.0, 90.0), "behind_m": (0.0, 10.0), "keep": (10, 100_000),
     "confirm_within_s": (0.0, 60.0),
 }
