@@ -33,8 +33,10 @@ def wall_mock_config(tmp_path, health: dict | None = None, **supervisor) -> obje
     cfg["scenario"] = str(CONFIGS / "scenarios" / "step_3mm.yaml")
     # a small camera keeps the simulated world's process light on a shared 2-core machine
     cfg["devices"]["camera"]["params"] = {"width": 160, "height": 120, "fx": 200, "fy": 200}
+    # heartbeats: beside CPU hogs a live node process was once heard 1 s late; these tests
+    # are not about them (but test_a_frozen_node_process_… sets its own)
     cfg["supervisor"] = {"keys_dir": str(tmp_path / "keys"), "start_timeout_s": 120,
-                         **supervisor}
+                         "heartbeat_timeout_s": 5.0, **supervisor}
     path = tmp_path / "mock_wall.yaml"
     path.write_text(yaml.safe_dump(cfg))
     return load_config(path)
@@ -171,7 +173,7 @@ def test_silence_is_judged_by_what_the_process_hears():
 def test_a_frozen_node_process_is_lost_by_its_heartbeat_and_the_arm_and_laser_stop(tmp_path):
     """SIGSTOP: the process lives, its liveliness token stays (zenoh's lease is 10 s), only
     its heartbeat stops. The supervisor names it after heartbeat_timeout_s and fails safe."""
-    sup = Supervisor(wall_mock_config(tmp_path, heartbeat_timeout_s=1.0, stop_timeout_s=2.0),
+    sup = Supervisor(wall_mock_config(tmp_path, heartbeat_timeout_s=1.5, stop_timeout_s=2.0),
                      duration_s=30.0, progress=False, work_dir=tmp_path / "work")
     frozen: dict = {}
 
@@ -188,8 +190,9 @@ def test_a_frozen_node_process_is_lost_by_its_heartbeat_and_the_arm_and_laser_st
     assert s["reason"].startswith("node detector: no heartbeat from its process"), s["reason"]
     assert s["exit_code"] == 3
     estop = next(e for e in s["safety"] if e["kind"] == "estop")
-    # silent for the 1 s timeout, judged within a few of its 0.1 s beats (loose: a busy CI)
-    assert frozen["t"] + 0.9 < estop["t_s"] < frozen["t"] + 6.0, (frozen, estop)
+    # after the freeze, within the timeout and a few beats (beside CPU hogs the detector's
+    # last beat before the freeze may itself have come late: the timeout counts from it)
+    assert frozen["t"] < estop["t_s"] < frozen["t"] + 6.0, (frozen, estop)
     path = np.array(sup.recorder.path)
     after = path[path[:, 0] > estop["t_s"] + 0.003]
     assert np.ptp(after[:, 1:], axis=0).max() < 1e-9 if len(after) > 1 else True
