@@ -43,6 +43,10 @@ def hil(tmp_path_factory):
     # judges silence by what it hears, worker.silence_ns); losing one is tested elsewhere
     cfg["supervisor"] = {"keys_dir": str(tmp / "keys"), "start_timeout_s": 120,
                          "heartbeat_timeout_s": 5.0}
+    # the controller holds the arm while the F/T data is stale (a starved F/T process):
+    # the plan runs on meanwhile, so the tool may lag it for a while; following the path is
+    # not what this test checks (tests/test_health.py does, on the lockstep clock)
+    cfg["health"] = {"path_error_s": 10.0}
     path = tmp / "hil.yaml"
     path.write_text(yaml.safe_dump(cfg))
     sup = Supervisor(load_config(path), duration_s=DURATION_S, progress=False,
