@@ -152,8 +152,8 @@ def test_the_issue_8_early_start_layout_is_refused_before_moving(tmp_path):
 
 def test_a_stale_force_holds_the_arm_until_fresh_data_comes(tmp_path, monkeypatch):
     """F/T samples stamped 2.0–2.5 s never reach the controller (a stalled sensor, or its
-    process starved beside CPU hogs, where a wall-clock run once drove the tool 12 mm into the
-    surface on a force seen 0.6 s before): after controller.max_force_age_ms (50 ms) the arm
+    process starved beside CPU hogs, where a wall-clock run reached the 60 N protective stop
+    pushing on a stale force): after controller.max_force_age_ms (50 ms) the arm
     is held still, a warning says why, and the run goes on when data is fresh again."""
     from vfd_hal.runtime.app_nodes import ControllerNode
 

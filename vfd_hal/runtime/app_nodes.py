@@ -194,9 +194,10 @@ class ControllerNode(Node, PlannerMixin):
 
     def _force_stale(self, t: float) -> bool:
         """Whether the newest F/T sample is older than `max_force_age_ms`: then the loop
-        must not move the arm (with a force seen 0.6 s ago, before contact, it drove the
-        tool 12 mm into the surface in a wall-clock run beside CPU hogs). A warning event
-        per episode, an info when fresh data is back."""
+        must not move the arm: a force read before contact and left stale asks for more
+        push (a wall-clock run beside CPU hogs, its F/T process starved, reached the 60 N
+        protective stop: 12 mm into a 5 kN/m surface). A warning event per episode, an
+        info when fresh data is back."""
         max_age = self.cfg.max_force_age_ms * 1e-3
         age = math.inf if self._force_stamp is None else t - self._force_stamp
         if age <= max_age:
