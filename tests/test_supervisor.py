@@ -124,19 +124,26 @@ def test_a_node_whose_process_faulted_ends_the_run_fault_with_its_reason(tmp_pat
     assert len(sent) == 2 and sup._stop.is_set()  # e-stop and laser off all the same
 
 
-def test_killing_a_node_process_stops_the_arm_and_the_laser_and_names_it(tmp_path):
-    sup = Supervisor(wall_mock_config(tmp_path), duration_s=30.0, progress=False,
-                     work_dir=tmp_path / "work")
-    killed: dict = {}
+def _signal_detector_at_2_s(sup: Supervisor, sig: int) -> dict:
+    """Send `sig` to the detector's process 2 s into the run (a thread); the dict gets the
+    run time it was sent at, `t` (s)."""
+    sent: dict = {}
 
-    def kill_detector() -> None:
+    def send() -> None:
         while getattr(sup, "_t0_ns", None) is None or time.monotonic_ns() < sup._t0_ns + 2e9:
             time.sleep(0.05)
         det = next(p for p in sup.procs if p.identity == "detector")
-        killed["t"] = (time.monotonic_ns() - sup._t0_ns) * 1e-9
-        os.kill(det.popen.pid, signal.SIGKILL)
+        sent["t"] = (time.monotonic_ns() - sup._t0_ns) * 1e-9
+        os.kill(det.popen.pid, sig)
 
-    threading.Thread(target=kill_detector, daemon=True).start()
+    threading.Thread(target=send, daemon=True).start()
+    return sent
+
+
+def test_killing_a_node_process_stops_the_arm_and_the_laser_and_names_it(tmp_path):
+    sup = Supervisor(wall_mock_config(tmp_path), duration_s=30.0, progress=False,
+                     work_dir=tmp_path / "work")
+    killed = _signal_detector_at_2_s(sup, signal.SIGKILL)
     s = sup.run()
     assert s["status"] == "node_lost" and "detector" in s["reason"], s["reason"]
     assert s["exit_code"] == 3
@@ -175,16 +182,7 @@ def test_a_frozen_node_process_is_lost_by_its_heartbeat_and_the_arm_and_laser_st
     its heartbeat stops. The supervisor names it after heartbeat_timeout_s and fails safe."""
     sup = Supervisor(wall_mock_config(tmp_path, heartbeat_timeout_s=1.5, stop_timeout_s=2.0),
                      duration_s=30.0, progress=False, work_dir=tmp_path / "work")
-    frozen: dict = {}
-
-    def freeze_detector() -> None:
-        while getattr(sup, "_t0_ns", None) is None or time.monotonic_ns() < sup._t0_ns + 2e9:
-            time.sleep(0.05)
-        det = next(p for p in sup.procs if p.identity == "detector")
-        frozen["t"] = (time.monotonic_ns() - sup._t0_ns) * 1e-9
-        os.kill(det.popen.pid, signal.SIGSTOP)
-
-    threading.Thread(target=freeze_detector, daemon=True).start()
+    frozen = _signal_detector_at_2_s(sup, signal.SIGSTOP)
     s = sup.run()
     assert s["status"] == "node_lost", (s["reason"], s["processes"])
     assert s["reason"].startswith("node detector: no heartbeat from its process"), s["reason"]
