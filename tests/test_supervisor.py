@@ -179,8 +179,10 @@ def test_silence_is_judged_by_what_the_process_hears():
 
 def test_a_frozen_node_process_is_lost_by_its_heartbeat_and_the_arm_and_laser_stop(tmp_path):
     """SIGSTOP: the process lives, its liveliness token stays (zenoh's lease is 10 s), only
-    its heartbeat stops. The supervisor names it after heartbeat_timeout_s and fails safe."""
-    sup = Supervisor(wall_mock_config(tmp_path, heartbeat_timeout_s=1.5, stop_timeout_s=2.0),
+    its heartbeat stops. The supervisor names it after heartbeat_timeout_s and fails safe.
+    3 s: beside CPU hogs a live controller was once heard 1.6 s late (and taken for lost
+    at a 1.5 s timeout before the frozen detector)."""
+    sup = Supervisor(wall_mock_config(tmp_path, heartbeat_timeout_s=3.0, stop_timeout_s=2.0),
                      duration_s=30.0, progress=False, work_dir=tmp_path / "work")
     frozen = _signal_detector_at_2_s(sup, signal.SIGSTOP)
     s = sup.run()
@@ -190,7 +192,7 @@ def test_a_frozen_node_process_is_lost_by_its_heartbeat_and_the_arm_and_laser_st
     estop = next(e for e in s["safety"] if e["kind"] == "estop")
     # after the freeze, within the timeout and a few beats (beside CPU hogs the detector's
     # last beat before the freeze may itself have come late: the timeout counts from it)
-    assert frozen["t"] < estop["t_s"] < frozen["t"] + 6.0, (frozen, estop)
+    assert frozen["t"] < estop["t_s"] < frozen["t"] + 8.0, (frozen, estop)
     path = np.array(sup.recorder.path)
     after = path[path[:, 0] > estop["t_s"] + 0.003]
     assert np.ptp(after[:, 1:], axis=0).max() < 1e-9 if len(after) > 1 else True
