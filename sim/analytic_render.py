@@ -20,6 +20,7 @@ between two image lines (the plane–image homography maps lines to lines), so:
 
 Polygons are edge lists rasterised by the even-odd rule at pixel centres (the reference
 samples pixel centres too; OpenCV's fillPoly dilates by half a pixel, so it is not used),
+all of a frame's outlines in one compiled pass (`_fill_spans`, numba),
 clipped by a half-plane with the crossing points paired along the clip line. Noise is a
 window of a seeded pool of Gaussian samples at an offset drawn from the caller's generator
 (deterministic; drawing a frame of normals costs ~1 ms per 320×240 frame here).
@@ -30,12 +31,14 @@ tests/test_sim_analytic_render.py compares the two on randomised poses and surfa
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
+from vfd_hal.jit import jit
 from vfd_hal.surface import Surface
 from vfd_hal.types import CameraIntrinsics
 from vfd_sim.render import Mark, RingLaser, _as_pose
@@ -272,36 +275,75 @@ def fill_many(sets: Sequence[tuple[np.ndarray, np.ndarray]], shape: tuple[int, i
     of flat index arrays, one per set."""
     h, w = shape
     sizes = [a.shape[0] for a, _ in sets]
-    empty = [np.zeros(0, dtype=np.intp) for _ in sets]
     if not sets or sum(sizes) == 0:
-        return empty
-    A = np.concatenate([a for a, _ in sets])
-    B = np.concatenate([b for _, b in sets])
+        return [np.zeros(0, dtype=np.intp) for _ in sets]
+    A = np.concatenate([a for a, _ in sets]).astype(np.float64, copy=False)
+    B = np.concatenate([b for _, b in sets]).astype(np.float64, copy=False)
     sid = np.repeat(np.arange(len(sets)), sizes)
-    ya, yb = A[:, 1], B[:, 1]
-    r_lo = np.minimum(np.maximum(np.ceil(np.minimum(ya, yb)), 0), h).astype(np.intp)
-    r_hi = np.minimum(np.maximum(np.ceil(np.maximum(ya, yb)), 0), h).astype(np.intp)
-    cnt = r_hi - r_lo
-    total = int(cnt.sum())
+    idx, counts = _fill_spans(A, B, sid, len(sets), h, w)
+    ends = np.cumsum(counts)
+    return [idx[e - c:e] for e, c in zip(ends.tolist(), counts.tolist(), strict=True)]
+
+
+@jit
+def _fill_spans(A, B, sid, nsets, h, w):
+    """The even-odd spans of edges A→B (set `sid` each) at pixel centres: every edge's
+    crossing of each pixel row it spans, sorted by one key (set·h + row)·(w + 3) + x + 1
+    (x clipped to [−1, w + 1]), paired left to right; each pair fills the pixels from
+    ceil(x₀) to ceil(x₁) − 1. Flat indices set after set, row-major, and each set's count.
+    The loop form of the numpy passes it replaced (same formulas, same order: the same
+    pixels, tests/test_sim_analytic_render.py)."""
+    E = A.shape[0]
+    r_lo = np.empty(E, np.intp)
+    cnt = np.empty(E, np.intp)
+    total = 0
+    for i in range(E):
+        ya, yb = A[i, 1], B[i, 1]
+        lo = np.intp(min(max(math.ceil(min(ya, yb)), 0.0), float(h)))
+        hi = np.intp(min(max(math.ceil(max(ya, yb)), 0.0), float(h)))
+        r_lo[i] = lo
+        cnt[i] = hi - lo
+        total += hi - lo
+    counts = np.zeros(nsets, np.intp)
     if total == 0:
-        return empty
-    e = np.repeat(np.arange(A.shape[0]), cnt)
-    rows = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt) + r_lo[e]
-    xa = A[e, 0]
-    x = xa + (rows - ya[e]) * ((B[e, 0] - xa) / (yb[e] - ya[e]))
-    # one sort key: (set·h + row)·(w + 3) + (x + 1), with x + 1 clipped to [0, w + 2]
-    key = np.sort((sid[e] * h + rows) * (w + 3.0)
-                  + (np.minimum(np.maximum(x, -1.0), w + 1.0) + 1.0))
-    q = (key // (w + 3.0)).astype(np.intp)
-    x = key - q * (w + 3.0) - 1.0
-    q = q[0::2]
-    start = np.minimum(np.maximum(np.ceil(x[0::2]), 0), w).astype(np.intp)
-    n = np.maximum(np.minimum(np.maximum(np.ceil(x[1::2]), 0), w).astype(np.intp) - start, 0)
-    total = int(n.sum())
-    first = (q % h) * w + start
-    idx = np.repeat(first - (np.cumsum(n) - n), n) + np.arange(total)
-    counts = np.bincount(q // h, weights=n, minlength=len(sets)).astype(np.intp)
-    return np.split(idx, np.cumsum(counts)[:-1])
+        return np.zeros(0, np.intp), counts
+    W = w + 3.0
+    key = np.empty(total, np.float64)
+    k = 0
+    for i in range(E):
+        if cnt[i] == 0:
+            continue   # horizontal, or outside the image's rows: no crossing (and no 0/0)
+        xa, ya = A[i, 0], A[i, 1]
+        slope = (B[i, 0] - xa) / (B[i, 1] - ya)
+        base = sid[i] * h
+        for j in range(cnt[i]):
+            row = r_lo[i] + j
+            x = xa + (row - ya) * slope
+            key[k] = (base + row) * W + (min(max(x, -1.0), w + 1.0) + 1.0)
+            k += 1
+    key.sort()
+    npair = total // 2
+    first = np.empty(npair, np.intp)
+    n = np.empty(npair, np.intp)
+    tot = 0
+    for p in range(npair):
+        k0, k1 = key[2 * p], key[2 * p + 1]
+        q = np.intp(k0 // W)
+        s = np.intp(min(max(math.ceil(k0 - q * W - 1.0), 0.0), float(w)))
+        q1 = np.intp(k1 // W)
+        e = np.intp(min(max(math.ceil(k1 - q1 * W - 1.0), 0.0), float(w)))
+        m = max(e - s, 0)
+        first[p] = (q % h) * w + s
+        n[p] = m
+        counts[q // h] += m
+        tot += m
+    idx = np.empty(tot, np.intp)
+    k = 0
+    for p in range(npair):
+        for j in range(n[p]):
+            idx[k] = first[p] + j
+            k += 1
+    return idx, counts
 
 
 def fill_even_odd(A: np.ndarray, B: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -348,6 +390,9 @@ class AnalyticRenderer:
         self._tmp = np.empty((h, w), np.float32)
         self._flat = np.full((h, w), 0.55 * background, np.float32)
         # built here, not at the first frame: a wall-clock run must not stall mid-run
+        # (the raster kernel compiled, or loaded from numba's cache, on a triangle)
+        fill_even_odd(np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]),
+                      np.array([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]), (2, 2))
         self._pool = None
         if self.noise_sigma > 0.0:
             g = np.random.default_rng(noise_seed)

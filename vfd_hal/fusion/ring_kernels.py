@@ -18,21 +18,11 @@ import math
 import threading
 
 import numpy as np
-from numba import njit
+
+from vfd_hal.jit import jit
 
 
-def _jit(fn=None, **opts):
-    """njit with an on-disk cache where one can be kept (numba raises at decoration when
-    no cache locator fits the file, e.g. a read-only zip): compiled per process then."""
-    if fn is None:
-        return lambda f: _jit(f, **opts)
-    try:
-        return njit(cache=True, nogil=True, **opts)(fn)
-    except RuntimeError:
-        return njit(cache=False, nogil=True, **opts)(fn)
-
-
-@_jit
+@jit
 def scan_rays(prof, thr, step, mx, my, w, h):
     """Runs above `thr` along each ray of `prof` (n_rays, n_r) uint8 (the first and last
     samples count as below). Per run: its ray, its intensity-weighted centroid along the ray
@@ -65,7 +55,7 @@ def scan_rays(prof, thr, step, mx, my, w, h):
     return ri[:m], rad[:m], cut[:m]
 
 
-@_jit
+@jit
 def ray_crossings(prof, thr, step, mx, my, w, h, phi, cos_phi, sin_phi, centre, n_rings,
                   recover_tol):
     """Stripe crossings of the rays (vfd_hal/fusion/triangulation.ring_crossings): the runs
@@ -163,7 +153,7 @@ def ray_crossings(prof, thr, step, mx, my, w, h, phi, cos_phi, sin_phi, centre, 
     return True, uv, o_ring, o_ray, o_rank, o_cnt
 
 
-@_jit
+@jit
 def boundary(labels, ray, uv):
     """Midpoints of consecutive crossings on one ray (ordered by their distance from the
     crossings' mean) whose planes differ (both labelled): (M, 2), and the index pairs."""
@@ -216,7 +206,7 @@ def boundary(labels, ray, uv):
     return mid, lo[:m], hi[:m]
 
 
-@_jit
+@jit
 def separated(side, labels, clip):
     """Does the image line (signed distances `side`) separate the two planes' points: the
     medians of both sides' (beyond `clip`) of opposite signs, ≥ 90 % of each on its side."""
@@ -252,7 +242,7 @@ def separated(side, labels, clip):
     return ka / na >= 0.9 and kb / nb >= 0.9
 
 
-@_jit(inline="always")
+@jit(inline="always")
 def _cone_xyz(Kinv, u, v, c2, o, a, oa, oo, s_hint):
     """The camera ray through pixel (u, v) (d = K⁻¹(u, v, 1)) meets the cone of cos²α = c2
     (apex o, unit axis a): ((s·d − o)·a)² = c2·|s·d − o|²; the root nearer `s_hint`.
@@ -278,7 +268,7 @@ def _cone_xyz(Kinv, u, v, c2, o, a, oa, oo, s_hint):
     return valid and s > 0 and ahead > 0, x, y, z
 
 
-@_jit
+@jit
 def _cone_point(Kinv, u, v, c2, o, a, oa, oo, s_hint, out):
     """`_cone_xyz` written into out (3,); returns its validity."""
     ok, x, y, z = _cone_xyz(Kinv, u, v, c2, o, a, oa, oo, s_hint)
@@ -286,7 +276,7 @@ def _cone_point(Kinv, u, v, c2, o, a, oa, oo, s_hint, out):
     return ok
 
 
-@_jit
+@jit
 def cone_points(Kinv, uv, c2, o, a, s_hint):
     """Each pixel uv (N, 2) on the cone of cos²α = c2[i], the root nearer s_hint[i]: the
     points X (N, 3) and their validity (`_cone_point`)."""
@@ -300,7 +290,7 @@ def cone_points(Kinv, uv, c2, o, a, s_hint):
     return X, ok
 
 
-@_jit(inline="always")
+@jit(inline="always")
 def _point_g(Kinv, u, v, cx, cy, c2, o, a, oa, oo, s_hint, max_g, out):
     """`_cone_point` of pixel (u, v) into out, and its depth sensitivity g: the distance
     between the points of (u, v) ± ½r̂ (r̂: the unit ray from the ring centre (cx, cy)), in
@@ -317,7 +307,7 @@ def _point_g(Kinv, u, v, cx, cy, c2, o, a, oa, oo, s_hint, max_g, out):
     return g, v0 and v1 and v2 and g <= max_g
 
 
-@_jit
+@jit
 def triangulate_g(Kinv, uv, centre, c2, o, a, s_hint, max_g):
     """Each crossing uv (N, 2) on the cone of cos²α = c2[i]: its point X (N, 3), its depth
     sensitivity g (N,) (`_point_g`) and its validity."""
@@ -333,7 +323,7 @@ def triangulate_g(Kinv, uv, centre, c2, o, a, s_hint, max_g):
     return X, g, ok
 
 
-@_jit
+@jit
 def all_readings(Kinv, uv, centre, c2tab, ring, rank, count, X0, g0, o, a, s_hint, max_g):
     """Each crossing triangulated with each of its three ring readings — its label `ring`
     (points X0, g0 already), its rank from the ray's inner end, and from its outer end
@@ -361,7 +351,7 @@ def all_readings(Kinv, uv, centre, c2tab, ring, rank, count, X0, g0, o, a, s_hin
     return Xa, ga, La
 
 
-@_jit
+@jit
 def every_reading(Kinv, uv, centre, c2tab, ring, X0, g0, o, a, s_hint, max_g):
     """Each crossing triangulated as each ring 0..R−1 (its label's point X0, g0 reused):
     Xa (N, R, 3), ga (N, R) (inf: invalid) and the readings (N, R)."""
@@ -385,7 +375,7 @@ def every_reading(Kinv, uv, centre, c2tab, ring, X0, g0, o, a, s_hint, max_g):
     return Xa, ga, La
 
 
-@_jit
+@jit
 def parallel_offset(Xa, ga, nn, c, tol, min_off):
     """The offset δ of the plane n·x = c + δ parallel to A that the most crossings fit with
     some reading, |δ| ≥ min_off (a step): each reading of each crossing that fits no reading
@@ -449,7 +439,7 @@ def parallel_offset(Xa, ga, nn, c, tol, min_off):
     return np.median(sel[:k]), best
 
 
-@_jit
+@jit
 def fit_plane_w(X, w):
     """Weighted least-squares plane n·x = c (n unit: the covariance's smallest eigenvector)
     of points X (N, 3) with weights w (N,)."""
@@ -478,7 +468,7 @@ def fit_plane_w(X, w):
     return nn, nn[0] * m[0] + nn[1] * m[1] + nn[2] * m[2]
 
 
-@_jit
+@jit
 def fit_plane_masked(X, w, mask):
     """`fit_plane_w` of the points where mask is true."""
     k = 0
@@ -496,7 +486,7 @@ def fit_plane_masked(X, w, mask):
     return fit_plane_w(Xs, ws)
 
 
-@_jit
+@jit
 def within(X, nn, c, tol):
     """|X·n − c| ≤ tol (per point: tol (N,))."""
     n = X.shape[0]
@@ -506,7 +496,7 @@ def within(X, nn, c, tol):
     return out
 
 
-@_jit
+@jit
 def ransac_plane(X, g, w, tol_px, idx, stride):
     """Inlier mask of the best plane through the point triplets `idx` (H, 3): most points
     of the strided subsample X[::stride] within tol_px·g, then all points within it and
@@ -548,7 +538,7 @@ def ransac_plane(X, g, w, tol_px, idx, stride):
     return best
 
 
-@_jit
+@jit
 def best_label(Xa, ga, nn, c):
     """Per point, the reading (of Xa (N, R, 3), ga (N, R), ga = inf: invalid) nearest to the
     plane n·x = c in pixels along the ray (|n·X − c| / g), and that distance."""
@@ -568,7 +558,7 @@ def best_label(Xa, ga, nn, c):
     return k, dist
 
 
-@_jit
+@jit
 def _fit_readings(Xa, ga, sel, k):
     n = 0
     for i in range(sel.shape[0]):
@@ -586,7 +576,7 @@ def _fit_readings(Xa, ga, sel, k):
     return fit_plane_w(Xs, ws)
 
 
-@_jit
+@jit
 def two_planes(Xa, ga, na, ca, nb, cb, tol, rounds):
     """`rounds` times: every point to the nearer of planes A and B with its best reading
     (`best_label`), unless neither is within tol; both planes refitted on their points.
@@ -614,7 +604,7 @@ def two_planes(Xa, ga, na, ca, nb, cb, tol, rounds):
     return True, a, b, ka, kb, na, ca, nb, cb
 
 
-@_jit
+@jit
 def _bilinear(img, x, y):
     """Bilinear grey level of img at (x, y); −1 outside."""
     h, w = img.shape
@@ -628,7 +618,7 @@ def _bilinear(img, x, y):
     return a * (1 - fy) + b * fy
 
 
-@_jit(inline="always")
+@jit(inline="always")
 def _md(j, n):
     """j mod n (n > 0, Python's sign convention) without a 64-bit division where j is
     within one period of [0, n) (the common case here: a division costs ~40 cycles)."""
@@ -641,7 +631,7 @@ def _md(j, n):
     return j % n
 
 
-@_jit(inline="always")
+@jit(inline="always")
 def _fd(j, n):
     """j // n (floor, n > 0), as `_md`."""
     if 0 <= j < n:
@@ -658,7 +648,7 @@ STEP = 0.4      # px along a ring's curve (ring_ends)
 HOLD = 2        # samples a stripe's end stays dark
 
 
-@_jit
+@jit
 def ring_ends(smooth, K, o, a, e1, e2, half_angles, pn, pc, line_point, line_dir, band,
               search, threshold, background, upper_sign):
     """Where the rings of the plane pn·x = pc end near an image line (vfd_hal/fusion/
@@ -799,7 +789,7 @@ def ring_ends(smooth, K, o, a, e1, e2, half_angles, pn, pc, line_point, line_dir
     return out[:m].copy()
 
 
-@_jit
+@jit
 def ransac_line(P, tol):
     """Inlier mask of the line through two of the points P (M, 2) (all pairs) with the most
     points within tol (ties: the smaller summed distance, capped at tol), refined twice by
@@ -858,7 +848,7 @@ def ransac_line(P, tol):
     return best
 
 
-@_jit
+@jit
 def best_pair_line(P, i, j, tol):
     """Index of the pair (i[q], j[q]) whose line through P[i], P[j] has the most points of
     P within tol, ties broken by the smaller summed inlier distance (the contour pipeline's
@@ -886,7 +876,7 @@ def best_pair_line(P, i, j, tol):
     return bq
 
 
-@_jit
+@jit
 def plane_labels(a, b, ka, kb, La, Xa):
     """The two-plane assignment as arrays: labels (0: A, 1: B, −1: neither), the ring read
     for each point, its point with that reading (N, 3), the counts of A and B and the number
@@ -916,7 +906,7 @@ def plane_labels(a, b, ka, kb, La, Xa):
     return labels, ring, P3, na, nb, seen[0].sum(), seen[1].sum()
 
 
-@_jit
+@jit
 def segment(q0, d, uv, side, clip):
     """The extent along the line (point q0, unit direction d) of the crossings within clip
     of it (all crossings if fewer than two are): its two end points."""
@@ -935,7 +925,7 @@ def segment(q0, d, uv, side, clip):
             np.array([q0[0] + hi * d[0], q0[1] + hi * d[1]]))
 
 
-@_jit
+@jit
 def crease_line(na, ca, nb, cb, P3, labels, ray, uv, K, clip):
     """The planes' intersection (a point x0 nearest the labelled points' mean along it, the
     unit direction u = na × nb), projected with K: (status, x0, u, p1, p2, residual px of
@@ -980,7 +970,7 @@ def crease_line(na, ca, nb, cb, P3, labels, ray, uv, K, clip):
     return 0, x0, u, p1, p2, resid
 
 
-@_jit
+@jit
 def separating_line(uv, labels, iters):
     """A line between the image points of labels 0 and 1 (−1: ignored): class-balanced
     logistic regression with a small ridge (Newton steps on centred, scaled coordinates).
@@ -1041,7 +1031,7 @@ def separating_line(uv, labels, iters):
     return True, np.array([mx + t * nx, my + t * ny]), np.array([-ny, nx])
 
 
-@_jit
+@jit
 def contour_corners(pts, start, length, local, k, w, nms, excess_deg, h, wimg, border):
     """The contour pipeline's interest points (vfd_hal/fusion/light.StructuredLightDetector.
     corners), the same steps in loops: tangent angle θ_i of p[i+k] − p[i−k], turning

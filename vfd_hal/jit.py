@@ -1,0 +1,16 @@
+"""numba's njit as the project uses it: machine code cached on disk where it can be."""
+
+from __future__ import annotations
+
+from numba import njit
+
+
+def jit(fn=None, **opts):
+    """njit(nogil) with an on-disk cache where one can be kept (numba raises at decoration
+    when no cache locator fits the file, e.g. a read-only zip): compiled per process then."""
+    if fn is None:
+        return lambda f: jit(f, **opts)
+    try:
+        return njit(cache=True, nogil=True, **opts)(fn)
+    except RuntimeError:
+        return njit(cache=False, nogil=True, **opts)(fn)
