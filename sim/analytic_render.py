@@ -20,7 +20,7 @@ between two image lines (the plane–image homography maps lines to lines), so:
 
 Polygons are edge lists rasterised by the even-odd rule at pixel centres (the reference
 samples pixel centres too; OpenCV's fillPoly dilates by half a pixel, so it is not used),
-all of a frame's outlines in one compiled pass (`_fill_spans`, numba),
+all of a frame's outlines in one pass (numba kernels and one numpy sort),
 clipped by a half-plane with the crossing points paired along the clip line. Noise is a
 window of a seeded pool of Gaussian samples at an offset drawn from the caller's generator
 (deterministic; drawing a frame of normals costs ~1 ms per 320×240 frame here).
@@ -280,19 +280,17 @@ def fill_many(sets: Sequence[tuple[np.ndarray, np.ndarray]], shape: tuple[int, i
     A = np.concatenate([a for a, _ in sets]).astype(np.float64, copy=False)
     B = np.concatenate([b for _, b in sets]).astype(np.float64, copy=False)
     sid = np.repeat(np.arange(len(sets)), sizes)
-    idx, counts = _fill_spans(A, B, sid, len(sets), h, w)
+    # numpy's sort: numba's own is ~10× slower on these few thousand keys
+    idx, counts = _fill_spans(np.sort(_crossing_keys(A, B, sid, h, w)), len(sets), h, w)
     ends = np.cumsum(counts)
     return [idx[e - c:e] for e, c in zip(ends.tolist(), counts.tolist(), strict=True)]
 
 
 @jit
-def _fill_spans(A, B, sid, nsets, h, w):
-    """The even-odd spans of edges A→B (set `sid` each) at pixel centres: every edge's
-    crossing of each pixel row it spans, sorted by one key (set·h + row)·(w + 3) + x + 1
-    (x clipped to [−1, w + 1]), paired left to right; each pair fills the pixels from
-    ceil(x₀) to ceil(x₁) − 1. Flat indices set after set, row-major, and each set's count.
-    The loop form of the numpy passes it replaced (same formulas, same order: the same
-    pixels, tests/test_sim_analytic_render.py)."""
+def _crossing_keys(A, B, sid, h, w):
+    """Every edge A→B's crossing of each pixel row (centre) it spans, as one sort key:
+    (set·h + row)·(w + 3) + x + 1, x clipped to [−1, w + 1] (`sid`: each edge's set).
+    The loop form of the numpy passes it replaced, same formulas in the same order."""
     E = A.shape[0]
     r_lo = np.empty(E, np.intp)
     cnt = np.empty(E, np.intp)
@@ -304,9 +302,6 @@ def _fill_spans(A, B, sid, nsets, h, w):
         r_lo[i] = lo
         cnt[i] = hi - lo
         total += hi - lo
-    counts = np.zeros(nsets, np.intp)
-    if total == 0:
-        return np.zeros(0, np.intp), counts
     W = w + 3.0
     key = np.empty(total, np.float64)
     k = 0
@@ -321,21 +316,34 @@ def _fill_spans(A, B, sid, nsets, h, w):
             x = xa + (row - ya) * slope
             key[k] = (base + row) * W + (min(max(x, -1.0), w + 1.0) + 1.0)
             k += 1
-    key.sort()
-    npair = total // 2
+    return key
+
+
+@jit
+def _fill_spans(key, nsets, h, w):
+    """The sorted crossing keys paired left to right along each row: each pair fills the
+    pixels from ceil(x₀) to ceil(x₁) − 1 (even-odd at pixel centres). Flat indices set
+    after set, row-major, and each set's count (the same pixels as the numpy passes it
+    replaced, tests/test_sim_analytic_render.py)."""
+    W = w + 3.0
+    fw = float(w)
+    counts = np.zeros(nsets, np.intp)
+    npair = key.size // 2
     first = np.empty(npair, np.intp)
     n = np.empty(npair, np.intp)
     tot = 0
     for p in range(npair):
         k0, k1 = key[2 * p], key[2 * p + 1]
-        q = np.intp(k0 // W)
-        s = np.intp(min(max(math.ceil(k0 - q * W - 1.0), 0.0), float(w)))
-        q1 = np.intp(k1 // W)
-        e = np.intp(min(max(math.ceil(k1 - q1 * W - 1.0), 0.0), float(w)))
-        m = max(e - s, 0)
-        first[p] = (q % h) * w + s
+        # floor(k / W) is k // W here (2× cheaper compiled): k / W lies at least
+        # 1 / (w + 3) below the next integer, far beyond the quotient's rounding
+        q, q1 = math.floor(k0 / W), math.floor(k1 / W)
+        s = int(min(max(math.ceil(k0 - q * W - 1.0), 0.0), fw))
+        m = max(int(min(max(math.ceil(k1 - q1 * W - 1.0), 0.0), fw)) - s, 0)
+        row_set = int(q)
+        set_i = row_set // h
+        first[p] = (row_set - set_i * h) * w + s
         n[p] = m
-        counts[q // h] += m
+        counts[set_i] += m
         tot += m
     idx = np.empty(tot, np.intp)
     k = 0
