@@ -62,7 +62,8 @@ def test_bench_light_json(capsys):
 # The specification on a fixed-seed subset (seed 11, 4 images per kind and renderer):
 # ≥ 95 % of the step and crease images within 2 px / 2°, no line on ≥ 95 % of the flats.
 # Met on this subset for steps (8 of 8) and flats; on the whole family (docs/light.md,
-# "Figures") steps reach 0.80–0.90 and creases 0.90–0.93, so the subset is no proof of it.
+# "Figures") steps reach 0.80–0.88 and creases 0.94–0.98, so the subset is no proof of it
+# (its crease miss, seed 11 synth #3, is 2.8 px off).
 @pytest.mark.parametrize("kind", [
     "step",
     pytest.param("crease", marks=pytest.mark.xfail(strict=True,

@@ -497,6 +497,72 @@ def within(X, nn, c, tol):
 
 
 @jit
+def residual_cap(X, g, nn, c, uv, tol, n_dir, n_bins, kmin, kmax):
+    """The part of the image beyond some line whose residuals to the plane n·x = c (px
+    along the ray: (X·n − c)/g) are most significantly offset to one sign: for `n_dir`
+    directions over 180°, the crossings' projections (about their centroid) binned in
+    `n_bins` over ± their largest distance from it, every cap of kmin..kmax crossings from
+    either end, scored z = |Σ r| / (σ √k) with σ the RMS residual of the crossings within
+    `tol`. Returns (z, mean residual of the cap, σ, direction index, side (−1: the cap lies
+    below the cut, +1: above), cut (along the direction, from the centroid)) of the best
+    cap; z = 0 if none."""
+    n = X.shape[0]
+    r = np.empty(n)
+    s2 = 0.0
+    m = 0
+    cu, cv = 0.0, 0.0
+    for i in range(n):
+        r[i] = (X[i, 0] * nn[0] + X[i, 1] * nn[1] + X[i, 2] * nn[2] - c) / g[i]
+        if abs(r[i]) <= tol:
+            s2 += r[i] * r[i]
+            m += 1
+        cu += uv[i, 0]
+        cv += uv[i, 1]
+    sig = math.sqrt(s2 / max(m, 1))
+    best_z, best_mean, best_t, best_side, best_cut = 0.0, 0.0, -1, 0, 0.0
+    if sig <= 0.0 or n == 0:
+        return best_z, best_mean, sig, best_t, best_side, best_cut
+    cu /= n
+    cv /= n
+    du = np.empty(n)
+    dv = np.empty(n)
+    rad = 0.0
+    for i in range(n):
+        du[i] = uv[i, 0] - cu
+        dv[i] = uv[i, 1] - cv
+        rad = max(rad, du[i] * du[i] + dv[i] * dv[i])
+    rad = math.sqrt(rad) * (1.0 + 1e-9) + 1e-9
+    width = 2.0 * rad / n_bins
+    cnt = np.zeros(n_bins, np.int64)
+    sm = np.zeros(n_bins)
+    for t in range(n_dir):
+        th = math.pi * t / n_dir
+        ct, st = math.cos(th), math.sin(th)
+        cnt[:] = 0
+        sm[:] = 0.0
+        for i in range(n):
+            j = min(int((du[i] * ct + dv[i] * st + rad) / width), n_bins - 1)
+            cnt[j] += 1
+            sm[j] += r[i]
+        for side in (-1, 1):
+            k = 0
+            tot = 0.0
+            for jj in range(n_bins - 1):
+                j = jj if side < 0 else n_bins - 1 - jj
+                k += cnt[j]
+                tot += sm[j]
+                if k > kmax:
+                    break
+                if k >= kmin:
+                    z = abs(tot) / (sig * math.sqrt(k))
+                    if z > best_z:
+                        best_z, best_mean, best_t, best_side = z, tot / k, t, side
+                        best_cut = (jj + 1) * width - rad if side < 0 else \
+                            (n_bins - 1 - jj) * width - rad
+    return best_z, best_mean, sig, best_t, best_side, best_cut
+
+
+@jit
 def ransac_plane(X, g, w, tol_px, idx, stride):
     """Inlier mask of the best plane through the point triplets `idx` (H, 3): most points
     of the strided subsample X[::stride] within tol_px·g, then all points within it and
@@ -971,6 +1037,112 @@ def crease_line(na, ca, nb, cb, P3, labels, ray, uv, K, clip):
 
 
 @jit
+def _plane_of_moments(W, S, Q, ref):
+    """The weighted least-squares plane n·x = c of points given by their moments about
+    `ref`: Σw, Σw·x, Σw·x·xᵀ (upper triangle)."""
+    m = S / W
+    C = np.empty((3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            C[a, b] = Q[a, b] / W - m[a] * m[b]
+            C[b, a] = C[a, b]
+    _, vec = np.linalg.eigh(C)
+    nn = np.ascontiguousarray(vec[:, 0])
+    return nn, nn[0] * (m[0] + ref[0]) + nn[1] * (m[1] + ref[1]) + nn[2] * (m[2] + ref[2])
+
+
+@jit
+def side_planes(uv, P3, w, labels, q0, d, K, rounds, min_points, min_cos):
+    """A crease's planes refitted by the *sides* of its image line (through q0, unit d),
+    `rounds` times (vfd_hal/fusion/triangulation._side_refine): the points of `labels` ≥ 0
+    on the side where most of label 1 lies form plane B, the others A, both refitted
+    (weights w); their intersection, projected with K, is the next line. Stops when a side
+    holds fewer than `min_points`, the normals agree better than `min_cos` (|na·nb| above
+    it: no crease) or the line is not in front of the camera. Returns (rounds done, na, ca,
+    nb, cb, labels) of the last round done (the inputs' labels if none)."""
+    n = uv.shape[0]
+    lab = labels.copy()
+    new = labels.copy()
+    na = np.zeros(3)
+    nb = np.zeros(3)
+    ca = cb = 0.0
+    done = 0
+    qx, qy, dx, dy = q0[0], q0[1], d[0], d[1]
+    ref = np.zeros(3)
+    for i in range(n):
+        if labels[i] >= 0:
+            ref[:] = P3[i]
+            break
+    for _ in range(rounds):
+        pos, neg = 0, 0
+        for i in range(n):
+            if lab[i] == 1:
+                if (uv[i, 0] - qx) * -dy + (uv[i, 1] - qy) * dx > 0:
+                    pos += 1
+                else:
+                    neg += 1
+        b_pos = pos > neg
+        # one pass: each point's side, and the weighted moments of both sides (about the
+        # first point: no cancellation in the covariance)
+        cnt_a, cnt_b = 0, 0
+        W = np.zeros(2)
+        S = np.zeros((2, 3))
+        Q = np.zeros((2, 3, 3))
+        m = np.zeros(3)
+        for i in range(n):
+            if lab[i] < 0:
+                continue
+            on_pos = (uv[i, 0] - qx) * -dy + (uv[i, 1] - qy) * dx > 0
+            k = 1 if on_pos == b_pos else 0
+            new[i] = k
+            cnt_b += k
+            cnt_a += 1 - k
+            x0_, x1_, x2_ = P3[i, 0] - ref[0], P3[i, 1] - ref[1], P3[i, 2] - ref[2]
+            m[0] += x0_
+            m[1] += x1_
+            m[2] += x2_
+            wi = w[i]
+            W[k] += wi
+            S[k, 0] += wi * x0_
+            S[k, 1] += wi * x1_
+            S[k, 2] += wi * x2_
+            Q[k, 0, 0] += wi * x0_ * x0_
+            Q[k, 0, 1] += wi * x0_ * x1_
+            Q[k, 0, 2] += wi * x0_ * x2_
+            Q[k, 1, 1] += wi * x1_ * x1_
+            Q[k, 1, 2] += wi * x1_ * x2_
+            Q[k, 2, 2] += wi * x2_ * x2_
+        if cnt_a < min_points or cnt_b < min_points:
+            break
+        m = m / (cnt_a + cnt_b) + ref
+        ta, sa = _plane_of_moments(W[0], S[0], Q[0], ref)
+        tb, sb = _plane_of_moments(W[1], S[1], Q[1], ref)
+        if abs(ta[0] * tb[0] + ta[1] * tb[1] + ta[2] * tb[2]) > min_cos:
+            break
+        u = np.array([ta[1] * tb[2] - ta[2] * tb[1], ta[2] * tb[0] - ta[0] * tb[2],
+                      ta[0] * tb[1] - ta[1] * tb[0]])
+        u /= math.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2])
+        A = np.empty((3, 3))
+        A[0], A[1], A[2] = ta, tb, u
+        x0 = np.linalg.solve(A, np.array([sa, sb, u[0] * m[0] + u[1] * m[1] + u[2] * m[2]]))
+        xa, xb = x0 - 0.01 * u, x0 + 0.01 * u
+        if x0[2] <= 0 or xa[2] <= 0 or xb[2] <= 0:
+            break
+        pax = (K[0, 0] * xa[0] + K[0, 1] * xa[1] + K[0, 2] * xa[2]) / xa[2]
+        pay = (K[1, 1] * xa[1] + K[1, 2] * xa[2]) / xa[2]
+        pbx = (K[0, 0] * xb[0] + K[0, 1] * xb[1] + K[0, 2] * xb[2]) / xb[2]
+        pby = (K[1, 1] * xb[1] + K[1, 2] * xb[2]) / xb[2]
+        ln = math.hypot(pbx - pax, pby - pay)
+        if ln <= 0.0:
+            break
+        qx, qy, dx, dy = pax, pay, (pbx - pax) / ln, (pby - pay) / ln
+        na, ca, nb, cb = ta, sa, tb, sb
+        lab[:] = new
+        done += 1
+    return done, na, ca, nb, cb, lab
+
+
+@jit
 def separating_line(uv, labels, iters):
     """A line between the image points of labels 0 and 1 (−1: ignored): class-balanced
     logistic regression with a small ridge (Newton steps on centred, scaled coordinates).
@@ -1133,8 +1305,12 @@ def warm_up() -> None:
         Xe, ge, _ = every_reading(Kinv, uv, np.array([160.0, 120.0]), c2r, r4 % 3, X0, g0, o,
                                   a, 0.2, 1.0)
         parallel_offset(Xe, ge, np.array([0.0, 0.0, 1.0]), 0.2, 0.35, 1e-3)
+        residual_cap(X0, g0, np.array([0.0, 0.0, 1.0]), 0.2, uv, 0.35, 4, 4, 1, 3)
         sq = np.array([[0.0, 0], [1, 0], [0, 1], [5, 0], [6, 0], [5, 1]])
         separating_line(sq, np.array([0, 0, 0, 1, 1, 1]), 3)
+        P3 = np.column_stack((sq, np.array([0.2, 0.2, 0.2, 0.21, 0.22, 0.23])))
+        side_planes(sq, P3, np.ones(6), np.array([0, 0, 0, 1, 1, 1]), np.array([3.0, 0.0]),
+                    np.array([0.0, 1.0]), K, 2, 3, 0.999)
         ransac_line(sq, 1.0)
         cp = np.array([[0.0, 0], [1, 0], [2, 0], [2, 1], [2, 2], [1, 2], [0, 2], [0, 1]] * 4)
         ci = np.arange(32)

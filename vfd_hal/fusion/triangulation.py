@@ -107,6 +107,12 @@ class CreaseParams:
     refine_step: bool = True          # step line on the upper rings' arc ends (step_edge.py)
     edge_search_px: float = 6.0       # arc ends this far from the first step line are used
     edge_tol_px: float = 1.0          # RANSAC inlier distance of the arc ends
+    cap_z: float = 8.0                # a "flat" frame's residual cap this significant …
+    cap_offset_sigma: float = 1.5     # … and offset by this × the residual RMS on average …
+    cap_max_fraction: float = 0.15    # … holding at most this share of the crossings is
+                                      # tried as a crease's far side (0 disables the test)
+    side_refit_fraction: float = 0.25  # a crease whose smaller side holds less than this
+                                       # share of the points is refitted by sides
 
 
 @dataclass(slots=True)
@@ -172,6 +178,48 @@ def _ray_tables(n_rays: int, step: float, max_radius: float) -> tuple[np.ndarray
     return tabs
 
 
+def gradient_centre(smooth: np.ndarray, binary: np.ndarray, start: np.ndarray,
+                    rect: tuple[int, int, int, int], rounds: int = 3) -> np.ndarray | None:
+    """Centre (u, v) of concentric rings from their edges: the point nearest (least squares)
+    to the lines through the stripe edge pixels along their grey-level gradient (a ring's
+    edge normal points at its centre), with the pixels more than max(2 px, 2.5 × the median)
+    off the current centre dropped between `rounds` solves (a step's or crease's edges, the
+    ellipses' deviation from circles, patch borders). Unlike the stripes' centroid it does
+    not move where a patch darkens or the image border cuts part of the pattern. `start`:
+    the first guess (the first round weighs every edge pixel); None if the edges do not
+    fix a point (no edges, or all parallel)."""
+    bx, by, bw, bh = rect
+    h, w = smooth.shape
+    x0, y0, x1, y1 = max(bx - 2, 0), max(by - 2, 0), min(bx + bw + 2, w), min(by + bh + 2, h)
+    s = smooth[y0:y1, x0:x1]
+    gx = cv2.Sobel(s, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(s, cv2.CV_32F, 0, 1, ksize=3)
+    m2 = gx * gx + gy * gy
+    near = cv2.dilate(binary[y0:y1, x0:x1], np.ones((3, 3), np.uint8)) > 0
+    if not near.any():
+        return None
+    # the stripes' flanks, not the noise on their tops or in the background
+    sel = near & (m2 > 0.1 * float(np.percentile(m2[near], 99)))
+    vy, vx = np.nonzero(sel)
+    if len(vx) < 10:
+        return None
+    px, py = (vx + x0).astype(np.float64), (vy + y0).astype(np.float64)
+    a, b = gx[sel].astype(np.float64), gy[sel].astype(np.float64)
+    r = b * px - a * py                       # each edge line: b·u − a·v = r (weight |∇|²)
+    norm = np.sqrt(a * a + b * b)
+    keep = np.ones(len(px), dtype=bool)
+    c = np.asarray(start, dtype=np.float64)
+    for _ in range(rounds):
+        aa, bb, rr = a[keep], b[keep], r[keep]
+        A = np.array([[bb @ bb, -(aa @ bb)], [-(aa @ bb), aa @ aa]])
+        if np.linalg.cond(A) > 1e8:
+            return None
+        c = np.linalg.solve(A, np.array([bb @ rr, -(aa @ rr)]))
+        d = np.abs(b * c[0] - a * c[1] - r) / norm
+        keep = d <= max(2.0, 2.5 * float(np.median(d)))
+    return c
+
+
 def ring_crossings(smooth: np.ndarray, binary: np.ndarray, n_rings: int,
                    p: CreaseParams, contours: tuple | None = None) -> Crossings | None:
     """Sub-pixel stripe crossings along radial rays. Rays crossing exactly `n_rings`
@@ -181,15 +229,38 @@ def ring_crossings(smooth: np.ndarray, binary: np.ndarray, n_rings: int,
     angle) from the complete rays. `contours`: see `ring_centre`."""
     rect = cv2.boundingRect(binary)
     centre = ring_centre(binary, contours, rect)
-    if centre is None:
-        # no hole holds the stripes' centroid (a line through the middle splits the
-        # innermost ring and joins its halves to the next rings): the centroid itself is
-        # inside the innermost ring for any line that leaves rays on both sides complete
-        bx, by, bw, bh = rect
-        m0 = cv2.moments(binary[by:by + bh, bx:bx + bw])
-        if m0["m00"] <= 0:
-            return None
-        centre = np.array([bx + m0["m10"] / m0["m00"], by + m0["m01"] / m0["m00"]])
+    if centre is not None:
+        return _crossings_from(smooth, rect, centre, n_rings, p)
+    # no hole holds the stripes' centroid. Either a line through the middle splits the
+    # innermost ring and joins its halves to the next rings (the centroid itself is then
+    # inside the innermost ring for any line that leaves rays on both sides complete), or
+    # no ring is closed and the centroid has moved off the middle (a dark patch over one
+    # side, the image border cutting the pattern): the rings' edge centre
+    # (`gradient_centre`) is then right. The one whose rays read all rings more often wins
+    # (the centroid on a tie).
+    bx, by, bw, bh = rect
+    m0 = cv2.moments(binary[by:by + bh, bx:bx + bw])
+    if m0["m00"] <= 0:
+        return None
+    centre = np.array([bx + m0["m10"] / m0["m00"], by + m0["m01"] / m0["m00"]])
+    best = _crossings_from(smooth, rect, centre, n_rings, p)
+    edge = gradient_centre(smooth, binary, centre, rect)
+    if edge is not None and np.hypot(*(edge - centre)) > 1.0:
+        other = _crossings_from(smooth, rect, edge, n_rings, p)
+        if other is not None and (best is None or _complete_rays(other, n_rings) >
+                                  _complete_rays(best, n_rings)):
+            best = other
+    return best
+
+
+def _complete_rays(cr: Crossings, n_rings: int) -> int:
+    """How many rays of `cr` read every ring (exactly `n_rings` crossings)."""
+    return int(np.count_nonzero(cr.count == n_rings)) // n_rings
+
+
+def _crossings_from(smooth: np.ndarray, rect: tuple[int, int, int, int], centre: np.ndarray,
+                    n_rings: int, p: CreaseParams) -> Crossings | None:
+    """`ring_crossings` from a given centre (`rect`: the stripes' bounding box)."""
     h, w = smooth.shape
     phi, cos_phi, sin_phi, cos_r, sin_r = _ray_tables(p.n_rays, p.ray_step_px,
                                                       p.max_radius_px)
@@ -348,7 +419,11 @@ def fit_surface(X: np.ndarray, g: np.ndarray, ring: np.ndarray, ray: np.ndarray,
     w = 1.0 / (g * g)                               # fit weights (pixel units)
     nn, cc = rk.fit_plane_w(X, w)
     if np.count_nonzero(rk.within(X, nn, cc, p.plane_tol_px * g)) / n >= p.flat_fraction:
-        return stop("flat (least squares)")          # one plane explains it
+        fit, note = _cap_crease(X, g, w, nn, cc, ray, ring, uv, K, p)
+        if fit is not None:
+            return stop(note) or fit
+        stop("flat (least squares)")                 # one plane explains it
+        return stop(note) if note else None
     rng = _seeded_rng(p.seed)
     inl_a = ransac_plane(X, g, p.plane_tol_px, p.ransac_iters, rng, w=w)
     na = np.count_nonzero(inl_a)
@@ -375,11 +450,61 @@ def fit_surface(X: np.ndarray, g: np.ndarray, ring: np.ndarray, ray: np.ndarray,
         delta, support = rk.parallel_offset(Xe, ge, pa[0], pa[1], float(p.plane_tol_px),
                                             float(p.min_step_m))
         if support < p.min_side_points:
-            return stop("no parallel plane")
-        stop(f"parallel plane {delta * 1e3:.2f} mm ({support} points)")
-        fit = _two_plane_fit(pa, (pa[0], pa[1] + float(delta)), Xe, ge, Le, ray, uv, K, p,
-                             stop, trace)
+            stop("no parallel plane")
+        else:
+            stop(f"parallel plane {delta * 1e3:.2f} mm ({support} points)")
+            fit = _two_plane_fit(pa, (pa[0], pa[1] + float(delta)), Xe, ge, Le, ray, uv, K,
+                                 p, stop, trace)
     return fit
+
+
+_CAP_DIRECTIONS, _CAP_BINS = 24, 64
+
+
+def _cap_crease(X, g, w, nn, cc, ray, ring, uv, K, p: CreaseParams
+                ) -> tuple[SurfaceFit | None, str]:
+    """A crease whose far side is a small cap of the crossings offset from the one-plane fit
+    by less than the plane tolerance (a shallow crease near the pattern's edge, seen from
+    far): the flat test holds, but the cap's residuals share one sign. The cap beyond some
+    image line with the most significant mean residual (`ring_kernels.residual_cap`: z ≥
+    `cap_z`, its mean ≥ `cap_offset_sigma` × the residual RMS and ≤ 2 × the plane tolerance
+    (a step's far side sits whole pixels off), 12 points or 1.5 % up to `cap_max_fraction`
+    of the crossings) gives plane B, the rest plane A; if
+    they differ by ≥ `min_angle_deg` and their intersection separates the two sets, the
+    crease is that line refitted by sides (`_side_refine`) if each side holds ≥ 2 rings.
+    None otherwise: the frame stays flat. Also returns what was tried, for the trace (""
+    if no cap was significant). On flats of the family the best cap scores z ≤ 6 (means
+    ≤ 0.13 px; speckle and patches correlate the residuals); the far sides of the creases
+    that were called flat 9–28."""
+    n = len(X)
+    kmax = int(p.cap_max_fraction * n)
+    kmin = max(p.min_side_points, int(np.ceil(p.min_side_fraction * n)))
+    if p.cap_z <= 0 or kmax < kmin:
+        return None, ""
+    z, mean, sig, t, side, cut = rk.residual_cap(X, g, nn, float(cc), np.ascontiguousarray(uv),
+                                                float(p.plane_tol_px), _CAP_DIRECTIONS,
+                                                _CAP_BINS, kmin, kmax)
+    if z < p.cap_z or not p.cap_offset_sigma * sig <= abs(mean) <= 2.0 * p.plane_tol_px:
+        return None, ""
+    th = np.pi * t / _CAP_DIRECTIONS
+    cap = side * ((uv - uv.mean(axis=0)) @ np.array([np.cos(th), np.sin(th)]) - cut) > 0
+    note = f"residual cap z {z:.1f}, mean {mean:.2f} px ({np.count_nonzero(cap)} points)"
+    if np.count_nonzero(~cap) < p.min_side_points:
+        return None, note
+    pa, pb = _fit_plane_w(X[~cap], w[~cap]), _fit_plane_w(X[cap], w[cap])
+    ang = float(np.degrees(np.arccos(min(1.0, abs(float(pa[0] @ pb[0]))))))
+    if ang < p.min_angle_deg:
+        return None, note + f": planes {ang:.1f}° apart"
+    sub: list[str] = []
+    fit = _crease_line(pa, pb, X, cap.astype(np.int64), ray, ring, uv, K, p, ang, sub)
+    if fit is not None:
+        fit = _side_refine(fit, X, g, ray, ring, uv, K, p, sub)
+        if min(len(np.unique(ring[fit.labels == k])) for k in (0, 1)) < p.min_rings:
+            fit = None
+            sub.append("rings per plane")
+    if sub:
+        note += ": " + ", ".join(sub)
+    return fit, note
 
 
 def _two_plane_fit(pa, pb, Xa, ga, La, ray, uv, K, p: CreaseParams, stop, trace
@@ -407,9 +532,72 @@ def _two_plane_fit(pa, pb, Xa, ga, La, ray, uv, K, p: CreaseParams, stop, trace
     fit = None
     if ang >= p.min_angle_deg:
         fit = _crease_line(pa, pb, P3, labels, ray, lab_ring, uv, K, p, ang, trace)
+        idx = np.arange(n)
+        g_sel = np.where(a, ga[idx, ka], ga[idx, kb])      # g of each point's chosen reading
+        if fit is not None and min(n_a, n_b) < p.side_refit_fraction * n:
+            fit = _side_refine(fit, P3, g_sel, ray, lab_ring, uv, K, p, trace)
+        elif fit is None:
+            # the intersection does not separate the points as the assignment labelled
+            # them (near-side points taken by a small far side): refitted by its sides, it
+            # may (`_side_refine`: accepted only if it then separates them)
+            first = _crease_projection(pa, pb, P3, labels, K)
+            if first is not None:
+                got = _side_refine(first, P3, g_sel, ray, lab_ring, uv, K, p, trace)
+                fit = None if got is first else got
     if fit is None:
         fit = _step_line(pa, pb, P3, labels, ray, lab_ring, uv, K, p, ang, trace)
     return fit
+
+
+def _crease_projection(pa, pb, P3, labels, K) -> SurfaceFit | None:
+    """The planes' intersection as a crease fit whose image segment is just two points of
+    the projected line (for `_side_refine` to start from when it does not separate the
+    points); None if it is not in front of the camera."""
+    na, nb = np.asarray(pa[0], dtype=np.float64), np.asarray(pb[0], dtype=np.float64)
+    u = np.cross(na, nb)
+    u /= np.linalg.norm(u)
+    m = P3[labels >= 0].mean(axis=0)
+    x0 = np.linalg.solve(np.array([na, nb, u]), np.array([pa[1], pb[1], u @ m]))
+    xa, xb = x0 - 0.01 * u, x0 + 0.01 * u
+    if min(x0[2], xa[2], xb[2]) <= 0:
+        return None
+    qa, qb = (K @ xa)[:2] / xa[2], (K @ xb)[:2] / xb[2]
+    ang = float(np.degrees(np.arccos(min(1.0, abs(float(na @ nb))))))
+    return SurfaceFit("crease", (pa, pb), labels, x0, u, qa, qb, 0.0, ang)
+
+
+def _side_refine(fit: SurfaceFit, P3, g, ray, ring, uv, K, p: CreaseParams, trace,
+                 rounds: int = 3) -> SurfaceFit:
+    """The crease line moved to where the planes fitted to each *side* of it meet (`rounds`
+    times; points `P3` with their chosen readings, depth sensitivity `g`). The two-plane
+    assignment gives each point to the nearer plane, and near the line both fit: there the
+    far side's plane, often a strip of a few hundred points or fewer, takes points of the
+    near side, which pull it towards the near plane and tilt it about the strip's long
+    axis (2–5 px at the line's far end where the rays were dropped for their depth
+    sensitivity). Sides of the line are what a crease's two faces are. A line that moves
+    by more than 2 × `clip_px` is not taken (the first one stays)."""
+    d0 = fit.p2 - fit.p1
+    ln = float(np.hypot(*d0))
+    if ln <= 0.0:
+        return fit
+    d0 = d0 / ln
+    done, na, ca, nb, cb, labels = rk.side_planes(
+        np.ascontiguousarray(uv), np.ascontiguousarray(P3), 1.0 / (g * g),
+        np.ascontiguousarray(fit.labels), np.asarray(fit.p1, dtype=np.float64), d0,
+        np.asarray(K, dtype=np.float64), rounds, p.min_side_points,
+        float(np.cos(np.deg2rad(p.min_angle_deg))))
+    if done == 0:
+        return fit
+    pa, pb = (na, float(ca)), (nb, float(cb))
+    ang = float(np.degrees(np.arccos(min(1.0, abs(float(na @ nb))))))
+    best = _crease_line(pa, pb, P3, labels, ray, ring, uv, K, p, ang, None)
+    if best is None:
+        return fit
+    n0 = np.array([-d0[1], d0[0]])
+    shift = max(abs(float((best.p1 - fit.p1) @ n0)), abs(float((best.p2 - fit.p1) @ n0)))
+    if trace is not None:
+        trace.append(f"crease: side refit moved {shift:.1f} px")
+    return fit if shift > 2 * p.clip_px else best
 
 
 def _separated(side: np.ndarray, labels: np.ndarray, p: CreaseParams) -> bool:
