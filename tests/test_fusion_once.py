@@ -29,7 +29,7 @@ def test_a_step_and_the_edge_of_its_shadow_are_one_detection(tmp_path):
     s = CellRun(loaded, progress=False).run()
     assert s["status"] == "ok", s["reason"]
     (truth,) = s["ground_truth"]
-    fused = [d for d in s["detections"]]
+    fused = s["detections"]
     assert len(fused) == 1, fused
     assert abs(fused[0]["position_m"][0] - truth["position_m"][0]) < 0.003
     # the second alarm is still there, force-only, past the step on the lower side
