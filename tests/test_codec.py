@@ -453,3 +453,32 @@ def test_the_fast_glr_path_matches_the_generic_cdr_writer_and_reader() -> None:
         decode(GlrSample, encode(m)[:-3])
     with pytest.raises(CodecError, match="trailing"):
         decode(GlrSample, encode(m) + bytes(8))
+
+
+def test_decode_checked_names_every_non_finite_field_and_nothing_else() -> None:
+    """The bus's one-pass decode + finiteness check: the same message as `decode`, NaN and
+    ±Inf found in whichever field holds them, and huge finite values (whose sum overflows
+    to inf) not taken for Inf."""
+    big = np.finfo(np.float64).max
+    cases = [
+        (Wrench, [0.0, 0.0, 10.0, 0.0, 0.0, 0.0], []),
+        (Wrench, [0.0, float("nan"), 10.0, 0.0, 0.0, 0.0], ["force"]),
+        (Wrench, [0.0, 0.0, 10.0, 0.0, 0.0, float("-inf")], ["torque"]),
+        (Wrench, [float("inf"), 0.0, 0.0, float("nan"), 0.0, 0.0], ["force", "torque"]),
+        (Wrench, [big, big, big, big, 0.0, 0.0], []),
+        (Twist, [0.0, 0.0, 0.0, 0.0, float("inf"), float("-inf")], ["angular"]),
+        (Pose, [big, -big, big, 0.0, 0.0, 0.0, 1.0], []),
+        (Pose, [0.0, 0.0, 0.0, 0.0, 0.0, float("nan"), 1.0], ["orientation"]),
+    ]
+    for cls, v, bad in cases:
+        payload = encode(cls(np.array(v[:3]), np.array(v[3:]), Header(2.5, 0, "tool")))
+        msg, found = codec.decode_checked(cls, payload)
+        assert found == bad, (cls.__name__, v)
+        assert found == codec.nonfinite_fields(msg)
+        _assert_same(msg, decode(cls, payload))
+        for name in msg.__slots__[:2]:
+            arr = getattr(msg, name)
+            assert arr.dtype == np.float64 and arr.flags.writeable
+    # a type without a fast reader goes through the generic one
+    js = JointState(["j1"], np.array([np.nan]), np.array([0.0]), np.array([0.0]), Header(1.0))
+    assert codec.decode_checked(JointState, encode(js))[1] == ["position"]

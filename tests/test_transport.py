@@ -170,6 +170,27 @@ def test_malformed_payload_is_counted_dropped_and_does_not_stop_delivery(bus: Bu
     assert len(warnings) == 1  # logged once per key, then only counted
 
 
+def test_non_finite_device_values_are_dropped_and_counted(bus: Bus, caplog) -> None:
+    """A wrench with NaN or Inf (a sensor fault, a bad driver) never reaches a node: it is
+    counted as `non_finite` and named once in the log; finite ones around it arrive."""
+    got: list[Wrench] = []
+    bus.subscribe("vfd/t/ft/wrench", Wrench, got.append)
+    pub = bus.publisher("vfd/t/ft/wrench", Wrench)
+    h = lambda i: Header(10.0 + i * 1e-3, i, "ft_sensor")  # noqa: E731
+    pub.put(_wrench(1))
+    pub.put(Wrench(np.array([0.0, np.nan, 1.0]), np.zeros(3), h(2)))
+    pub.put(Wrench(np.zeros(3), np.array([0.0, 0.0, -np.inf]), h(3)))
+    big = np.full(3, np.finfo(np.float64).max)  # finite, though their sum overflows
+    pub.put(Wrench(big, big, h(4)))
+    pub.put(_wrench(5))
+    assert bus.wait_delivered(5.0)
+    assert [m.header.seq for m in got] == [1, 4, 5]
+    st = bus.stats()["vfd/t/ft/wrench"]
+    assert (st.received, st.non_finite) == (3, 2)
+    msgs = [r.getMessage() for r in caplog.records if "non_finite" in r.getMessage()]
+    assert len(msgs) == 1 and "NaN/Inf in force" in msgs[0]
+
+
 def test_callback_exceptions_are_counted_not_raised(bus: Bus) -> None:
     seen: list[int] = []
 

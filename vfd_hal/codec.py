@@ -518,10 +518,26 @@ class _Reader:
 
 _CLASS_OF: dict[Any, type] = {}  # type name or class → class, filled below (hot path)
 
-_FAST_DECODERS: dict[type, tuple[int, Callable[[Header, tuple], Any]]] = {
-    Wrench: (6, lambda h, v: Wrench(np.array(v[:3]), np.array(v[3:]), h)),
-    Twist: (6, lambda h, v: Twist(np.array(v[:3]), np.array(v[3:]), h)),
-    Pose: (7, lambda h, v: Pose(np.array(v[:3]), np.array(v[3:]), h)),
+def _trusted(cls: type, names: tuple[str, str], cut: int) -> Callable[[Header, list], Any]:
+    """A builder of `cls` from a header and its unpacked floats that skips the dataclass's
+    shape checks: the layout fixed the lengths, and np.array of floats is float64 already
+    (on the 1 kHz path the checks cost as much as the unpack)."""
+    a, b = names
+
+    def build(h: Header, v: list) -> Any:
+        m = object.__new__(cls)
+        setattr(m, a, np.array(v[:cut]))
+        setattr(m, b, np.array(v[cut:]))
+        m.header = h
+        return m
+
+    return build
+
+
+_FAST_DECODERS: dict[type, tuple[int, Callable[[Header, list], Any]]] = {
+    Wrench: (6, _trusted(Wrench, ("force", "torque"), 3)),
+    Twist: (6, _trusted(Twist, ("linear", "angular"), 3)),
+    Pose: (7, _trusted(Pose, ("position", "orientation"), 3)),
 }
 
 
@@ -736,6 +752,23 @@ def encode(msg: Any) -> bytes:
         raise
     except (struct.error, ValueError, TypeError, IndexError, AttributeError) as exc:
         raise CodecError(f"cannot encode {type(msg).__name__}: {exc}") from exc
+
+
+def decode_checked(msg_type: type | str,
+                   payload: bytes | bytearray | memoryview) -> tuple[Any, list[str]]:
+    """`decode(msg_type, payload)` and `nonfinite_fields` of the result, in one pass where
+    the fast readers apply: every float of a Wrench, Twist or Pose must be finite, and their
+    sum is finite exactly when each term is (but for an overflow, which the exact check
+    then clears)."""
+    cls = _CLASS_OF.get(msg_type) or message_class(msg_type)
+    fast = _FAST_DECODERS.get(cls)
+    if fast is not None:
+        got = _dec_stamped(payload, fast[0])
+        if got is not None:
+            msg = fast[1](*got)
+            return msg, ([] if math.isfinite(sum(got[1])) else nonfinite_fields(msg))
+    msg = decode(cls, payload)
+    return msg, nonfinite_fields(msg)
 
 
 def decode(msg_type: type | str, payload: bytes | bytearray | memoryview) -> Any:

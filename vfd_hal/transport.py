@@ -417,11 +417,10 @@ class _Fanout:
             if "payload" not in cache:
                 cache["payload"] = sample.payload.to_bytes()
             try:
-                msg = codec.decode(name, cache["payload"])
+                msg, bad = codec.decode_checked(name, cache["payload"])
             except codec.CodecError as exc:
                 out = ("malformed", str(exc))
             else:
-                bad = codec.nonfinite_fields(msg)
                 out = ("non_finite", f"NaN/Inf in {', '.join(bad)}") if bad else msg
         cache[name] = out
         return out
