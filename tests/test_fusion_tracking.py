@@ -266,3 +266,31 @@ def test_line_map_needs_support_and_crossing_lines():
     lm.new_frame()
     assert lm.add(H, *across) and lm.best().s_m == pytest.approx(0.05, abs=1e-3)
     assert lm.best().support == 3
+
+
+def test_line_map_votes_count_frames_not_lines_across_the_angle_wrap():
+    """The consensus kernel against a plain-Python count on random detection sets: a
+    detection's votes are the frames with a line within the along / angle tolerances of it,
+    angles compared modulo 180° (a line at 89° is 2° from one at −89°), and several lines
+    of one frame count once."""
+    from vfd_hal.fusion.tracking import _votes
+
+    rng = np.random.default_rng(17)
+    for _ in range(40):
+        n = int(rng.integers(1, 300))
+        f = np.sort(rng.integers(0, n // 2 + 1, n))  # frames in order, several lines each
+        s = rng.choice([0.02, 0.021, 0.05], n) + rng.normal(0, 0.002, n)
+        a = rng.choice([-89.0, 89.0, 30.0], n) + rng.normal(0, 3.0, n)
+        tol_s, tol_a = 0.002, 6.0
+        want = []
+        for i in range(n):
+            frames = {int(f[j]) for j in range(n)
+                      if abs(s[i] - s[j]) <= tol_s
+                      and abs(((a[i] - a[j]) + 90.0) % 180.0 - 90.0) <= tol_a}
+            want.append(len(frames))
+        np.testing.assert_array_equal(_votes(s, a, f, tol_s, tol_a), want)
+    # by hand: 89° and −89° are 2° apart; frame 0's two lines vote once
+    s = np.array([0.0, 0.0005, 0.001, 0.0])
+    a = np.array([89.0, -89.0, 88.0, 10.0])
+    f = np.array([0, 0, 1, 2])
+    assert _votes(s, a, f, 0.002, 6.0).tolist() == [2, 2, 2, 1]

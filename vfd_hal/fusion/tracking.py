@@ -56,6 +56,7 @@ from vfd_hal.control.interaction import (
     normalised_to_pixels,
     pixels_to_normalised,
 )
+from vfd_hal.jit import jit
 
 Line = tuple[np.ndarray, np.ndarray]
 
@@ -315,6 +316,31 @@ class PlaneLine:
     support: int
 
 
+@jit
+def _votes(s: np.ndarray, a: np.ndarray, f: np.ndarray, along_tol: float,
+           angle_tol: float) -> np.ndarray:
+    """For each detection, the frames that saw a line near it: within `along_tol` along the
+    path and `angle_tol` in direction (several lines of one frame vote once). Detections
+    are kept in frame order (`f` non-decreasing), so a frame is one run of j. Compiled: the
+    n × n comparison was a millisecond per new frame in numpy at n = 300."""
+    n = s.size
+    votes = np.zeros(n, np.int64)
+    for i in range(n):
+        last = -1
+        for j in range(n):
+            if f[j] == last or abs(s[i] - s[j]) > along_tol:
+                continue
+            if abs((a[i] - a[j] + 90.0) % 180.0 - 90.0) <= angle_tol:
+                votes[i] += 1
+                last = f[j]
+    return votes
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) the consensus kernel on a tiny input."""
+    _votes(np.zeros(2), np.zeros(2), np.zeros(2, np.int64), 1.0, 1.0)
+
+
 class LineMap:
     """The laser's discontinuity lines, pooled where they lie: on the work surface.
 
@@ -347,6 +373,7 @@ class LineMap:
         self.frames = 0  # `new_frame` calls: detections of one frame vote once
         self._best: PlaneLine | None = None
         self._dirty = False
+        warm_up()  # the consensus kernel compiled (or loaded) now, not on a frame
 
     def homography(self, s_px) -> np.ndarray | None:
         """H: image px → world x, y (m) from the four marks (None if degenerate)."""
@@ -411,16 +438,12 @@ class LineMap:
         s, a, f = s[keep], a[keep], f[keep]
         if len(s) < c.min_support:
             return None
-        da = np.abs((a[:, None] - a[None, :] + 90.0) % 180.0 - 90.0)
-        near = (np.abs(s[:, None] - s[None, :]) <= c.along_tol_m) & (da <= c.angle_tol_deg)
-        # votes: the frames that saw a line there (several lines of one frame vote once);
-        # detections are kept in frame order, so a frame is one run of columns
-        starts = np.flatnonzero(np.r_[True, f[1:] != f[:-1]])
-        votes = np.logical_or.reduceat(near, starts, axis=1).sum(axis=1)
+        votes = _votes(s, a, f, c.along_tol_m, c.angle_tol_deg)
         i = int(np.argmax(votes))
         if votes[i] < c.min_support:
             return None
-        members = near[i]
+        members = (np.abs(s - s[i]) <= c.along_tol_m) & (
+            np.abs((a[i] - a + 90.0) % 180.0 - 90.0) <= c.angle_tol_deg)
         s0 = float(np.median(s[members]))
         a0 = float(a[i] + np.median((a[members] - a[i] + 90.0) % 180.0 - 90.0))
         r = math.radians(a0)
