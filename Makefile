@@ -13,9 +13,9 @@ $(BIN)/python:
 $(STAMP): $(BIN)/python pyproject.toml plugins/robotous_rft/pyproject.toml
 	$(BIN)/pip install -q -e ".[dev]"
 	$(BIN)/pip install -q -e plugins/robotous_rft
-	# compile the numba kernels (the light path's, the line map's) into their on-disk cache
-	# once, here, so that no test or node process pays the ~20 s JIT
-	$(BIN)/python -c "import vfd_hal.fusion.ring_kernels as r, vfd_hal.fusion.tracking as t; r.warm_up(); t.warm_up()"
+	# compile the numba kernels (the light path's, the line map's, the arm's DLS) into their
+	# on-disk cache once, here, so that no test or node process pays the ~20 s JIT
+	$(BIN)/python -c "from vfd_hal.jit import warm_up_all; warm_up_all()"
 	touch $(STAMP)
 
 run: $(STAMP)

@@ -14,3 +14,13 @@ def jit(fn=None, **opts):
         return njit(cache=True, nogil=True, **opts)(fn)
     except RuntimeError:
         return njit(cache=False, nogil=True, **opts)(fn)
+
+
+def warm_up_all() -> None:
+    """Compile (or load from the cache) every kernel of the core: `make`'s install step runs
+    it once so that no test or node process pays the JIT."""
+    from vfd_hal import kinematics
+    from vfd_hal.fusion import ring_kernels, tracking
+
+    for module in (ring_kernels, tracking, kinematics):
+        module.warm_up()

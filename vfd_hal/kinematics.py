@@ -1,4 +1,4 @@
-"""Generic serial-chain kinematics (pure numpy).
+"""Generic serial-chain kinematics (numpy; the DLS solve compiled by numba).
 
 A chain is a list of revolute joints in URDF semantics: joint i's frame is its parent's frame
 times a fixed `origin` transform times a rotation of `q[i]` about the joint's `axis` (in the
@@ -25,7 +25,64 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from vfd_hal.jit import jit
+
 _AXES = {(1.0, 0.0, 0.0): 0, (0.0, 1.0, 0.0): 1, (0.0, 0.0, 1.0): 2}
+
+
+@jit
+def _dls(J: np.ndarray, v: np.ndarray, w: np.ndarray, lam2: float, rest: np.ndarray,
+         use_rest: bool) -> np.ndarray:
+    """Weighted damped least squares: w·(Jw)ᵀ(Jw·Jwᵀ + λ²I)⁻¹v with Jw = J·diag(w), plus the
+    posture task `rest` projected onto the null space of Jw."""
+    Jw = J * w
+    A = Jw @ Jw.T + lam2 * np.eye(J.shape[0])
+    qd = w * (Jw.T @ np.linalg.solve(A, v))
+    if use_rest:
+        Jp = Jw.T @ np.linalg.solve(A, Jw)
+        rw = rest * w
+        qd = qd + w * (rw - Jp @ rw)
+    return qd
+
+
+@jit
+def _limited_dls(J: np.ndarray, v: np.ndarray, lam2: float, q: np.ndarray,
+                 lower: np.ndarray, upper: np.ndarray, limits: np.ndarray,
+                 limit_margin: float, dt: float, rest: np.ndarray,
+                 use_rest: bool) -> np.ndarray:
+    """`SerialChain.twist_to_joint_velocity`'s two safety layers around `_dls` (compiled: in
+    numpy its dozen 7-element operations cost 60 µs at the arm's 500 Hz)."""
+    n = q.size
+    w = np.ones(n)
+    qd = _dls(J, v, w, lam2, rest, use_rest)
+    room_up = upper - q
+    room_lo = q - lower
+    slowed = False
+    for i in range(n):  # joints moving toward a limit inside the margin are weighted down
+        toward = room_up[i] if qd[i] > 0 else room_lo[i]
+        w[i] = min(max(toward / limit_margin, 0.0), 1.0)
+        slowed = slowed or w[i] < 1.0
+    if slowed:
+        qd = _dls(J, v, w, lam2, rest, use_rest)
+    ratio = 0.0
+    for i in range(n):
+        # hard guarantee: never command motion further past a limit
+        if (qd[i] > 0 and room_up[i] <= 0) or (qd[i] < 0 and room_lo[i] <= 0):
+            qd[i] = 0.0
+        # no joint past its speed limit, nor across its position limit within one horizon
+        ratio = max(ratio, abs(qd[i]) / limits[i])
+        room = max(room_up[i] if qd[i] > 0 else room_lo[i], 0.0)
+        if room > 0:
+            ratio = max(ratio, abs(qd[i]) * dt / room)
+    if ratio > 1.0:  # uniform scaling keeps the twist's direction
+        qd = qd / ratio
+    return qd
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) the DLS kernels on a tiny input."""
+    z = np.zeros(2)
+    _limited_dls(np.eye(6, 2), np.zeros(6), 1e-6, z, z - 1, z + 1, z + 1, 0.1, 0.01, z, True)
 
 
 @dataclass(frozen=True)
@@ -280,39 +337,11 @@ class SerialChain:
         limits = self.qdot_max if qdot_limits is None else np.asarray(qdot_limits, dtype=float)
         if limits.shape != (self.n,) or np.any(limits <= 0):
             raise ValueError(f"qdot_limits must be {self.n} positive numbers, got {limits!r}")
-        J = self.jacobian(q)
-        lam2 = damping * damping
-        rest = None if q_rest is None or null_gain <= 0 else null_gain * (
-            self._check_q(q_rest) - q)
-
-        def solve(w: np.ndarray) -> np.ndarray:
-            Jw = J * w
-            A = Jw @ Jw.T + lam2 * np.eye(6)
-            qd = w * (Jw.T @ np.linalg.solve(A, v))
-            if rest is not None:  # null-space projection of the posture task
-                Jp = Jw.T @ np.linalg.solve(A, Jw)
-                qd = qd + w * (rest * w - Jp @ (rest * w))
-            return qd
-
-        w = np.ones(self.n)
-        qd = solve(w)
-        room_up = self.upper - q
-        room_lo = q - self.lower
-        toward = np.where(qd > 0, room_up, room_lo)
-        w = np.clip(toward / limit_margin, 0.0, 1.0)
-        if np.any(w < 1.0):
-            qd = solve(w)
-        # hard guarantee: never command motion further past a limit
-        qd = np.where((qd > 0) & (room_up <= 0), 0.0, qd)
-        qd = np.where((qd < 0) & (room_lo <= 0), 0.0, qd)
-        # no joint may cross its limit within one horizon (uniform scaling keeps direction)
-        step = np.abs(qd) * dt
-        room = np.maximum(np.where(qd > 0, room_up, room_lo), 0.0)
-        ratio = max(float(np.max(np.abs(qd) / limits)),
-                    float(np.max(np.divide(step, room, out=np.zeros(self.n), where=room > 0))))
-        if ratio > 1.0:
-            qd = qd / ratio
-        return qd
+        J = np.ascontiguousarray(self.jacobian(q))  # one compiled signature: C-order
+        use_rest = q_rest is not None and null_gain > 0
+        rest = null_gain * (self._check_q(q_rest) - q) if use_rest else np.zeros(self.n)
+        return _limited_dls(J, v, damping * damping, q, self.lower, self.upper, limits,
+                            float(limit_margin), float(dt), rest, use_rest)
 
     def solve_ik(self, T_target: np.ndarray, q0, iterations: int = 200, tol: float = 1e-10,
                  damping: float = 1e-4) -> np.ndarray:

@@ -50,6 +50,7 @@ from vfd_hal.device import Arm, Params
 from vfd_hal.emulation import EmulatorParams, moved_to_emulator
 from vfd_hal.errors import DeviceFault, DeviceTimeout
 from vfd_hal.kinematics import matrix_to_quaternion
+from vfd_hal.kinematics import warm_up as kinematics_warm_up
 from vfd_hal.types import ArmState, Header, JointState, Pose, Twist
 
 BASE_FRAMES = ("", "base", "base_link", "pa10_base")
@@ -246,6 +247,8 @@ class PA10Arm(Arm):
                 self.emulator = PA10Emulator(q0=q0, watchdog_s=emu.watchdog_s).start()
             self.context.shared["pa10.joints"] = self._joints_now
             link = self.emulator.url
+        # the DLS kernel loaded now, not in the first write() while the sender holds the arm
+        kinematics_warm_up()
         # a failure from here on is undone by the base class (_on_close tears down)
         self._link = open_link(link, allow_remote=self.params.allow_remote,
                                controller_id=self.params.controller_id,
