@@ -22,7 +22,10 @@ detector:
   # creases are found by triangulating the rings (the laser's mount comes from pa10_model);
   # the two innermost rings (< 30 px across) are too small to tell a jog from noise
   light: {laser_side: [0.0, 1.0], crease_check_breaks: true, min_ring_extent_px: 30}
-  gate: {distance_px: 8}
+  # on a pooled laser line (p_c within 8 px of it) a GLR above 0.5 U (250) is a detection:
+  # gentle creases ridden slowly in noise (15 deg at 5 mm/s, sigma 0.44 N) peak at 250-450
+  # there, where the run's quiet stretches stay under 130
+  gate: {distance_px: 8, zone_threshold_fraction: 0.5}
 controller:
   rate_hz: 100
   # F_d: the task's contact force; out of contact (a deep step down, a steep convex crease)

@@ -37,3 +37,39 @@ def test_a_step_and_the_edge_of_its_shadow_are_one_detection(tmp_path):
     assert late and np.all([a["t_s"] < s["duration_s"] for a in late])
     e = s["evaluation"]["fused"]
     assert (e["tp"], e["fp"], e["fn"]) == (1, 0, 0)
+
+
+def test_a_gentle_crease_is_detected_by_the_zone_threshold_on_its_pooled_line(tmp_path):
+    """The gate's zone threshold (gate.zone_threshold_fraction): scenario 31 of the
+    randomised suite's seed 4711 in PyBullet, an −11.5° crease ridden at 5.8 mm/s with
+    σ = 0.33 N, peaks at GLR ≈ 430 where the tool crosses the laser's pooled line — under
+    U = 500, over the sim config's zone threshold 0.5 U — while the run's quiet stretch
+    stays under 60. With the paper's single threshold it is missed; with the zone's, it is
+    one detection at the line."""
+    import pytest
+
+    from vfd_hal.fusion.gate import GateConfig
+
+    loaded = load_config(CONFIGS / "sim.yaml")
+    assert loaded.model.detector.gate.zone_threshold_fraction == 0.5
+    K, w, h = cell_camera(loaded)
+    doc = draw_scenario(4711, 31, K, w, h, loaded.geometry.T_tool_camera())
+    assert doc["surface"]["discontinuity"]["kind"] == "crease"
+    assert doc["surface"]["discontinuity"]["angle_deg"] == pytest.approx(-11.51, abs=0.01)
+    path = tmp_path / "random4711_031.yaml"
+    path.write_text(scenario_text(doc, 4711, 31))
+    loaded.scenario_path = path
+    outcomes = {}
+    for fraction in (1.0, 0.5):
+        loaded.model.detector.gate = GateConfig(distance_px=8,
+                                                 zone_threshold_fraction=fraction)
+        s = CellRun(loaded, progress=False).run()
+        assert s["status"] == "ok", s["reason"]
+        e = s["evaluation"]["fused"]
+        outcomes[fraction] = (e["tp"], e["fp"], e["fn"])
+        if fraction == 0.5:
+            (truth,) = s["ground_truth"]
+            (fused,) = s["detections"]
+            assert abs(fused["position_m"][0] - truth["position_m"][0]) < 0.003
+            assert fused["glr"] < loaded.model.detector.force.threshold
+    assert outcomes == {1.0: (0, 0, 1), 0.5: (1, 0, 0)}

@@ -489,8 +489,11 @@ class DetectorNode(Node, PlannerMixin):
         if not decision.force_only_alarm:
             # The paper's zone rule (§V): the GLR test counts where p_c meets the line. A GLR
             # that stays above U (friction on a patch at the line, a busy lateral axis) makes
-            # no new alarm there, and is a detection all the same.
-            if (decision.near_line and g.glr > self.force.config.threshold
+            # no new alarm there, and is a detection all the same; so is one above the zone's
+            # own threshold (gate.zone_threshold_fraction × U): the paper runs the GLR only
+            # there, while here U also sets the force-only alarms everywhere else.
+            zone_u = self.force.config.threshold * self.gate.config.zone_threshold_fraction
+            if (decision.near_line and g.glr > zone_u
                     and not self._line_confirmed and self.plane_line is not None):
                 self._confirm_line()
                 self._fused(t, t_jump, (g.glr, np.atleast_1d(g.jump_vector),
