@@ -2,11 +2,12 @@
 # against device emulators that start with the run (`emulator: {...}`), one process per node
 # under the supervisor (clock: wall). The PA-10 emulator runs in a process of its own with
 # the controller's real 10 ms watchdog and 2 ms cycle and integrates the commanded joint
-# speeds; the ATI Net CAN emulator (python-can virtual bus, in the F/T node's process)
-# serves at 1 kHz the contact wrench that the mock scenario computes for the emulated arm's
-# pose; the laser's TTL line is emulated. The camera stays the mock renderer (a GenTL
-# simulator cannot show this scene), in its own process, fed with the arm's joints and the
-# laser's state over the bus.
+# speeds; the ATI Net CAN emulator also runs in a process of its own, reached over a
+# loopback socketcand link (python-can's `socketcand` interface), and serves at 1 kHz the
+# contact wrench that the mock scenario computes, in the F/T node's process, for the
+# emulated arm's pose (handed over through shared memory); the laser's TTL line is
+# emulated. The camera stays the mock renderer (a GenTL simulator cannot show this scene),
+# in its own process, fed with the arm's joints and the laser's state over the bus.
 cell: hil
 clock: wall
 seed: 1
@@ -25,9 +26,10 @@ devices:
     backend: ati-netcan
     rate_hz: 1000
     timeout_ms: 250
-    # the emulator is a Python thread of this process that computes the scenario's contact
-    # wrench for every request: a real sensor answers within 1 ms, this one may need more
-    params: {interface: virtual, channel: vfd-hil, emulator: {source: shared},
+    # the emulator is a process of its own (socketcand server on a free loopback port); this
+    # process computes the scenario's contact wrench before each request and shares it: a
+    # real sensor answers within 1 ms, this one may need more on a busy machine
+    params: {interface: socketcand, channel: vfd-hil, emulator: {source: shared, process: true},
              timeout_s: 0.2}
 
   camera:

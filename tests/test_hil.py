@@ -33,8 +33,8 @@ def hil(tmp_path_factory):
     assert pa10["emulator"] == {"process": True, "watchdog_s": 0.010}  # the real watchdog
     pa10["emulator"]["watchdog_s"] = 0.050
     cfg["devices"]["ft"]["rate_hz"] = FT_HZ
-    # the emulator is a thread of the F/T node's process: beside CPU hogs it was seen
-    # starved past 0.5 s (a success is expected here, so the T_OK-style margin)
+    # the emulator is a process of its own (socketcand), but beside CPU hogs either process
+    # may be starved for a while (a success is expected here, so the T_OK-style margin)
     cfg["devices"]["ft"]["params"]["timeout_s"] = 2.0
     cfg["devices"]["camera"]["rate_hz"] = 25
     cfg["detector"]["rate_hz"] = FT_HZ

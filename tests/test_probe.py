@@ -74,7 +74,7 @@ def test_pybullet_cell_answers(tmp_path, no_arm_writes):
 
 
 def test_real_drivers_against_their_emulators(tmp_path, no_arm_writes):
-    """configs/hil.yaml's drivers (PA-10 over UDP, ATI Net CAN on a virtual bus, LASIRIS on
+    """configs/hil.yaml's drivers (PA-10 over UDP, ATI Net CAN over socketcand, LASIRIS on
     an emulated line): identity from the devices' own answers, rates, and no motion."""
     loaded = load_config(CONFIGS / "hil.yaml")
     # the emulator in this process, so that the test can look at it; timeouts that a busy

@@ -13,8 +13,12 @@
   `emulate_*`, `emulator_*`) with what replaced them; `emulates(params)` says whether a
   backend's params start its emulator.
 * `CanBusParams`: the params every CAN backend shares (interface, channel, bitrate,
-  answer timeout, `emulator`) and their validation (no `udp_multicast`; an in-process
-  emulator needs a bus it can open twice: `virtual` or `socketcan`, e.g. vcan).
+  answer timeout, socketcand host/port, `emulator`) and their validation (no
+  `udp_multicast`; an in-process emulator needs a bus it can open twice: `virtual` or
+  `socketcan`, e.g. vcan; an emulator in its own process is reached through `socketcand`,
+  vfd_hal/socketcand.py; socketcand only on loopback).
+* `EmulatorProcess`: an emulator in a process of its own (`python -m MODULE …`) that prints
+  its endpoint and stops when its stdin closes, so it never outlives the driver's process.
 * `ManualClock`: a clock that moves only when told, to drive an emulator's timing logic
   (watchdogs, integration) deterministically in tests.
 * `open_can_bus`, `drain_can`: open a bus the same way everywhere; drop queued frames with
@@ -39,7 +43,24 @@ if TYPE_CHECKING:
 
 # udp_multicast leaves the loopback interface: vfd-hal never uses it.
 FORBIDDEN_CAN_INTERFACES = frozenset({"udp_multicast"})
-EMULATOR_CAN_INTERFACES = ("virtual", "socketcan")
+EMULATOR_CAN_INTERFACES = ("virtual", "socketcan")  # an emulator in the driver's process
+PROCESS_EMULATOR_CAN_INTERFACE = "socketcand"  # an emulator in a process of its own
+
+
+def check_loopback(host: str, what: str = "address") -> str:
+    """`host` if it is a literal loopback address (127.0.0.0/8, ::1), else a ValueError that
+    starts with `what`."""
+    import ipaddress
+
+    try:
+        ip = ipaddress.ip_address(host)
+    except ValueError:
+        raise ValueError(f"{what} {host!r} is not an IP address: give 127.0.0.1 or ::1 "
+                         f"(loopback only)") from None
+    if not ip.is_loopback:
+        raise ValueError(f"{what} {host!r} is not loopback: only 127.0.0.1 (127.0.0.0/8) or "
+                         f"::1 are allowed")
+    return host
 
 
 class ManualClock:
@@ -208,6 +229,66 @@ class CanEmulator(ThreadedEmulator):
             self._owns_bus = False
 
 
+class EmulatorProcess:
+    """An emulator in a process of its own: ``python -m MODULE ARGS…``.
+
+    The child prints one line, its endpoint (starting with `expect`, e.g. ``udp://`` or
+    ``socketcand://``), then serves until its stdin reaches EOF: the parent closes the pipe
+    in `stop()`, and the kernel closes it when the parent dies however it dies, so the
+    emulator never outlives the driver's process. A child with its own interpreter keeps its
+    timing however busy the driver's interpreter is (one GIL per process). Its stderr is the
+    parent's, so its errors are seen.
+    """
+
+    start_timeout_s = 60.0  # an import on a loaded machine may take seconds
+    stop_timeout_s = 2.0
+
+    def __init__(self, module: str, args: list[str], *, expect: str, name: str) -> None:
+        import select
+        import subprocess
+        import sys
+
+        self.name = name
+        self._proc = subprocess.Popen([sys.executable, "-m", module, *args],
+                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        ready, _, _ = select.select([self._proc.stdout], [], [], self.start_timeout_s)
+        line = self._proc.stdout.readline().strip() if ready else ""
+        if not line.startswith(expect):
+            self._proc.kill()
+            code = self._proc.wait()
+            said = f"said {line!r}" if ready else f"said nothing in {self.start_timeout_s:g} s"
+            raise RuntimeError(f"{name} emulator process did not start ({said}, exit code "
+                               f"{code})")
+        self.endpoint: str = line
+
+    @property
+    def pid(self) -> int:
+        return self._proc.pid
+
+    @property
+    def running(self) -> bool:
+        return self._proc.poll() is None
+
+    @property
+    def returncode(self) -> int | None:
+        """None while it runs; its exit code (negative: killed by that signal) after."""
+        return self._proc.poll()
+
+    def stop(self) -> None:
+        """Close its stdin and wait for it to exit (killed if it does not). Idempotent."""
+        try:
+            self._proc.stdin.close()
+        except OSError:
+            pass
+        try:
+            self._proc.wait(timeout=self.stop_timeout_s)
+        except Exception:  # noqa: BLE001 - it must go
+            self._proc.kill()
+            self._proc.wait()
+        if self._proc.stdout is not None:
+            self._proc.stdout.close()
+
+
 class EmulatorParams(Params):
     """Base of a backend's emulator-only params: the nested model under the key `emulator`.
 
@@ -257,9 +338,16 @@ class CanBusParams(Params):
     bitrate: int = Field(1_000_000, gt=0, description="bit/s; for socketcan set it with "
                          "`ip link` (python-can ignores it there)")
     timeout_s: float = Field(0.05, gt=0.0, le=5.0, description="answer timeout per request, s")
+    host: str = Field("127.0.0.1", description="interface socketcand: the server's address "
+                      "(loopback only; python-can's client speaks IPv4)")
+    port: int | None = Field(None, ge=1, le=65535, description="interface socketcand: the "
+                             "server's TCP port (socketcand's default is 29536); none with an "
+                             "emulator process, which picks a free port")
     emulator: EmulatorParams | None = Field(
-        None, description="start the device's emulator in-process on the same bus (interface "
-        "virtual or socketcan); absent or null: the real device")
+        None, description="start the device's emulator on the same bus: in this process "
+        "(interface virtual or socketcan) or, where the backend offers `process: true`, in a "
+        "process of its own reached through interface socketcand; absent or null: the real "
+        "device")
     moved_keys = moved_to_emulator()
 
     @field_validator("interface")
@@ -271,19 +359,43 @@ class CanBusParams(Params):
 
     @model_validator(mode="after")
     def _emulate_needs_shared_bus(self):
-        if self.emulator is not None and self.interface not in EMULATOR_CAN_INTERFACES:
+        socketcand = self.interface == PROCESS_EMULATOR_CAN_INTERFACE
+        if not socketcand and (self.port is not None or self.host != "127.0.0.1"):
+            raise ValueError(f"host and port are for interface socketcand, not "
+                             f"{self.interface!r}")
+        if socketcand:
+            check_loopback(self.host, "host: the socketcand server's address")
+        in_process = self.emulator is not None and not getattr(self.emulator, "process", False)
+        if in_process and self.interface not in EMULATOR_CAN_INTERFACES:
+            hint = (" or `emulator: {process: true}` with interface socketcand"
+                    if "process" in type(self.emulator).model_fields else "")
             raise ValueError(
                 f"emulator needs interface virtual or socketcan (a vcan device), not "
-                f"{self.interface!r}: the emulator must open the same bus a second time")
+                f"{self.interface!r}: the emulator must open the same bus a second time{hint}")
+        if self.emulator is not None and not in_process:
+            if not socketcand:
+                raise ValueError(f"emulator.process: true needs interface socketcand (the "
+                                 f"emulator process serves the bus over loopback TCP), not "
+                                 f"{self.interface!r}")
+            if self.port is not None:
+                raise ValueError("port: leave it out with `emulator: {process: true}`: the "
+                                 "emulator process picks a free port")
+        elif socketcand and self.port is None:
+            raise ValueError("interface socketcand needs `port`, the socketcand server's TCP "
+                             "port (and `host`, default 127.0.0.1)")
         return self
 
 
 def open_can_bus(interface: str, channel: str, *, bitrate: int | None = None,
-                 filters: list[dict[str, Any]] | None = None) -> can.BusABC:
+                 filters: list[dict[str, Any]] | None = None, host: str | None = None,
+                 port: int | None = None) -> can.BusABC:
     """Open a python-can bus that never receives its own frames.
 
     Raises ValueError for a forbidden interface, can.CanError / OSError when it cannot open.
     On `virtual`, a driver and an emulator in one process see only each other's frames.
+    `socketcand` needs `host` (loopback only) and `port`; it is opened with python-can's
+    `tcp_tune` (TCP_NODELAY, TCP_QUICKACK), without which a reply of two frames may wait
+    for a delayed ACK.
     """
     import can
 
@@ -294,6 +406,10 @@ def open_can_bus(interface: str, channel: str, *, bitrate: int | None = None,
         kwargs["bitrate"] = bitrate
     if filters is not None:
         kwargs["can_filters"] = filters
+    if interface == PROCESS_EMULATOR_CAN_INTERFACE:
+        if host is None or port is None:
+            raise ValueError("CAN interface socketcand needs host and port")
+        kwargs.update(host=check_loopback(host, "socketcand host"), port=port, tcp_tune=True)
     return can.Bus(interface=interface, channel=channel, **kwargs)
 
 

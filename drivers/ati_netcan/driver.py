@@ -24,6 +24,21 @@ empties the receive queue before it checks the sensor.
 With `emulator: {...}` (`AtiNetCanEmulatorParams`) the driver starts an `AtiNetCanEmulator`
 on the same interface and channel in-process (only `virtual` and `socketcan`, e.g. a vcan
 interface), so a config runs the whole loop through this driver with no sensor attached.
+With `emulator: {process: true}` and `interface: socketcand` the emulator runs in a process
+of its own (`AtiEmulatorProcess`, stopped with the driver and never outliving its process)
+that serves a socketcand server on a free loopback port, and the driver opens python-can's
+`socketcand` interface to it: each 1 kHz request/reply then costs two loopback TCP writes
+instead of two hand-overs of this interpreter's lock to an emulator thread.
+
+The wrench of `source: shared` in process mode: the driver's own thread calls
+`context.shared[shared_key]()` just before each SG request and writes the result to a
+`vfd_hal.shared_vector.SharedVector` (a seqlock in shared memory, 6 float64) that the child
+reads when the request arrives. Why there and not in a thread at the sensor's rate: the
+value served is then the one for the moment of the request, as with the in-process emulator
+(no extra latency, no sampling alias between two 1 kHz clocks), it costs no thread and no
+wake-ups in the driver's process, and neither process ever waits for the other (the writer
+stores, the reader takes the newest complete copy). A child that died is a `DeviceFault`
+at the next request, and one that dies while a request waits, within `timeout_s`.
 """
 
 from __future__ import annotations
@@ -38,7 +53,7 @@ import numpy as np
 from pydantic import Field
 
 from vfd_drivers.ati_netcan import protocol as p
-from vfd_drivers.ati_netcan.emulator import AtiNetCanEmulator
+from vfd_drivers.ati_netcan.emulator import AtiEmulatorProcess, AtiNetCanEmulator
 from vfd_hal.device import ForceTorqueSensor, State
 from vfd_hal.emulation import (
     CanBusParams,
@@ -69,6 +84,9 @@ class AtiNetCanEmulatorParams(EmulatorParams):
         (0.0,) * 6, description="the emulator's constant wrench (N, N·m)")
     shared_key: str = Field("ft.wrench_source", description="context.shared key of the "
                             "emulator's wrench source (source: shared)")
+    process: bool = Field(False, description="run the emulator in its own process, reached "
+                          "through interface socketcand on a free loopback port (a 1 kHz poll "
+                          "does not share this interpreter with it)")
 
 
 class AtiNetCanParams(CanBusParams):
@@ -81,8 +99,9 @@ class AtiNetCanParams(CanBusParams):
                                            "for firmware before 3.7")
     frame_id: str = Field("ft_sensor", description="frame_id of the published wrenches")
     emulator: AtiNetCanEmulatorParams | None = Field(
-        None, description="start an ATI Net CAN emulator in-process on the same bus "
-        "(interface virtual or socketcan); absent or null: the real sensor")
+        None, description="start an ATI Net CAN emulator on the same bus: in-process "
+        "(interface virtual or socketcan) or with `process: true` in its own process "
+        "(interface socketcand); absent or null: the real sensor")
 
     moved_keys = moved_to_emulator(emulator_source="source", emulator_wrench="wrench",
                                    emulator_shared_key="shared_key")
@@ -97,7 +116,8 @@ class AtiNetCanSensor(ForceTorqueSensor):
         super().__init__(params, context)
         self.params: AtiNetCanParams
         self._bus: can.BusABC | None = None
-        self._emulator: AtiNetCanEmulator | None = None
+        self._emulator: AtiNetCanEmulator | AtiEmulatorProcess | None = None
+        self._wrench_feed = None  # (source, SharedVector): process mode with source shared
         self._seq = 0
         self.serial: str = ""
         self.firmware: tuple[int, int, int] = (0, 0, 0)
@@ -114,8 +134,9 @@ class AtiNetCanSensor(ForceTorqueSensor):
 
     # -- public extras -------------------------------------------------------------------
     @property
-    def emulator(self) -> AtiNetCanEmulator | None:
-        """The in-process emulator when `emulator` is given (for tests and HIL wiring)."""
+    def emulator(self) -> AtiNetCanEmulator | AtiEmulatorProcess | None:
+        """The emulator when `emulator` is given (for tests and HIL wiring): the in-process
+        `AtiNetCanEmulator`, or with `process: true` the `AtiEmulatorProcess`."""
         return self._emulator
 
     def tare(self, n_samples: int = 100) -> np.ndarray:
@@ -142,13 +163,17 @@ class AtiNetCanSensor(ForceTorqueSensor):
         mask = 0x7F << p.OPCODE_BITS
         filters = [{"can_id": prm.base_id << p.OPCODE_BITS, "can_mask": mask,
                     "extended": False}]
+        host, port = prm.host, prm.port
+        # a failure below is undone by the base class (_on_close releases what is open)
+        if prm.emulator is not None and prm.emulator.process:
+            proc = self._emulator = self._start_emulator_process()
+            host, port = proc.host, proc.port
         try:
             self._bus = open_can_bus(prm.interface, prm.channel, bitrate=prm.bitrate,
-                                     filters=filters)
+                                     filters=filters, host=host, port=port)
         except (can.CanError, OSError, ValueError, ImportError) as exc:
             raise DeviceFault(f"{self._where()}: cannot open the CAN bus: {exc}") from exc
-        # a failure below is undone by the base class (_on_close releases what is open)
-        if prm.emulator is not None:
+        if prm.emulator is not None and not prm.emulator.process:
             self._emulator = self._start_emulator()
         self._handshake()
 
@@ -178,7 +203,7 @@ class AtiNetCanSensor(ForceTorqueSensor):
         answered them at configure, and the status word of the latest reading."""
         prm = self.params
         out = {**super().identity(), "model": "ATI F/T sensor, Net CAN OEM",
-               "bus": f"{prm.interface}:{prm.channel}", "base_id": f"0x{prm.base_id:02X}",
+               "bus": self._bus_name(), "base_id": f"0x{prm.base_id:02X}",
                "emulated": prm.emulator is not None, "serial": self.serial or None,
                "firmware": ".".join(map(str, self.firmware)) if any(self.firmware) else None,
                "calibration": prm.calibration,
@@ -256,6 +281,9 @@ class AtiNetCanSensor(ForceTorqueSensor):
         return cpf, cpt, fcode, tcode
 
     def _read_gauges(self) -> np.ndarray:
+        if self._wrench_feed is not None:  # process mode, source shared: the model's newest
+            source, shared = self._wrench_feed
+            shared.write(np.asarray(source(), dtype=np.float64).reshape(6))
         frames = self._transact(p.request_sg(self.params.base_id), [p.READ_SG_A, p.READ_SG_B])
         status, gauges = self._decode(p.decode_sg, *frames)
         critical = p.critical_status(status)
@@ -275,11 +303,13 @@ class AtiNetCanSensor(ForceTorqueSensor):
         """Send `request`, collect one reply frame per opcode of `opcodes`, in that order,
         within `timeout_s`. Frames that cannot belong to this reply are skipped."""
         bus = self._require_bus()
+        self._check_emulator_process()
         try:
             drain_can(bus, max_frames=_DRAIN_LIMIT)  # stale replies to an earlier request
             bus.send(can.Message(arbitration_id=request.arbitration_id, data=request.data,
                                  is_extended_id=False), timeout=self.params.timeout_s)
-        except can.CanError as exc:
+        except (can.CanError, OSError) as exc:  # OSError: socketcand's TCP link is gone
+            self._check_emulator_process()
             raise DeviceFault(f"{self._where()}: CAN send failed: {exc}") from exc
         name = p.opcode_name(request.opcode)
         replies: list[p.Frame] = []
@@ -287,13 +317,15 @@ class AtiNetCanSensor(ForceTorqueSensor):
         while len(replies) < len(opcodes):
             remaining = deadline - time.monotonic()
             if remaining <= 0:
+                self._check_emulator_process()
                 raise DeviceTimeout(
                     f"{self._where()}: no answer to {name} within "
                     f"{self.params.timeout_s * 1e3:.0f} ms ({len(replies)}/{len(opcodes)} "
                     f"frames)")
             try:
                 msg = bus.recv(timeout=remaining)
-            except can.CanError as exc:
+            except (can.CanError, OSError) as exc:
+                self._check_emulator_process()
                 raise DeviceFault(f"{self._where()}: CAN receive failed: {exc}") from exc
             if msg is None:
                 continue
@@ -327,18 +359,43 @@ class AtiNetCanSensor(ForceTorqueSensor):
     def _start_emulator(self) -> AtiNetCanEmulator:
         prm = self.params
         assert prm.emulator is not None
-        source = None
-        if prm.emulator.source == "shared":
-            fn = self.context.shared.get(prm.emulator.shared_key)
-            if not callable(fn):
-                raise DeviceFault(
-                    f"{self._where()}: emulator source 'shared' needs a callable returning "
-                    f"6 floats at context.shared[{prm.emulator.shared_key!r}]")
-            source = fn
+        source = self._shared_source() if prm.emulator.source == "shared" else None
         emu = AtiNetCanEmulator(prm.channel, prm.base_id, interface=prm.interface,
                                 wrench_source=source, n_calibrations=16)
         emu.set_wrench(prm.emulator.wrench)
         return emu.start()
+
+    def _start_emulator_process(self) -> AtiEmulatorProcess:
+        prm = self.params
+        assert prm.emulator is not None
+        shared = None
+        if prm.emulator.source == "shared":
+            fn = self._shared_source()
+            from vfd_hal.shared_vector import SharedVector
+
+            shared = SharedVector(6)
+            self._wrench_feed = (fn, shared)
+        try:
+            return AtiEmulatorProcess(prm.channel, prm.base_id, wrench=prm.emulator.wrench,
+                                      shared=None if shared is None else shared.name,
+                                      n_calibrations=16)
+        except (RuntimeError, OSError) as exc:
+            raise DeviceFault(f"{self._where()}: {exc}") from exc
+
+    def _check_emulator_process(self) -> None:
+        """DeviceFault if the emulator's process has exited (it serves the bus)."""
+        emu = self._emulator
+        if isinstance(emu, AtiEmulatorProcess) and not emu.running:
+            raise DeviceFault(f"{self._where()}: the emulator process (pid {emu.pid}) exited "
+                              f"with code {emu.returncode}")
+
+    def _shared_source(self) -> Callable:
+        key = self.params.emulator.shared_key
+        fn = self.context.shared.get(key)
+        if not callable(fn):
+            raise DeviceFault(f"{self._where()}: emulator source 'shared' needs a callable "
+                              f"returning 6 floats at context.shared[{key!r}]")
+        return fn
 
     def _release(self) -> None:
         if self._bus is not None:
@@ -349,8 +406,19 @@ class AtiNetCanSensor(ForceTorqueSensor):
         if self._emulator is not None:
             self._emulator.stop()
             self._emulator = None
+        if self._wrench_feed is not None:
+            self._wrench_feed[1].close()
+            self._wrench_feed = None
+
+    def _bus_name(self) -> str:
+        prm = self.params
+        if prm.interface == "socketcand":
+            emu = self._emulator
+            host, port = ((emu.host, emu.port) if isinstance(emu, AtiEmulatorProcess)
+                          else (prm.host, prm.port))
+            return f"socketcand:{prm.channel}@{host}:{port}"
+        return f"{prm.interface}:{prm.channel}"
 
     def _where(self) -> str:
         """Where on the bus (the base class adds the ``ft:ati-netcan`` prefix)."""
-        prm = self.params
-        return f"{prm.interface}:{prm.channel}, base ID {prm.base_id:#04x}"
+        return f"{self._bus_name()}, base ID {self.params.base_id:#04x}"

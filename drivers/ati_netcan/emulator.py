@@ -13,6 +13,12 @@ counts differ and a driver that mixes them up, or ignores the units, is wrong by
 Firmware 3.8.1: counts per unit and unit codes are answered from 3.7 on; an emulator given
 an older firmware does not answer them (as the manual says).
 
+In a process of its own (`python -m vfd_drivers.ati_netcan.emulator`, started by
+`AtiEmulatorProcess`), the emulator's bus is a socketcand server on a free loopback port
+(`vfd_hal.socketcand.SocketcandServerBus`), which the driver reaches with python-can's
+`socketcand` interface; the wrench is a constant or the newest value of a
+`vfd_hal.shared_vector.SharedVector` that the driver's process writes.
+
 Fault injection: `silence()` (stop answering until `resume()`), `set_status(bits)` (status
 word in SG replies), `malform_next(n)` (the next n reply frames lose their last byte, i.e.
 a wrong DLC) and `bus_error_next(n)` (the next n replies are CAN error frames).
@@ -26,7 +32,7 @@ import can
 import numpy as np
 
 from vfd_drivers.ati_netcan import protocol as p
-from vfd_hal.emulation import CanEmulator
+from vfd_hal.emulation import CanEmulator, EmulatorProcess
 
 WrenchSource = Callable[[], Sequence[float] | np.ndarray]
 
@@ -172,3 +178,80 @@ class AtiNetCanEmulator(CanEmulator):
                 ok = self.send_frame(frame.arbitration_id, frame.data)
             if not ok:
                 return
+
+
+class AtiEmulatorProcess(EmulatorProcess):
+    """An `AtiNetCanEmulator` in its own process, served over socketcand on 127.0.0.1.
+
+    Its requests are answered by another interpreter, so a 1 kHz poll does not wait for
+    the driver's interpreter lock. `wrench` is served until `shared` (the name of a
+    `SharedVector` of 6 values, N and N·m) has been written once; from then on each SG
+    request is answered with its newest value. `host`, `port`, `channel`: where to connect.
+    """
+
+    def __init__(self, channel: str, base_id: int = 0, *, wrench: Sequence[float] = (0.0,) * 6,
+                 shared: str | None = None, n_calibrations: int = 1) -> None:
+        args = ["--channel", channel, "--base-id", str(base_id), "--n-calibrations",
+                str(n_calibrations), "--wrench", ",".join(repr(float(v)) for v in wrench)]
+        if shared is not None:
+            args += ["--shared", shared]
+        super().__init__("vfd_drivers.ati_netcan.emulator", args, expect="socketcand://",
+                         name="ATI Net CAN")
+        from urllib.parse import urlsplit
+
+        url = urlsplit(self.endpoint)
+        self.host, self.port, self.channel = url.hostname, url.port, channel
+
+
+def shared_wrench_source(shared, fallback: Sequence[float]) -> WrenchSource:
+    """A wrench source reading a `SharedVector` of 6; `fallback` until it is first written."""
+    constant = np.asarray(fallback, dtype=np.float64)
+
+    def source() -> np.ndarray:
+        seq, values = shared.read()
+        return values if seq else constant
+
+    return source
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Serve one emulated sensor over socketcand on a free loopback port; print its URL; stop
+    when stdin closes (the driver closed the pipe, or its process died)."""
+    import argparse
+    import sys
+
+    from vfd_hal.shared_vector import SharedVector
+    from vfd_hal.socketcand import SocketcandServerBus
+
+    ap = argparse.ArgumentParser(prog="python -m vfd_drivers.ati_netcan.emulator")
+    ap.add_argument("--channel", default="vcan0")
+    ap.add_argument("--host", default="127.0.0.1")
+    ap.add_argument("--port", type=int, default=0)
+    ap.add_argument("--base-id", type=int, default=0)
+    ap.add_argument("--n-calibrations", type=int, default=1)
+    ap.add_argument("--wrench", default="0,0,0,0,0,0", help="6 comma-separated values, N, N·m")
+    ap.add_argument("--shared", default=None, help="name of a 6-value SharedVector to serve")
+    args = ap.parse_args(argv)
+    wrench = [float(v) for v in args.wrench.split(",")]
+    if len(wrench) != 6:
+        ap.error(f"--wrench needs 6 values, got {len(wrench)}")
+    shared = None if args.shared is None else SharedVector(6, args.shared)
+    bus = SocketcandServerBus(args.channel, args.host, args.port)
+    source = None if shared is None else shared_wrench_source(shared, wrench)
+    em = AtiNetCanEmulator(bus, args.base_id, wrench_source=source,
+                           n_calibrations=args.n_calibrations)
+    em.set_wrench(wrench)
+    em.start()
+    print(bus.url, flush=True)
+    try:
+        sys.stdin.read()  # returns at EOF: the parent closed the pipe or died
+    finally:
+        em.stop()
+        bus.shutdown()
+        if shared is not None:
+            shared.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

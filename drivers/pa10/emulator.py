@@ -45,6 +45,7 @@ import numpy as np
 
 from vfd_drivers.pa10 import protocol as P
 from vfd_drivers.pa10.model import PA10, READY_Q
+from vfd_hal.emulation import EmulatorProcess as BaseEmulatorProcess
 from vfd_hal.emulation import ThreadedEmulator
 
 CYCLE_S = 0.002
@@ -245,35 +246,18 @@ class PA10Emulator(ThreadedEmulator):
         self.sock.close()
 
 
-class EmulatorProcess:
-    """A PA10Emulator in its own process (`python -m drivers.pa10.emulator`): its 2 ms cycle
-    and watchdog keep time however busy the interpreter that runs the driver is (one GIL per
-    process). It stops when its stdin closes, so it never outlives the driver's process."""
+class EmulatorProcess(BaseEmulatorProcess):
+    """A PA10Emulator in its own process (`python -m vfd_drivers.pa10.emulator`): its 2 ms
+    cycle and watchdog keep time however busy the interpreter that runs the driver is (one
+    GIL per process). It stops when its stdin closes, so it never outlives the driver's
+    process. `url` is its udp:// endpoint."""
 
     def __init__(self, q0=None, watchdog_s: float = WATCHDOG_S) -> None:
-        import subprocess
-        import sys
-
-        cmd = [sys.executable, "-m", "vfd_drivers.pa10.emulator", "--watchdog-s", str(watchdog_s)]
+        args = ["--watchdog-s", str(watchdog_s)]
         if q0 is not None:
-            cmd += ["--q0", ",".join(repr(float(v)) for v in q0)]
-        self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                      text=True)
-        line = self._proc.stdout.readline().strip()
-        if not line.startswith("udp://"):
-            self._proc.kill()
-            raise RuntimeError(f"PA-10 emulator process did not start (said {line!r})")
-        self.url: str = line
-
-    def stop(self) -> None:
-        try:
-            self._proc.stdin.close()
-        except OSError:
-            pass
-        try:
-            self._proc.wait(timeout=2.0)
-        except Exception:  # noqa: BLE001 - it must go
-            self._proc.kill()
+            args += ["--q0", ",".join(repr(float(v)) for v in q0)]
+        super().__init__("vfd_drivers.pa10.emulator", args, expect="udp://", name="PA-10")
+        self.url: str = self.endpoint
 
 
 def main(argv: list[str] | None = None) -> int:
