@@ -19,6 +19,11 @@ emulator's own arithmetic.
 from __future__ import annotations
 
 import itertools
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import can
@@ -30,7 +35,7 @@ from vfd_drivers.ati_netcan import protocol as p
 from vfd_drivers.ati_netcan.emulator import AtiNetCanEmulator
 from vfd_hal.device import DeviceContext, State
 from vfd_hal.emulation import CanEmulator, open_can_bus
-from vfd_hal.errors import DeviceFault, DeviceTimeout
+from vfd_hal.errors import DeviceFault, DeviceTimeout, ParamsError
 from vfd_hal.testing import BackendContract, EmulatorFaults
 
 _counter = itertools.count()
@@ -435,6 +440,122 @@ class TestAtiNetCanContract(EmulatorFaults, BackendContract):
                   ({"interface": "pcan", "emulator": {}}, "emulator needs interface"),
                   ({"base_id": 0x80}, "base_id"), ({"calibration": 16}, "calibration"),
                   ({"timeout_s": 0.0}, "timeout_s"), ({"force_unit": "stone"}, "force_unit")]
+
+
+# -- the emulator in a process of its own (socketcand) -----------------------------------
+def process_alive(pid: int) -> bool:
+    """Whether `pid` runs (a zombie waiting for its parent to reap it does not)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state not in ("Z", "X")
+
+
+def wait_gone(pid: int, what: str) -> None:
+    end = time.monotonic() + 30.0  # a loaded machine: the child must notice EOF and exit
+    while process_alive(pid):
+        assert time.monotonic() < end, f"{what}: emulator process {pid} still runs"
+        time.sleep(0.05)
+
+
+def test_process_emulator_serves_a_constant_wrench_over_socketcand(channel):
+    # the default calibration is in N and N·mm: a driver that forgot the unit codes would
+    # read the torques 1000x too large; values well inside the 580 N / 20 N·m ranges
+    with vfd_hal.open_device("ft", "ati-netcan", interface="socketcand", channel="hil-ft",
+                             emulator={"process": True,
+                                       "wrench": [12.5, -4.0, 30.0, 0.8, -0.3, 0.05]},
+                             timeout_s=T_OK) as ft:
+        proc = ft.emulator
+        assert proc.running and proc.pid != os.getpid()
+        assert ft.identity()["bus"] == f"socketcand:hil-ft@127.0.0.1:{proc.port}"
+        assert ft.serial == "FT27182" and ft.firmware == (3, 8, 1)
+        for _ in range(3):
+            w = ft.read()
+            assert np.all(np.abs(w.force - [12.5, -4.0, 30.0]) <= F_TOL)
+            assert np.all(np.abs(w.torque - [0.8, -0.3, 0.05]) <= T_TOL)
+        bias = ft.tare(5)  # gauges (counts) of that wrench: tared, it reads zero
+        assert np.any(np.abs(bias) > 100)
+        w = ft.read()
+        assert np.all(np.abs(w.force) <= F_TOL) and np.all(np.abs(w.torque) <= T_TOL)
+    assert ft.emulator is None
+    wait_gone(proc.pid, "closed driver")
+
+
+def test_process_emulator_serves_the_shared_wrench_as_it_changes(channel):
+    current = [[1.0, 2.0, 3.0, 0.0, 0.0, 0.0]]
+    ctx = DeviceContext(shared={"ft.wrench_source": lambda: current[0]})
+    with vfd_hal.open_device("ft", "ati-netcan", context=ctx, interface="socketcand",
+                             channel=channel[-16:], emulator={"process": True, "source":
+                                                              "shared"},
+                             timeout_s=T_OK) as ft:
+        np.testing.assert_allclose(ft.read().force, [1.0, 2.0, 3.0], atol=F_TOL)
+        current[0] = [-40.0, 0.0, 55.5, 1.25, 0.0, -0.75]
+        w = ft.read()  # the value of the moment of the request, not an older one
+        np.testing.assert_allclose(w.force, [-40.0, 0.0, 55.5], atol=F_TOL)
+        np.testing.assert_allclose(w.torque, [1.25, 0.0, -0.75], atol=T_TOL)
+    ft2 = vfd_hal.open_device("ft", "ati-netcan", interface="socketcand", channel="x",
+                              emulator={"process": True, "source": "shared"}, timeout_s=T_OK)
+    with pytest.raises(DeviceFault, match="context.shared\\['ft.wrench_source'\\]"):
+        ft2.configure()
+    ft2.close()
+
+
+def test_a_dead_emulator_process_faults_the_read_within_its_timeout(channel):
+    with vfd_hal.open_device("ft", "ati-netcan", interface="socketcand", channel="dead",
+                             emulator={"process": True, "wrench": [0, 0, 5.0, 0, 0, 0]},
+                             timeout_s=0.5) as ft:
+        ft.read()
+        proc = ft.emulator
+        os.kill(proc.pid, signal.SIGKILL)
+        wait_gone(proc.pid, "killed")
+        with pytest.raises(DeviceFault, match=r"emulator process \(pid \d+\) exited with code "
+                           r"-9"):
+            ft.read()
+        assert ft.state is State.FAULT
+
+
+_DRIVER_SCRIPT = """
+import sys, time, vfd_hal
+ft = vfd_hal.open_device("ft", "ati-netcan", interface="socketcand", channel="orphan",
+                         emulator={"process": True}, timeout_s=2.0)
+ft.configure(); ft.activate(); ft.read()
+print(ft.emulator.pid, flush=True)
+time.sleep(600)
+"""
+
+
+def test_the_emulator_process_dies_with_the_drivers_process():
+    """kill -9 of the driver's process closes the emulator's stdin: it exits by itself."""
+    driver = subprocess.Popen([sys.executable, "-c", _DRIVER_SCRIPT], stdout=subprocess.PIPE,
+                              text=True)
+    try:
+        child = int(driver.stdout.readline())
+        assert process_alive(child)
+    finally:
+        driver.kill()
+        driver.wait()
+    wait_gone(child, "driver's process killed")
+
+
+@pytest.mark.parametrize("params, match", [
+    ({"interface": "virtual", "emulator": {"process": True}},
+     "emulator.process: true needs interface socketcand"),
+    ({"interface": "socketcand", "emulator": {}},
+     "emulator needs interface virtual or socketcan .* or `emulator: {process: true}` with "
+     "interface socketcand"),
+    ({"interface": "socketcand", "port": 29536, "emulator": {"process": True}},
+     "port: leave it out with `emulator: {process: true}`"),
+    ({"interface": "socketcand"}, "interface socketcand needs `port`"),
+    ({"interface": "socketcand", "host": "10.0.0.2", "port": 29536},
+     "host: the socketcand server's address '10.0.0.2' is not loopback"),
+    ({"interface": "virtual", "port": 29536}, "host and port are for interface socketcand"),
+    ({"interface": "socketcand", "channel": "a-bus-name-of-17c", "emulator": {"process": True}},
+     "channel 'a-bus-name-of-17c': a socketcand bus name has at most 16 characters"),
+])
+def test_socketcand_params_refuse_nonsense(params, match):
+    with pytest.raises(ParamsError, match=match):
+        vfd_hal.open_device("ft", "ati-netcan", **params)
 
 
 # -- socketcan ---------------------------------------------------------------------------

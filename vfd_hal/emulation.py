@@ -365,6 +365,9 @@ class CanBusParams(Params):
                              f"{self.interface!r}")
         if socketcand:
             check_loopback(self.host, "host: the socketcand server's address")
+            if len(self.channel) > 16 or any(c.isspace() or c in "<>" for c in self.channel):
+                raise ValueError(f"channel {self.channel!r}: a socketcand bus name has at most "
+                                 f"16 characters, no spaces, no '<' or '>'")
         in_process = self.emulator is not None and not getattr(self.emulator, "process", False)
         if in_process and self.interface not in EMULATOR_CAN_INTERFACES:
             hint = (" or `emulator: {process: true}` with interface socketcand"

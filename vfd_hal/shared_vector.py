@@ -21,11 +21,15 @@ unlink the owner's block when the attaching process exits.
 
 from __future__ import annotations
 
+import time
 from multiprocessing import shared_memory
 
 import numpy as np
 
-_READ_RETRIES = 10_000  # a writer holds the sequence odd for a few stores only
+# A writer holds the sequence odd for a few stores only; a reader retries for this long
+# (the reader is starved only by a writer that writes again within a copy's microseconds,
+# far faster than the sensor rates this serves).
+_READ_BUDGET_S = 0.05
 
 
 class SharedVector:
@@ -68,16 +72,23 @@ class SharedVector:
 
     def read(self) -> tuple[int, np.ndarray]:
         """(sequence, a copy of the values) of the newest complete write; sequence 0: none yet.
-        Raises RuntimeError if no complete copy could be taken (a writer died mid-write)."""
-        for _ in range(_READ_RETRIES):
-            before = int(self._seq[0])
-            if before & 1:
-                continue
-            values = self._values.copy()
-            if int(self._seq[0]) == before:
-                return before // 2, values
-        raise RuntimeError(f"shared vector {self.name!r}: no complete value after "
-                           f"{_READ_RETRIES} tries (its writer stopped mid-write)")
+        Raises RuntimeError if no complete copy could be taken within 50 ms."""
+        end = None
+        while True:
+            for _ in range(100):
+                before = int(self._seq[0])
+                if before & 1:
+                    continue
+                values = self._values.copy()
+                if int(self._seq[0]) == before:
+                    return before // 2, values
+            now = time.monotonic()
+            if end is None:
+                end = now + _READ_BUDGET_S
+            elif now > end:
+                raise RuntimeError(
+                    f"shared vector {self.name!r}: no complete value in {_READ_BUDGET_S:g} s "
+                    f"(its writer stopped mid-write, or writes faster than a copy takes)")
 
     def close(self) -> None:
         """Detach; the owner also removes the block. Idempotent."""
