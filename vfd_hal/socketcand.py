@@ -39,7 +39,11 @@ TCP_NODELAY (a reply of two frames must not wait for the client's delayed ACK). 
 that does not read for `send_timeout_s` is disconnected, so it cannot stall the emulator.
 
 One thread serves: `recv()` accepts connections and reads commands itself (no helper
-thread), and `send()` may be called from any thread (one lock per write).
+thread), and `send()` may be called from any thread (one lock per write). Frames that the
+serving thread itself sends (an emulator's replies, sent from its handler between two
+`recv()` calls) are written together when it calls `recv()` again, in one TCP segment: a
+reply of two frames then wakes the client once, not twice. Frames sent from any other
+thread are written at once.
 """
 
 from __future__ import annotations
@@ -100,6 +104,8 @@ class SocketcandServerBus(can.BusABC):
         self._clients: dict[socket.socket, _Client] = {}
         self._clients_lock = threading.Lock()
         self._inbox: deque[can.Message] = deque()
+        self._serving: int | None = None  # ident of the thread that last called recv()
+        self._outbox: list[str] = []  # the serving thread's frames, written at its next recv
         self.malformed = 0  # `< send >` commands dropped as malformed
         self.last_malformed = ""
         self.channel_info = f"socketcand server {channel} on {self.url}"
@@ -119,6 +125,8 @@ class SocketcandServerBus(can.BusABC):
 
     # -- python-can bus --------------------------------------------------------------------
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        self._serving = threading.get_ident()
+        self._flush()
         end = None if timeout is None else time.monotonic() + timeout
         while not self._inbox:
             remaining = None if end is None else max(0.0, end - time.monotonic())
@@ -138,12 +146,30 @@ class SocketcandServerBus(can.BusABC):
         line = format_frame(msg)
         if line is None:
             return
+        if threading.get_ident() == self._serving:
+            self._outbox.append(line)  # written at this thread's next recv() (see above)
+            return
+        self._broadcast(line)
+
+    def flush(self) -> None:
+        """Write what the serving thread sent since its last `recv()` (for a serving thread
+        that stops receiving; `recv()` and `shutdown()` do it by themselves)."""
+        if threading.get_ident() == self._serving:
+            self._flush()
+
+    def _flush(self) -> None:
+        if self._outbox:
+            lines, self._outbox = "".join(self._outbox), []
+            self._broadcast(lines)
+
+    def _broadcast(self, text: str) -> None:
         with self._clients_lock:
             targets = [c for c in self._clients.values() if c.state == RAW]
         for client in targets:
-            self._write(client, line)
+            self._write(client, text)
 
     def shutdown(self) -> None:
+        self._flush()
         with self._clients_lock:
             clients = list(self._clients.values())
         for client in clients:

@@ -38,7 +38,9 @@ value served is then the one for the moment of the request, as with the in-proce
 (no extra latency, no sampling alias between two 1 kHz clocks), it costs no thread and no
 wake-ups in the driver's process, and neither process ever waits for the other (the writer
 stores, the reader takes the newest complete copy). A child that died is a `DeviceFault`
-at the next request, and one that dies while a request waits, within `timeout_s`.
+within `timeout_s` of the next request (python-can's socketcand client does not report the
+closed connection: the request times out, or the send fails, and the driver then finds the
+child gone; it is not polled per request, which cost 3 % of a read).
 """
 
 from __future__ import annotations
@@ -303,7 +305,6 @@ class AtiNetCanSensor(ForceTorqueSensor):
         """Send `request`, collect one reply frame per opcode of `opcodes`, in that order,
         within `timeout_s`. Frames that cannot belong to this reply are skipped."""
         bus = self._require_bus()
-        self._check_emulator_process()
         try:
             drain_can(bus, max_frames=_DRAIN_LIMIT)  # stale replies to an earlier request
             bus.send(can.Message(arbitration_id=request.arbitration_id, data=request.data,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import importlib
 
 # Each module vfd_hal.bench.<name> exposes HELP, add_arguments(parser) and run(args) -> int.
-BENCHES = ("detector", "loop", "sim", "detection", "light")
+BENCHES = ("detector", "loop", "sim", "detection", "light", "canlink")
 
 
 def add_parser(sub) -> None:
