@@ -356,6 +356,35 @@ def test_shared_wrench_source(channel):
 
 
 # -- faults ------------------------------------------------------------------------------
+def test_a_reply_queued_before_the_deadline_survives_a_stall_of_the_drivers_thread(channel):
+    """Both reply frames are queued, but the driver's thread stalls after taking the first
+    one until past `timeout_s` (a starved process): the second still counts."""
+    wrench = [3.0, 0.0, -20.0, 0.0, 0.25, 0.0]
+    with vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel,
+                             emulator={"wrench": wrench}, timeout_s=0.5) as ft:
+        ft.read()
+        real = ft._bus.recv
+        stalls = []
+
+        def stalled(timeout=None):
+            msg = real(timeout=timeout)
+            if msg is not None and msg.arbitration_id & 0xF == p.READ_SG_A:
+                time.sleep(2.0)  # 4 x timeout_s; the emulator queued part B meanwhile
+                stalls.append(msg)
+            return msg
+
+        ft._bus.recv = stalled
+        w = ft.read()
+        assert len(stalls) == 1
+        assert np.all(np.abs(w.force - wrench[:3]) <= F_TOL)
+        assert np.all(np.abs(w.torque - wrench[3:]) <= T_TOL)
+        ft._bus.recv = real
+        ft.emulator.silence()  # and a reply that never came is still a timeout
+        with pytest.raises(DeviceTimeout, match=r"no answer to read SG data within 500 ms "
+                           r"\(0/2 frames\)"):
+            ft.read()
+
+
 def test_flood_on_the_sensor_ids_neither_breaks_reads_nor_recover(channel):
     # 5000 frames shaped like SG part B (opcode 1) that no request asked for: the emulator
     # ignores them, the driver must skip them, and recover() must empty its queue.

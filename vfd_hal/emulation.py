@@ -274,6 +274,17 @@ class EmulatorProcess:
         """None while it runs; its exit code (negative: killed by that signal) after."""
         return self._proc.poll()
 
+    def exited(self, wait_s: float = 0.0) -> int | None:
+        """Its exit code if it has exited within `wait_s` s, else None. A killed process's
+        sockets close a little before it can be reaped (its threads still exit): after a
+        broken link, wait a moment before judging."""
+        import subprocess
+
+        try:
+            return self._proc.wait(timeout=wait_s) if wait_s > 0 else self._proc.poll()
+        except subprocess.TimeoutExpired:
+            return None
+
     def stop(self) -> None:
         """Close its stdin and wait for it to exit (killed if it does not). Idempotent."""
         try:

@@ -71,6 +71,7 @@ log = logging.getLogger(__name__)
 
 _DRAIN_LIMIT = 1024  # frames dropped at most before a request (stale replies)
 _RECOVER_DRAIN_S = 2.0  # time recover() may spend emptying the receive queue
+_LATE_FRAMES = 16  # queued frames still looked at once a reply's deadline has passed
 
 ForceUnit = Literal["lbf", "N", "klbf", "kN", "kgf", "gf"]
 TorqueUnit = Literal["lbf-in", "lbf-ft", "N-m", "N-mm", "kgf-cm", "kN-m"]
@@ -315,21 +316,28 @@ class AtiNetCanSensor(ForceTorqueSensor):
         name = p.opcode_name(request.opcode)
         replies: list[p.Frame] = []
         deadline = time.monotonic() + self.params.timeout_s
+        late = 0  # frames taken after the deadline
         while len(replies) < len(opcodes):
             remaining = deadline - time.monotonic()
             if remaining <= 0:
+                late += 1
+            msg = None
+            if late <= _LATE_FRAMES:
+                # past the deadline, frames that had arrived by then still count (without
+                # waiting): a stall of this thread must not lose a reply already queued
+                try:
+                    msg = bus.recv(timeout=max(remaining, 0.0))
+                except (can.CanError, OSError) as exc:
+                    self._check_emulator_process()
+                    raise DeviceFault(f"{self._where()}: CAN receive failed: {exc}") from exc
+            if msg is None:
+                if remaining > 0:
+                    continue
                 self._check_emulator_process()
                 raise DeviceTimeout(
                     f"{self._where()}: no answer to {name} within "
                     f"{self.params.timeout_s * 1e3:.0f} ms ({len(replies)}/{len(opcodes)} "
                     f"frames)")
-            try:
-                msg = bus.recv(timeout=remaining)
-            except (can.CanError, OSError) as exc:
-                self._check_emulator_process()
-                raise DeviceFault(f"{self._where()}: CAN receive failed: {exc}") from exc
-            if msg is None:
-                continue
             if msg.is_error_frame:
                 raise DeviceFault(f"{self._where()}: CAN error frame while waiting for {name} "
                                   f"(ID {msg.arbitration_id:#x}, data {bytes(msg.data).hex()})")
@@ -384,11 +392,15 @@ class AtiNetCanSensor(ForceTorqueSensor):
             raise DeviceFault(f"{self._where()}: {exc}") from exc
 
     def _check_emulator_process(self) -> None:
-        """DeviceFault if the emulator's process has exited (it serves the bus)."""
+        """After a failed exchange: DeviceFault if the emulator's process has exited (it
+        serves the bus), waiting for it a moment (see `EmulatorProcess.exited`)."""
         emu = self._emulator
-        if isinstance(emu, AtiEmulatorProcess) and not emu.running:
+        if not isinstance(emu, AtiEmulatorProcess):
+            return
+        code = emu.exited(wait_s=min(0.25, self.params.timeout_s))
+        if code is not None:
             raise DeviceFault(f"{self._where()}: the emulator process (pid {emu.pid}) exited "
-                              f"with code {emu.returncode}")
+                              f"with code {code}")
 
     def _shared_source(self) -> Callable:
         key = self.params.emulator.shared_key
