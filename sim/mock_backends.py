@@ -20,6 +20,7 @@ from vfd_hal.calibration import (
 )
 from vfd_hal.device import Arm, Camera, ForceTorqueSensor, Laser, Params
 from vfd_hal.kinematics import matrix_to_quaternion
+from vfd_hal.kinematics import warm_up as kinematics_warm_up
 from vfd_hal.types import (
     ArmState,
     CameraIntrinsics,
@@ -58,6 +59,9 @@ class MockArm(Arm):
     def _on_configure(self) -> None:
         self.world = shared_world(self.context)
         self._qdot_max = pa10_model.QDOT_MAX * self.params.speed_scale
+        # the DLS kernel loaded now (~0.5 s, seconds on a loaded machine), not in the first
+        # write(): on the wall clock the plan would run ahead of an arm stalled there
+        kinematics_warm_up()
 
     def _on_activate(self) -> None:
         self._set_qdot(np.zeros(7))  # setpoint = current state: no jump on activation

@@ -35,6 +35,7 @@ from pydantic import Field
 from vfd_drivers.pa10 import model as pa10_model
 from vfd_hal.device import Arm, Camera, ForceTorqueSensor, Params
 from vfd_hal.kinematics import matrix_to_quaternion
+from vfd_hal.kinematics import warm_up as kinematics_warm_up
 from vfd_hal.types import (
     ArmState,
     Header,
@@ -94,6 +95,9 @@ class PyBulletArm(Arm):
     def _on_configure(self) -> None:
         self.world = _acquire(self)
         self._qdot_max = pa10_model.QDOT_MAX * self.params.speed_scale
+        # the DLS kernel loaded now (~0.5 s, seconds on a loaded machine), not in the first
+        # write(): on the wall clock the plan would run ahead of an arm stalled there
+        kinematics_warm_up()
 
     def _on_activate(self) -> None:
         self._set_qdot(np.zeros(7))  # setpoint = hold the current state: no jump
