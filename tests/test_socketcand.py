@@ -4,12 +4,14 @@ linux-can/socketcand doc/protocol.md; vfd_hal/shared_vector.py across two proces
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import socket
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 
 import can
 import numpy as np
@@ -42,10 +44,17 @@ class Served:
         return can.Bus(interface="socketcand", host="127.0.0.1", port=self.bus.port,
                        channel=channel or self.bus.channel)
 
-    def raw(self) -> socket.socket:
-        s = socket.create_connection(("127.0.0.1", self.bus.port), timeout=T_OK)
-        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        return s
+    @contextlib.contextmanager
+    def raw(self) -> Iterator[tuple[socket.socket, list[bytes]]]:
+        """A plain TCP client past the server's greeting (checked): (socket, `read_line`'s
+        buffer); closed on exit."""
+        s, buf = socket.create_connection(("127.0.0.1", self.bus.port), timeout=T_OK), []
+        try:
+            s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            assert read_line(s, buf) == "< hi >"
+            yield s, buf
+        finally:
+            s.close()
 
     def close(self) -> None:
         self._stop.set()
@@ -118,9 +127,7 @@ def test_the_server_sends_frames_python_cans_client_parses(served):
 def test_the_protocol_lines_are_socketcands(served):
     """Literal lines from doc/protocol.md and src/state_raw.c: greeting, open, rawmode, the
     frame format (3-digit ID, padded upper-case data without spaces), echo, errors."""
-    s, buf = served.raw(), []
-    try:
-        assert read_line(s, buf) == "< hi >"
+    with served.raw() as (s, buf):
         s.sendall(b"< open vfd-test >")
         assert read_line(s, buf) == "< ok >"
         s.sendall(b"< rawmode >")
@@ -141,14 +148,10 @@ def test_the_protocol_lines_are_socketcands(served):
         a, b = served.inbox.get(timeout=T_OK), served.inbox.get(timeout=T_OK)
         assert (a.arbitration_id, bytes(a.data), b.arbitration_id, bytes(b.data)) == (
             0x1, b"", 0x1F1, b"\x0a\xff")
-    finally:
-        s.close()
 
 
 def test_malformed_send_lines_are_dropped_and_counted(served):
-    s, buf = served.raw(), []
-    try:
-        read_line(s, buf)
+    with served.raw() as (s, buf):
         s.sendall(b"< open vfd-test >< rawmode >")
         assert [read_line(s, buf), read_line(s, buf)] == ["< ok >", "< ok >"]
         bad = [b"< send 123 2 01 >",  # DLC 2, one byte
@@ -164,20 +167,14 @@ def test_malformed_send_lines_are_dropped_and_counted(served):
         assert (msg.arbitration_id, bytes(msg.data)) == (0x124, b"\xaa")
         assert served.inbox.empty()
         assert served.bus.malformed == len(bad)
-    finally:
-        s.close()
 
 
 def test_a_wrong_bus_name_is_refused_and_the_connection_closed(served):
-    s, buf = served.raw(), []
-    try:
-        read_line(s, buf)
+    with served.raw() as (s, buf):
         s.sendall(b"< open can9 >")
         assert read_line(s, buf) == "< error could not open bus >"
         s.settimeout(T_OK)
         assert s.recv(16) == b""  # closed by the server
-    finally:
-        s.close()
     with pytest.raises(can.CanError, match="could not open bus"):
         served.client("can9")
 
