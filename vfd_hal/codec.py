@@ -760,14 +760,9 @@ def decode_checked(msg_type: type | str,
     the fast readers apply: every float of a Wrench, Twist or Pose must be finite, and their
     sum is finite exactly when each term is (but for an overflow, which the exact check
     then clears)."""
-    cls = _CLASS_OF.get(msg_type) or message_class(msg_type)
-    fast = _FAST_DECODERS.get(cls)
-    if fast is not None:
-        got = _dec_stamped(payload, fast[0])
-        if got is not None:
-            msg = fast[1](*got)
-            return msg, ([] if math.isfinite(sum(got[1])) else nonfinite_fields(msg))
-    msg = decode(cls, payload)
+    msg, values = _decode(_CLASS_OF.get(msg_type) or message_class(msg_type), payload)
+    if values is not None and math.isfinite(sum(values)):
+        return msg, []
     return msg, nonfinite_fields(msg)
 
 
@@ -777,22 +772,27 @@ def decode(msg_type: type | str, payload: bytes | bytearray | memoryview) -> Any
     Raises `CodecError` (and nothing else) on a malformed payload. An `Image`'s data is a
     view on `payload`, which must therefore stay alive and unmodified while it is used.
     """
-    cls = _CLASS_OF.get(msg_type) or message_class(msg_type)
+    return _decode(_CLASS_OF.get(msg_type) or message_class(msg_type), payload)[0]
+
+
+def _decode(cls: type, payload) -> tuple[Any, list | None]:
+    """The message, and the floats of the one-struct stamped reader where it applied (every
+    float of the message: Wrench, Twist, Pose), else None."""
     fast = _FAST_DECODERS.get(cls)
     if fast is not None:
         got = _dec_stamped(payload, fast[0])
         if got is not None:
-            return fast[1](*got)
+            return fast[1](*got), got[1]
     elif cls is GlrSample:
         glr = _dec_glr_fast(payload)
         if glr is not None:
-            return glr
+            return glr, None
     name, dec = _DECODERS[cls]
     try:
         r = _Reader(payload, name)
         msg = dec(r)
         r.finish()
-        return msg
+        return msg, None
     except CodecError:
         raise
     except (struct.error, ValueError, TypeError, IndexError, OverflowError) as exc:
