@@ -288,9 +288,14 @@ def test_line_map_votes_count_frames_not_lines_across_the_angle_wrap():
                       if abs(s[i] - s[j]) <= tol_s
                       and abs(((a[i] - a[j]) + 90.0) % 180.0 - 90.0) <= tol_a}
             want.append(len(frames))
-        np.testing.assert_array_equal(_votes(s, a, f, tol_s, tol_a), want)
+        votes, members = _votes(s, a, f, tol_s, tol_a)
+        np.testing.assert_array_equal(votes, want)
+        best = int(np.argmax(want))
+        near_best = [abs(s[best] - s[j]) <= tol_s
+                     and abs(((a[best] - a[j]) + 90.0) % 180.0 - 90.0) <= tol_a for j in range(n)]
+        np.testing.assert_array_equal(members, near_best)
     # by hand: 89° and −89° are 2° apart; frame 0's two lines vote once
     s = np.array([0.0, 0.0005, 0.001, 0.0])
     a = np.array([89.0, -89.0, 88.0, 10.0])
     f = np.array([0, 0, 1, 2])
-    assert _votes(s, a, f, 0.002, 6.0).tolist() == [2, 2, 2, 1]
+    assert _votes(s, a, f, 0.002, 6.0)[0].tolist() == [2, 2, 2, 1]

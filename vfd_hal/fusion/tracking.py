@@ -318,9 +318,10 @@ class PlaneLine:
 
 @jit
 def _votes(s: np.ndarray, a: np.ndarray, f: np.ndarray, along_tol: float,
-           angle_tol: float) -> np.ndarray:
+           angle_tol: float) -> tuple[np.ndarray, np.ndarray]:
     """For each detection, the frames that saw a line near it: within `along_tol` along the
-    path and `angle_tol` in direction (several lines of one frame vote once). Detections
+    path and `angle_tol` in direction (several lines of one frame vote once); and which
+    detections are near the first one with the most votes (np.argmax's pick). Detections
     are kept in frame order (`f` non-decreasing), so a frame is one run of j. Compiled: the
     n × n comparison was a millisecond per new frame in numpy at n = 300."""
     n = s.size
@@ -328,12 +329,24 @@ def _votes(s: np.ndarray, a: np.ndarray, f: np.ndarray, along_tol: float,
     for i in range(n):
         last = -1
         for j in range(n):
-            if f[j] == last or abs(s[i] - s[j]) > along_tol:
-                continue
-            if abs((a[i] - a[j] + 90.0) % 180.0 - 90.0) <= angle_tol:
+            if f[j] != last and _near(s, a, i, j, along_tol, angle_tol):
                 votes[i] += 1
                 last = f[j]
-    return votes
+    members = np.zeros(n, np.bool_)
+    if n:
+        best = int(np.argmax(votes))
+        for j in range(n):
+            members[j] = _near(s, a, best, j, along_tol, angle_tol)
+    return votes, members
+
+
+@jit
+def _near(s: np.ndarray, a: np.ndarray, i: int, j: int, along_tol: float,
+          angle_tol: float) -> bool:
+    """Detections i and j are the same line: this close along the path and in direction
+    (angles compared modulo 180°: a line has no sign)."""
+    return (abs(s[i] - s[j]) <= along_tol
+            and abs((a[i] - a[j] + 90.0) % 180.0 - 90.0) <= angle_tol)
 
 
 def warm_up() -> None:
@@ -438,12 +451,10 @@ class LineMap:
         s, a, f = s[keep], a[keep], f[keep]
         if len(s) < c.min_support:
             return None
-        votes = _votes(s, a, f, c.along_tol_m, c.angle_tol_deg)
+        votes, members = _votes(s, a, f, c.along_tol_m, c.angle_tol_deg)
         i = int(np.argmax(votes))
         if votes[i] < c.min_support:
             return None
-        members = (np.abs(s - s[i]) <= c.along_tol_m) & (
-            np.abs((a[i] - a + 90.0) % 180.0 - 90.0) <= c.angle_tol_deg)
         s0 = float(np.median(s[members]))
         a0 = float(a[i] + np.median((a[members] - a[i] + 90.0) % 180.0 - 90.0))
         r = math.radians(a0)
