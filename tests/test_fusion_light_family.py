@@ -79,3 +79,42 @@ def test_spec_on_a_fixed_subset(kind):
             hits.append(bool(lines) and max(line_error(lines[0].p1, lines[0].p2,
                                                        case.truth)) <= 2.0)
     assert np.mean(hits) >= 0.95
+
+
+def test_split_line_recovers_a_line_through_ambiguous_labels():
+    """`ring_kernels.split_line` against its definition: 600 points either side of a known
+    line, 40 % of them fitting both planes (ring aliasing), 3 % fitting only the wrong one;
+    the split's line is the true one and leaves at most the wrong ones on the wrong side."""
+    from vfd_hal.fusion import ring_kernels as rk
+    rng = np.random.default_rng(2026)
+    uv = rng.uniform(0.0, 100.0, (600, 2))
+    th = np.deg2rad(70.0)
+    nrm = np.array([np.cos(th), np.sin(th)])
+    on_b = (uv - 50.0) @ nrm > 0
+    fa, fb = ~on_b, on_b.copy()
+    both = rng.random(600) < 0.4
+    fa[both] = fb[both] = True
+    wrong = (rng.random(600) < 0.03) & ~both
+    fa[wrong], fb[wrong] = on_b[wrong], ~on_b[wrong]
+    cost, pt, n = rk.split_line(uv, fa, fb, 180, 12)
+    assert 0 <= cost <= wrong.sum()
+    assert abs(float(n @ nrm)) >= np.cos(np.deg2rad(3.0))
+    assert abs(float((pt - 50.0) @ nrm)) <= 2.0            # the split passes near (50, 50)
+    assert np.mean(((uv - pt) @ n > 0) == on_b) >= 0.97    # B's side is B's
+
+
+def test_a_step_whose_rings_alias_is_found_by_the_split():
+    """A 2.2 mm step seen from 0.27 m (seed 41, scene #5): many crossings fit both planes
+    with some ring reading, so the nearest-plane labels are not separated by any line.
+    Split by side (`_split_step`) the step line is within 2 px / 2°; without it, no line."""
+    from dataclasses import replace
+    case = list(cases(20, 41, ("step",), ("scene",)))[5]
+    assert abs(case.params["step_mm"] + 2.164) < 1e-3
+    det = detector_for(case)
+    trace: list[str] = []
+    ln = det.crease_line(case.image, trace)
+    assert ln is not None and ln.kind == "step"
+    assert max(line_error(ln.p1, ln.p2, case.truth)) <= 2.0
+    assert any(t.startswith("split:") for t in trace)
+    det.crease_finder.params = replace(det.crease_finder.params, split_max_wrong=0.0)
+    assert det.crease_line(case.image) is None

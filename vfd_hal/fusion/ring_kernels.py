@@ -856,6 +856,61 @@ def ring_ends(smooth, K, o, a, e1, e2, half_angles, pn, pc, line_point, line_dir
 
 
 @jit
+def split_line(uv, fa, fb, n_dirs, min_side):
+    """The image line that best splits the crossings into one side on plane A and one on
+    plane B, with no labels given: over `n_dirs` normal directions in [0, π) and every split
+    between consecutive projections, the fewest points on the wrong side (on A's side but not
+    fitting A (`fa` false), or on B's side but not fitting B); points fitting both planes
+    count for neither, so ring aliasing (a reading of the other plane that fits too) does not
+    pull the line. Each side must hold ≥ `min_side` points that fit its plane only. Ties:
+    the widest gap between the two sides' projections. Returns (cost, point (2,), unit
+    normal (2,)): points with (uv − point)·normal > 0 are on B's side; cost −1: no split."""
+    n = uv.shape[0]
+    tot_na, tot_nb = 0, 0
+    for i in range(n):
+        tot_na += not fa[i]
+        tot_nb += not fb[i]
+    best_cost, best_gap = -1, -1.0
+    best_pt = np.zeros(2)
+    best_nrm = np.zeros(2)
+    proj = np.empty(n)
+    for t in range(n_dirs):
+        th = math.pi * t / n_dirs
+        c, s = math.cos(th), math.sin(th)
+        for i in range(n):
+            proj[i] = uv[i, 0] * c + uv[i, 1] * s
+        order = np.argsort(proj)
+        na_lo = nb_lo = xa_lo = xb_lo = 0
+        xa_tot = xb_tot = 0
+        for i in range(n):
+            xa_tot += fa[i] and not fb[i]
+            xb_tot += fb[i] and not fa[i]
+        for k in range(1, n):
+            i = order[k - 1]
+            na_lo += not fa[i]
+            nb_lo += not fb[i]
+            xa_lo += fa[i] and not fb[i]
+            xb_lo += fb[i] and not fa[i]
+            gap = proj[order[k]] - proj[i]
+            mid = 0.5 * (proj[order[k]] + proj[i])
+            for flip in range(2):
+                if flip == 0:       # A below the split, B above
+                    cost = na_lo + (tot_nb - nb_lo)
+                    ok = xa_lo >= min_side and xb_tot - xb_lo >= min_side
+                else:
+                    cost = nb_lo + (tot_na - na_lo)
+                    ok = xb_lo >= min_side and xa_tot - xa_lo >= min_side
+                if not ok:
+                    continue
+                if best_cost < 0 or cost < best_cost or (cost == best_cost and gap > best_gap):
+                    best_cost, best_gap = cost, gap
+                    sg = 1.0 if flip == 0 else -1.0
+                    best_nrm[0], best_nrm[1] = sg * c, sg * s
+                    best_pt[0], best_pt[1] = mid * c, mid * s
+    return best_cost, best_pt, best_nrm
+
+
+@jit
 def ransac_line(P, tol):
     """Inlier mask of the line through two of the points P (M, 2) (all pairs) with the most
     points within tol (ties: the smaller summed distance, capped at tol), refined twice by
@@ -1312,6 +1367,8 @@ def warm_up() -> None:
         side_planes(sq, P3, np.ones(6), np.array([0, 0, 0, 1, 1, 1]), np.array([3.0, 0.0]),
                     np.array([0.0, 1.0]), K, 2, 3, 0.999)
         ransac_line(sq, 1.0)
+        split_line(sq, np.array([True, True, True, False, False, True]),
+                   np.array([False, False, True, True, True, True]), 4, 1)
         cp = np.array([[0.0, 0], [1, 0], [2, 0], [2, 1], [2, 2], [1, 2], [0, 2], [0, 1]] * 4)
         ci = np.arange(32)
         contour_corners(cp, ci * 0, ci * 0 + 32, ci, 3, 2, 2, 28.0, 240, 320, 0)

@@ -113,6 +113,9 @@ class CreaseParams:
                                       # tried as a crease's far side (0 disables the test)
     side_refit_fraction: float = 0.25  # a crease whose smaller side holds less than this
                                        # share of the points is refitted by sides
+    split_max_wrong: float = 0.1      # planes no nearest-plane labelling separates: split by
+                                      # side if at most this share lies on the wrong side
+                                      # (0 disables; `_split_step`)
 
 
 @dataclass(slots=True)
@@ -546,7 +549,40 @@ def _two_plane_fit(pa, pb, Xa, ga, La, ray, uv, K, p: CreaseParams, stop, trace
                 fit = None if got is first else got
     if fit is None:
         fit = _step_line(pa, pb, P3, labels, ray, lab_ring, uv, K, p, ang, trace)
+    if fit is None and p.split_max_wrong > 0 and ang < p.min_angle_deg:
+        fit = _split_step(pa, pb, Xa, ga, La, ray, uv, K, p, ang, trace)
     return fit
+
+
+def _split_step(pa, pb, Xa, ga, La, ray, uv, K, p: CreaseParams, ang, trace
+                ) -> SurfaceFit | None:
+    """Two parallel planes whose nearest-plane labels no line separates: ring aliasing. Across a
+    step of about a ring spacing's shift, many crossings fit both planes with some ring
+    reading, and the nearer plane is then noise. Labelled instead by the side of the image
+    line that leaves the fewest points on a side whose plane they do not fit
+    (`ring_kernels.split_line`; points fitting both do not count), each with its side's
+    reading, the step line follows from those labels (`_step_line`). Taken only if at most
+    `split_max_wrong` of the points that fit a plane lie on the wrong side."""
+    def stop(why: str) -> None:
+        if trace is not None:
+            trace.append(why)
+
+    Xc, gc = np.ascontiguousarray(Xa), np.ascontiguousarray(ga)
+    ka, da = rk.best_label(Xc, gc, pa[0], float(pa[1]))
+    kb, db = rk.best_label(Xc, gc, pb[0], float(pb[1]))
+    fa, fb = da <= p.plane_tol_px, db <= p.plane_tol_px
+    cost, pt, nrm = rk.split_line(np.ascontiguousarray(uv), fa, fb, 120, p.min_side_points)
+    fitting = int(np.count_nonzero(fa | fb))
+    if cost < 0:
+        return stop("split: no side of its own plane")
+    stop(f"split: {cost} of {fitting} on the wrong side")
+    if cost > p.split_max_wrong * fitting:
+        return None
+    on_b = (uv - pt) @ nrm > 0
+    labels = np.where(on_b, np.where(fb, 1, -1), np.where(fa, 0, -1))
+    k = np.where(on_b, kb, ka)
+    idx = np.arange(len(uv))
+    return _step_line(pa, pb, Xc[idx, k], labels, ray, La[idx, k], uv, K, p, ang, trace)
 
 
 def _crease_projection(pa, pb, P3, labels, K) -> SurfaceFit | None:
