@@ -126,8 +126,11 @@ def _spec_grid(kind, values):
 
 ALIASED = "step shift near a whole ring spacing: the rings look continuous, few ring ends"
 STEP_MISSES = {
-    **{(h, e, o): "1 mm = 1 px of parallax: the planes 0.6 px apart, labels not separable"
-       for h in (1, -1) for e in (60, 90, 120) for o in (-6, 4)},
+    # 1 mm = 1 px of parallax: the planes 0.6 px apart; 9 of the 12 are found by the split
+    # by side (triangulation._split_step), these three not:
+    (1, 90, -6): "1 mm: the pair of planes is read as a crease, its line 7.7 px off",
+    (1, 120, 4): "1 mm: the best split leaves 142 of 546 points on the wrong side: no line",
+    (-1, 60, 4): "1 mm: the best split leaves 107 of 541 points on the wrong side: no line",
     (5, 60, -6): "line 3.3 px / 2.6° off (5 of 6 ring ends on one line; cause not known)",
     (10, 60, -6): ALIASED + " (2 found): 16 px off",
     (10, 90, 4): ALIASED + ": 11 px off",

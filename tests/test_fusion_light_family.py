@@ -118,3 +118,41 @@ def test_a_step_whose_rings_alias_is_found_by_the_split():
     assert any(t.startswith("split:") for t in trace)
     det.crease_finder.params = replace(det.crease_finder.params, split_max_wrong=0.0)
     assert det.crease_line(case.image) is None
+
+
+def test_fused_direction_weights_by_inverse_variance():
+    """`_fused_direction` against its definition: the angle halfway for equal variances, a
+    quarter of the way for 3:1, the sign of the second direction, and `_direction_variance`
+    against σ²/Σt² on points of known scatter."""
+    from vfd_hal.fusion.triangulation import _direction_variance, _fused_direction
+    d0, d1 = np.array([1.0, 0.0]), np.array([np.cos(0.1), np.sin(0.1)])
+    assert np.allclose(_fused_direction(d0, 1.0, d1, 1.0), [np.cos(0.05), np.sin(0.05)])
+    assert np.allclose(_fused_direction(-d0, 3.0, d1, 1.0), [np.cos(0.075), np.sin(0.075)])
+    assert np.allclose(_fused_direction(d0, 1.0, d1, np.inf), d0)
+    t = np.linspace(-10.0, 10.0, 21)
+    r = np.where(np.arange(21) % 2 == 0, 0.5, -0.5)
+    q = np.column_stack([t, r])
+    want = float(np.sum(r * r) / 19) / float(np.sum(t * t))
+    assert _direction_variance(q, np.zeros(2), np.array([1.0, 0.0])) == pytest.approx(want)
+
+
+def test_a_step_edge_from_few_ring_ends_keeps_the_boundary_direction():
+    """A 1.2 mm step (seed 42, synth #1): the first line (boundary midpoints) is 0.5 px /
+    0.6° off; the four ring ends, on part of it only, give a line 2.2° off. Their
+    directions weighted by their variances, the step line is within 2 px / 2°; the ends'
+    direction alone is not."""
+    import vfd_hal.fusion.triangulation as tri
+    case = list(cases(20, 42, ("step",), ("synth",)))[1]
+    assert abs(case.params["step_mm"] - 1.219) < 1e-3
+    det = detector_for(case)
+    trace: list[str] = []
+    ln = det.crease_line(case.image, trace)
+    assert ln is not None and ln.kind == "step" and "on the edge line" in trace[-1]
+    assert max(line_error(ln.p1, ln.p2, case.truth)) <= 2.0
+    fused = tri._fused_direction
+    try:
+        tri._fused_direction = lambda d0, v0, d1, v1: fused(d0, v0, d1, 0.0)  # ends only
+        ln = det.crease_line(case.image)
+    finally:
+        tri._fused_direction = fused
+    assert max(line_error(ln.p1, ln.p2, case.truth)) > 2.0

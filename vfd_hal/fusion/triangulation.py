@@ -47,6 +47,7 @@ test (e.g. D. Eberly, "Intersection of a Line and a Cone", Geometric Tools, 2000
 
 from __future__ import annotations
 
+import math
 import threading
 from dataclasses import dataclass
 from functools import lru_cache
@@ -381,6 +382,8 @@ class SurfaceFit:
     upper: int = -1                     # step: the label of the upper plane (0, 1)
     between: bool = False               # step: the first line is the one between the planes'
                                         # points (no boundary midpoints): less certain
+    dir_var: float = math.inf           # step: variance (rad²) of the first line's direction
+                                        # from its boundary midpoints (inf: none)
 
 
 def _fit_line_tls(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -714,7 +717,45 @@ def _step_line(pa, pb, P3, labels, ray, ring, uv, K, p, ang, trace) -> SurfaceFi
     resid = float(np.sqrt(np.mean(((bpts[inl] - m) @ nrm_px) ** 2))) if inl.any() else 0.0
     return SurfaceFit("step", (pa, pb), labels, x0, u3, p1, p2, resid, ang,
                       step_m=float(zb - za), rings=ring, upper=0 if za < zb else 1,
-                      between=between)
+                      between=between,
+                      dir_var=math.inf if between else _midpoint_direction_variance(
+                          bpts[inl], m, d, p.edge_search_px))
+
+
+def _direction_variance(q: np.ndarray, m: np.ndarray, d: np.ndarray) -> float:
+    """Variance (rad²) of the direction of the least-squares line (m, d) through the points
+    q (k, 2): σ² / Σ tᵢ², σ² the residual variance (k − 2 degrees of freedom), tᵢ the
+    points' positions along the line from their centroid; inf with fewer than 3 points."""
+    k = len(q)
+    if k < 3:
+        return math.inf
+    r = (q - m) @ np.array([-d[1], d[0]])
+    t = (q - q.mean(axis=0)) @ d
+    return float(np.sum(r * r) / (k - 2)) / max(float(np.sum(t * t)), 1e-12)
+
+
+def _midpoint_direction_variance(q: np.ndarray, m: np.ndarray, d: np.ndarray,
+                                 spacing_px: float) -> float:
+    """Variance (rad²) of a step line's direction from its boundary midpoints q: their
+    scatter (`_direction_variance`) and their bias. A midpoint lies up to half a ring
+    spacing off the edge, by an amount that need not average out along the line: taken as
+    a tilt of up to ±(spacing/2) over the midpoints' span L, uniform, (spacing/2)²/(3 L²)."""
+    span = float(np.ptp((q - m) @ d)) if len(q) else 0.0
+    if span <= 0.0:
+        return math.inf
+    return _direction_variance(q, m, d) + (0.5 * spacing_px) ** 2 / (3.0 * span * span)
+
+
+def _fused_direction(d0: np.ndarray, v0: float, d1: np.ndarray, v1: float) -> np.ndarray:
+    """The inverse-variance weighted mean of two line directions (angles), as d1's sign."""
+    if d0 @ d1 < 0:
+        d0 = -d0
+    a0, a1 = math.atan2(d0[1], d0[0]), math.atan2(d1[1], d1[0])
+    da = (a0 - a1 + math.pi) % (2 * math.pi) - math.pi
+    w0 = 1.0 / max(v0, 1e-12)
+    w1 = 0.0 if not math.isfinite(v1) else 1.0 / max(v1, 1e-12)
+    a = a1 + da * w0 / (w0 + w1)
+    return np.array([math.cos(a), math.sin(a)])
 
 
 def _background(img: np.ndarray) -> float:
@@ -868,13 +909,18 @@ class CreaseFinder:
             spread = float(np.ptp(q @ d0)) if len(q) else 0.0
             enough = inl.sum() >= 4 or (inl.sum() == 3 and spread >= 3.0 * p.edge_search_px)
             if enough:
-                m, d = _fit_line_tls(ends[inl])
+                m, d = _fit_line_tls(q)
                 if d[0] < 0 or (d[0] == 0 and d[1] < 0):
                     d = -d
                 # the first line's direction is poor where few rays pass from one plane
                 # to the other: more ends may turn it further
                 turn = 15.0 if inl.sum() < 6 else 30.0
                 if abs(float(d @ d0)) >= np.cos(np.deg2rad(turn)):
+                    if math.isfinite(fit.dir_var):
+                        # a few ends on part of a long line fix its offset better than its
+                        # angle: the two directions weighted by their variances
+                        d = _fused_direction(d0, fit.dir_var, d, _direction_variance(q, m, d))
+                        m = q.mean(axis=0)
                     nrm = np.array([-d[1], d[0]])
                     side = (cr.uv - m) @ nrm
                     fit.p1, fit.p2 = _segment(m, d, cr.uv, side, p)
