@@ -20,6 +20,7 @@ from vfd_drivers.pa10 import model as pa10_model
 from vfd_hal.calibration import NOMINAL, Calibration, load_geometry
 from vfd_hal.errors import ConfigError
 from vfd_hal.scenario import Scenario
+from vfd_hal.surface import warm_up as surface_warm_up
 from vfd_hal.task import READY_CLEARANCE_M, Task
 from vfd_hal.types import CameraIntrinsics
 from vfd_sim.analytic_render import AnalyticRenderer
@@ -63,6 +64,7 @@ class MockWorld:
         self.scenario = scenario
         self.seed = seed
         self.surface = scenario.surface_model()
+        surface_warm_up()            # the contact's kernel: loaded here, not in the first tick
         self.T_world_base = scenario.base_transform()
         self.q = start_configuration(scenario)
         self.qdot = np.zeros(7)
@@ -141,13 +143,11 @@ class MockWorld:
         # the ball tip rests on the surface point that lifts it most: a point at distance ρ
         # from the tip's axis touches the ball at height h(p) + sqrt(r² − ρ²) − r, so the
         # tool rides over a step edge gradually instead of cutting into the face
-        xs, ys, lift = _FOOTPRINT_X + tip[0], _FOOTPRINT_Y + tip[1], _FOOTPRINT_LIFT
-        hs = self.surface.height(xs, ys) + lift
-        i = int(np.argmax(hs))
-        depth = float(hs[i]) - (tip[2] - TIP_RADIUS_M)
+        top, _, n = self.surface.ball_rest(_FOOTPRINT_X, _FOOTPRINT_Y, _FOOTPRINT_LIFT,
+                                           tip[0], tip[1])
+        depth = top - (tip[2] - TIP_RADIUS_M)
         if depth <= 0:
             return np.zeros(3), tip
-        n = np.asarray(self.surface.normal(np.array([xs[i]]), np.array([ys[i]]))).reshape(3)
         v = self.tip_velocity_world()
         fn = sc.surface.stiffness_n_per_m * depth - sc.surface.damping_n_s_per_m * float(n @ v)
         fn = max(fn, 0.0)

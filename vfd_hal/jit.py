@@ -19,8 +19,8 @@ def jit(fn=None, **opts):
 def warm_up_all() -> None:
     """Compile (or load from the cache) every kernel of the core: `make`'s install step runs
     it once so that no test or node process pays the JIT."""
-    from vfd_hal import kinematics
+    from vfd_hal import kinematics, surface
     from vfd_hal.fusion import ring_kernels, tracking
 
-    for module in (ring_kernels, tracking, kinematics):
+    for module in (ring_kernels, tracking, kinematics, surface):
         module.warm_up()

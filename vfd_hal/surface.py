@@ -21,8 +21,35 @@ from typing import Literal
 
 import numpy as np
 
+from vfd_hal.jit import jit
+
 Kind = Literal["flat", "step", "crease"]
 _EPS = 1e-12
+_KIND_CODE = {"flat": 0, "step": 1, "crease": 2}
+
+
+@jit
+def _highest(ox, oy, lift, tx, ty, px, py, n0, n1, kind, value):
+    """`Surface.ball_rest`'s loop: per sample (tx + ox, ty + oy), the height as `height`
+    computes it (the same operations in the same order) plus lift; the first maximum."""
+    best, bi, bs = -np.inf, 0, 0.0
+    for j in range(ox.shape[0]):
+        s = (ox[j] + tx - px) * n0 + (oy[j] + ty - py) * n1
+        h = 0.0
+        if kind == 1 and s > 0.0:
+            h = value
+        elif kind == 2 and s > 0.0:
+            h = value * s
+        h = h + lift[j]
+        if h > best:
+            best, bi, bs = h, j, s
+    return best, bi, bs
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) the footprint kernel on a tiny input."""
+    z = np.zeros(2)
+    _highest(z, z, z, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1, 0.0)
 
 
 @dataclass(frozen=True)
@@ -100,6 +127,23 @@ class Surface:
             tilted = np.array([-k * self._n[0], -k * self._n[1], 1.0]) / np.hypot(1.0, k)
             out[s > 0.0] = tilted
         return out
+
+    def ball_rest(self, ox: np.ndarray, oy: np.ndarray, lift: np.ndarray, tx: float,
+                  ty: float) -> tuple[float, int, np.ndarray]:
+        """Where a ball rests: over the samples (tx + ox, ty + oy) of its footprint, the
+        largest height + lift (the lift of the ball at each sample), that sample's index and
+        the upward normal there. The same numbers as `height`, `argmax` and `normal` on the
+        sample arrays, in one compiled pass (the mock world asks at 1 kHz)."""
+        n0, n1 = float(self._n[0]), float(self._n[1])
+        best, i, s = _highest(ox, oy, lift, float(tx), float(ty), float(self.point[0]),
+                              float(self.point[1]), n0, n1, _KIND_CODE[self.kind],
+                              self.height_m if self.kind == "step" else self._slope)
+        if self.kind == "crease" and s > 0.0:
+            k = self._slope
+            nrm = np.array([-k * self._n[0], -k * self._n[1], 1.0]) / np.hypot(1.0, k)
+        else:
+            nrm = np.array([0.0, 0.0, 1.0])
+        return float(best), int(i), nrm
 
     def face_normal(self) -> np.ndarray:
         """Unit normal of the vertical step face, pointing to the low side."""
