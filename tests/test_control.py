@@ -247,3 +247,22 @@ def test_out_of_contact_the_tool_approaches_at_least_at_approach_mps():
     plain = VisualForceController(ControlConfig(max_linear_mps=1.0), K, force_desired_n=5.0)
     np.testing.assert_allclose(plain.compute_detailed(s_d, s_d, force_n=0.0, normal_cam=n)
                                .force, [0.0, 0.0, 0.01], atol=1e-12)
+
+
+def test_intrinsics_check_is_np_allclose_on_the_last_row():
+    """`check_intrinsics` tests K's last row as np.allclose(row, [0, 0, 1]) does (it is
+    written out element by element for speed): the same verdict on rows near and at the
+    bound, and on NaN."""
+    from vfd_hal.control.interaction import check_intrinsics
+    rng = np.random.default_rng(11)
+    for _ in range(3000):
+        row = np.array([0.0, 0.0, 1.0]) + rng.choice([0.0, 1.0], 3) * rng.normal(0.0, 2e-5, 3)
+        K = np.array([[400.0, 0.0, 160.0], [0.0, 400.0, 120.0], row])
+        try:
+            check_intrinsics(K)
+            ok = True
+        except ValueError:
+            ok = False
+        assert ok == bool(np.allclose(row, [0.0, 0.0, 1.0]))
+    with pytest.raises(ValueError, match="pinhole"):
+        check_intrinsics(np.array([[400.0, 0, 160], [0, 400, 120], [0, 0, np.nan]]))

@@ -109,6 +109,13 @@ def test_signed_distance_and_bad_input():
         gate.update(0.5, None, None, P_C)
     with pytest.raises(ValueError, match="coincide"):
         gate.update(1.1, None, ([5.0, 5.0], [5.0, 5.0]), P_C)
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        with pytest.raises(ValueError, match="p_c"):
+            gate.update(1.2, None, None, [bad, 2.0])
+        with pytest.raises(ValueError, match="line"):
+            gate.update(1.2, None, ([5.0, bad], [9.0, 5.0]), P_C)
+        with pytest.raises(ValueError, match="line"):
+            gate.update(1.2, None, ([5.0, 5.0], [bad, 5.0]), P_C)
 
 
 def test_friction_burst_rejected_real_step_detected_with_glr():

@@ -32,7 +32,11 @@ def check_intrinsics(K) -> np.ndarray:
     k = np.asarray(K, dtype=np.float64)
     if k.shape != (3, 3):
         raise ValueError(f"K: expected a 3×3 camera matrix, got shape {k.shape}")
-    if not (k[0, 0] > 0 and k[1, 1] > 0) or not np.allclose(k[2], [0.0, 0.0, 1.0]):
+    # the last row 0 0 1 as np.allclose's defaults test it (|a − b| ≤ 1e-8 + 1e-5·|b|),
+    # element by element: allclose costs ~25 µs here, and this runs on every frame
+    r0, r1, r2 = (float(v) for v in k[2])
+    if not (k[0, 0] > 0 and k[1, 1] > 0) or not (
+            abs(r0) <= 1e-8 and abs(r1) <= 1e-8 and abs(r2 - 1.0) <= 1e-8 + 1e-5):
         raise ValueError("K: not a pinhole camera matrix (fx, fy > 0, last row 0 0 1): "
                          f"{k.tolist()}")
     return k

@@ -92,11 +92,16 @@ def signed_distance(p_c, p1, p2) -> float:
     return float(d[0] * r[1] - d[1] * r[0]) / norm
 
 
+def _finite2(p: np.ndarray) -> bool:
+    """Both coordinates of a 2-vector finite (np.all(np.isfinite(p)) costs ~4 µs; this
+    runs per force sample)."""
+    return math.isfinite(p[0]) and math.isfinite(p[1])
+
+
 def _measure(p_c: np.ndarray, line, cfg: GateConfig) -> tuple[float, float, bool]:
     """(distance, signed line distance, foot of the perpendicular within the extent)."""
     p1, p2 = (np.asarray(p, dtype=np.float64) for p in line)
-    if p1.shape != (2,) or p2.shape != (2,) or not (np.all(np.isfinite(p1))
-                                                     and np.all(np.isfinite(p2))):
+    if p1.shape != (2,) or p2.shape != (2,) or not _finite2(p1) or not _finite2(p2):
         raise ValueError(f"line: expected two finite pixel points, got {line!r}")
     # The signed distance feeds the crossing test, so it must not depend on which end the
     # line finder calls p1: orient every line the same way (direction with v ≥ 0).
@@ -143,7 +148,7 @@ class FusionGate:
         if self._history and t < self._history[-1][0]:
             raise ValueError(f"t: time went backwards ({t} < {self._history[-1][0]})")
         pc = np.asarray(p_c, dtype=np.float64)
-        if pc.shape != (2,) or not np.all(np.isfinite(pc)):
+        if pc.shape != (2,) or not _finite2(pc):
             raise ValueError(f"p_c: expected a finite pixel point (u, v), got {p_c!r}")
 
         if line is None:
