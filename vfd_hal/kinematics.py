@@ -31,6 +31,58 @@ _AXES = {(1.0, 0.0, 0.0): 0, (0.0, 1.0, 0.0): 1, (0.0, 0.0, 1.0): 2}
 
 
 @jit
+def _chain_axes(q, p0, ax):
+    """`SerialChain._chain_lists` for a chain whose joints all turn about a frame axis
+    (ax[i] in 0, 1, 2) with no fixed rotation: the same operations in the same order.
+    Returns the row-major rotations (n, 9) and origins (n, 3) of the joint frames."""
+    n = q.shape[0]
+    Rs = np.empty((n, 9))
+    ps = np.empty((n, 3))
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0
+    px = py = pz = 0.0
+    for i in range(n):
+        ox, oy, oz = p0[i, 0], p0[i, 1], p0[i, 2]
+        px += r00 * ox + r01 * oy + r02 * oz
+        py += r10 * ox + r11 * oy + r12 * oz
+        pz += r20 * ox + r21 * oy + r22 * oz
+        c, s = math.cos(q[i]), math.sin(q[i])
+        a = ax[i]
+        if a == 2:
+            r00, r01 = r00 * c + r01 * s, r01 * c - r00 * s
+            r10, r11 = r10 * c + r11 * s, r11 * c - r10 * s
+            r20, r21 = r20 * c + r21 * s, r21 * c - r20 * s
+        elif a == 0:
+            r01, r02 = r01 * c + r02 * s, r02 * c - r01 * s
+            r11, r12 = r11 * c + r12 * s, r12 * c - r11 * s
+            r21, r22 = r21 * c + r22 * s, r22 * c - r21 * s
+        else:
+            r00, r02 = r00 * c - r02 * s, r00 * s + r02 * c
+            r10, r12 = r10 * c - r12 * s, r10 * s + r12 * c
+            r20, r22 = r20 * c - r22 * s, r20 * s + r22 * c
+        Rs[i, 0], Rs[i, 1], Rs[i, 2] = r00, r01, r02
+        Rs[i, 3], Rs[i, 4], Rs[i, 5] = r10, r11, r12
+        Rs[i, 6], Rs[i, 7], Rs[i, 8] = r20, r21, r22
+        ps[i, 0], ps[i, 1], ps[i, 2] = px, py, pz
+    return Rs, ps
+
+
+@jit
+def _jacobian_axes(Rs, ps, ax, tx, ty, tz):
+    """`fk_jacobian`'s columns for such a chain at the tool point (tx, ty, tz)."""
+    n = Rs.shape[0]
+    J = np.empty((6, n))
+    for i in range(n):
+        a = ax[i]
+        zx, zy, zz = Rs[i, a], Rs[i, 3 + a], Rs[i, 6 + a]
+        dx, dy, dz = tx - ps[i, 0], ty - ps[i, 1], tz - ps[i, 2]
+        J[0, i] = zy * dz - zz * dy
+        J[1, i] = zz * dx - zx * dz
+        J[2, i] = zx * dy - zy * dx
+        J[3, i], J[4, i], J[5, i] = zx, zy, zz
+    return J
+
+
+@jit
 def _dls(J: np.ndarray, v: np.ndarray, w: np.ndarray, lam2: float, rest: np.ndarray,
          use_rest: bool) -> np.ndarray:
     """Weighted damped least squares: w·(Jw)ᵀ(Jw·Jwᵀ + λ²I)⁻¹v with Jw = J·diag(w), plus the
@@ -80,9 +132,11 @@ def _limited_dls(J: np.ndarray, v: np.ndarray, lam2: float, q: np.ndarray,
 
 
 def warm_up() -> None:
-    """Compile (or load from the cache) the DLS kernels on a tiny input."""
+    """Compile (or load from the cache) the DLS and FK kernels on a tiny input."""
     z = np.zeros(2)
     _limited_dls(np.eye(6, 2), np.zeros(6), 1e-6, z, z - 1, z + 1, z + 1, 0.1, 0.01, z, True)
+    Rs, ps = _chain_axes(z, np.zeros((2, 3)), np.array([2, 0]))
+    _jacobian_axes(Rs, ps, np.array([2, 0]), 0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -198,6 +252,10 @@ class SerialChain:
         self._ax = [_AXES.get(tuple(float(a) for a in j.axis), -1) for j in self.joints]
         self._axis = np.array([j.axis for j in self.joints])
         self._tool_T = self.flange @ (self.attachments[self.tool] if self.tool else np.eye(4))
+        # every joint about a frame axis, no fixed rotation (the PA-10): compiled FK
+        self._axes_only = all(r is None for r in self._R0) and min(self._ax, default=0) >= 0
+        self._p0a = np.array(self._p0l, dtype=np.float64).reshape(self.n, 3)
+        self._axa = np.array(self._ax, dtype=np.int64)
 
     # -- forward kinematics ---------------------------------------------------------------
     def _check_q(self, q) -> np.ndarray:
@@ -286,7 +344,15 @@ class SerialChain:
 
     def fk_jacobian(self, q) -> tuple[np.ndarray, np.ndarray]:
         """Tool pose and the 6×n geometric Jacobian at the tool point, in one pass."""
-        Rs, ps = self._chain_lists(self._check_q(q))
+        q = self._check_q(q)
+        if self._axes_only:          # the same numbers, compiled (~20 → ~5 µs)
+            Rs, ps = _chain_axes(q, self._p0a, self._axa)
+            T = np.eye(4)
+            T[:3, :3] = Rs[-1].reshape(3, 3)
+            T[:3, 3] = ps[-1]
+            T = T @ self._tool_T
+            return T, _jacobian_axes(Rs, ps, self._axa, T[0, 3], T[1, 3], T[2, 3])
+        Rs, ps = self._chain_lists(q)
         T = np.eye(4)
         T[:3, :3] = np.array(Rs[-1]).reshape(3, 3)
         T[:3, 3] = ps[-1]
