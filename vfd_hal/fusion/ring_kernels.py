@@ -866,25 +866,37 @@ def split_line(uv, fa, fb, n_dirs, min_side):
     the widest gap between the two sides' projections. Returns (cost, point (2,), unit
     normal (2,)): points with (uv − point)·normal > 0 are on B's side; cost −1: no split."""
     n = uv.shape[0]
-    tot_na, tot_nb = 0, 0
+    tot_na = tot_nb = xa_tot = xb_tot = 0
     for i in range(n):
         tot_na += not fa[i]
         tot_nb += not fb[i]
+        xa_tot += fa[i] and not fb[i]
+        xb_tot += fb[i] and not fa[i]
     best_cost, best_gap = -1, -1.0
     best_pt = np.zeros(2)
     best_nrm = np.zeros(2)
     proj = np.empty(n)
+    order = np.arange(n)
     for t in range(n_dirs):
         th = math.pi * t / n_dirs
         c, s = math.cos(th), math.sin(th)
         for i in range(n):
             proj[i] = uv[i, 0] * c + uv[i, 1] * s
-        order = np.argsort(proj)
+        if t == 0:
+            order = np.argsort(proj)
+        else:
+            # the previous direction's order is nearly sorted for this one (a small turn
+            # swaps only points whose projections were close): an insertion sort is
+            # near-linear where a fresh sort is n log n
+            for k in range(1, n):
+                o = order[k]
+                v = proj[o]
+                j = k - 1
+                while j >= 0 and proj[order[j]] > v:
+                    order[j + 1] = order[j]
+                    j -= 1
+                order[j + 1] = o
         na_lo = nb_lo = xa_lo = xb_lo = 0
-        xa_tot = xb_tot = 0
-        for i in range(n):
-            xa_tot += fa[i] and not fb[i]
-            xb_tot += fb[i] and not fa[i]
         for k in range(1, n):
             i = order[k - 1]
             na_lo += not fa[i]
