@@ -175,19 +175,22 @@ def test_pybullet_fk_matches_the_model():
 
 
 def test_compiled_fk_is_the_python_chain_bit_for_bit():
-    """The PA-10's joints all turn about frame axes: `fk_jacobian` runs the compiled chain
-    (`_chain_axes`, `_jacobian_axes`). Same pose and Jacobian as the plain-Python chain,
-    bit for bit, over 2000 random configurations (and the finite-difference test above
-    checks the Jacobian itself)."""
+    """The PA-10's joints all turn about frame axes: `fk`, `frames` and `fk_jacobian` run
+    the compiled chain (`_chain_axes`, `_jacobian_axes`). Same poses and Jacobian as the
+    plain-Python chain, bit for bit, over 2000 random configurations (and the
+    finite-difference test above checks the Jacobian itself)."""
     chain = M.PA10
     assert chain._axes_only
     rng = np.random.default_rng(21)
     try:
         for q in rng.uniform(chain.lower, chain.upper, (2000, chain.n)):
             T1, J1 = chain.fk_jacobian(q)
+            F1, P1 = chain.frames(q), chain.fk(q)
             chain._axes_only = False
             T0, J0 = chain.fk_jacobian(q)
+            F0, P0 = chain.frames(q), chain.fk(q)
             chain._axes_only = True
             assert np.array_equal(T0, T1) and np.array_equal(J0, J1)
+            assert np.array_equal(F0, F1) and np.array_equal(P0, P1)
     finally:
         chain._axes_only = True

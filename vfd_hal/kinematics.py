@@ -266,6 +266,9 @@ class SerialChain:
 
     def _chain(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Rotations (n,3,3) and origins (n,3) of every joint frame in the base frame."""
+        if self._axes_only:          # the same numbers, compiled (`_chain_axes`)
+            Rs, ps = _chain_axes(q, self._p0a, self._axa)
+            return Rs.reshape(self.n, 3, 3), ps
         Rs, ps = self._chain_lists(q)
         return np.array(Rs).reshape(self.n, 3, 3), np.array(ps)
 
@@ -345,13 +348,14 @@ class SerialChain:
     def fk_jacobian(self, q) -> tuple[np.ndarray, np.ndarray]:
         """Tool pose and the 6×n geometric Jacobian at the tool point, in one pass."""
         q = self._check_q(q)
-        if self._axes_only:          # the same numbers, compiled (~20 → ~5 µs)
-            Rs, ps = _chain_axes(q, self._p0a, self._axa)
+        if self._axes_only:          # the same numbers, compiled (~20 → ~10 µs)
+            Rs, ps = self._chain(q)
             T = np.eye(4)
-            T[:3, :3] = Rs[-1].reshape(3, 3)
+            T[:3, :3] = Rs[-1]
             T[:3, 3] = ps[-1]
             T = T @ self._tool_T
-            return T, _jacobian_axes(Rs, ps, self._axa, T[0, 3], T[1, 3], T[2, 3])
+            return T, _jacobian_axes(Rs.reshape(self.n, 9), ps, self._axa,
+                                     T[0, 3], T[1, 3], T[2, 3])
         Rs, ps = self._chain_lists(q)
         T = np.eye(4)
         T[:3, :3] = np.array(Rs[-1]).reshape(3, 3)

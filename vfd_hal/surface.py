@@ -123,10 +123,14 @@ class Surface:
         out = np.zeros(s.shape + (3,))
         out[..., 2] = 1.0
         if self.kind == "crease":
-            k = self._slope
-            tilted = np.array([-k * self._n[0], -k * self._n[1], 1.0]) / np.hypot(1.0, k)
-            out[s > 0.0] = tilted
+            out[s > 0.0] = self._tilted_normal()
         return out
+
+    def _tilted_normal(self) -> np.ndarray:
+        """Upward unit normal of the positive side (z up where it is not tilted)."""
+        k = self._slope
+        n0, n1 = self._n
+        return np.array([-k * n0, -k * n1, 1.0]) / np.hypot(1.0, k)
 
     def ball_rest(self, ox: np.ndarray, oy: np.ndarray, lift: np.ndarray, tx: float,
                   ty: float) -> tuple[float, int, np.ndarray]:
@@ -138,11 +142,8 @@ class Surface:
         best, i, s = _highest(ox, oy, lift, float(tx), float(ty), float(self.point[0]),
                               float(self.point[1]), n0, n1, _KIND_CODE[self.kind],
                               self.height_m if self.kind == "step" else self._slope)
-        if self.kind == "crease" and s > 0.0:
-            k = self._slope
-            nrm = np.array([-k * self._n[0], -k * self._n[1], 1.0]) / np.hypot(1.0, k)
-        else:
-            nrm = np.array([0.0, 0.0, 1.0])
+        nrm = (self._tilted_normal() if self.kind == "crease" and s > 0.0
+               else np.array([0.0, 0.0, 1.0]))
         return float(best), int(i), nrm
 
     def face_normal(self) -> np.ndarray:
@@ -178,10 +179,7 @@ class Surface:
     def part_normals(self) -> np.ndarray:
         """Normals of the surface parts, indexed by the part label of `ray_t_soa`:
         0 base plane, 1 raised/tilted side, 2 step face."""
-        k = self._slope
-        n0, n1 = self._n
-        tilted = np.array([-k * n0, -k * n1, 1.0]) / np.hypot(1.0, k)
-        return np.stack([np.array([0.0, 0.0, 1.0]), tilted, self.face_normal()])
+        return np.stack([np.array([0.0, 0.0, 1.0]), self._tilted_normal(), self.face_normal()])
 
     def ray_t_soa(self, ox, oy, oz, dx, dy, dz) -> tuple[np.ndarray, np.ndarray]:
         """`ray_t` on separate component arrays (scalars broadcast), in their dtype.

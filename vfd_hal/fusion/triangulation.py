@@ -917,10 +917,9 @@ class CreaseFinder:
                 turn = 15.0 if inl.sum() < 6 else 30.0
                 if abs(float(d @ d0)) >= np.cos(np.deg2rad(turn)):
                     if math.isfinite(fit.dir_var):
-                        # a few ends on part of a long line fix its offset better than its
-                        # angle: the two directions weighted by their variances
+                        # a few ends on part of a long line fix its offset (m, their mean)
+                        # better than its angle: the two directions weighted by their variances
                         d = _fused_direction(d0, fit.dir_var, d, _direction_variance(q, m, d))
-                        m = q.mean(axis=0)
                     nrm = np.array([-d[1], d[0]])
                     side = (cr.uv - m) @ nrm
                     fit.p1, fit.p2 = _segment(m, d, cr.uv, side, p)
