@@ -12,6 +12,7 @@ import pytest
 from tests.paths import CONFIGS
 from vfd_hal.calibration import NOMINAL
 from vfd_hal.config import load_config
+from vfd_hal.control.trajectory import project
 from vfd_hal.errors import ConfigError
 from vfd_hal.runtime.runner import run_duration
 from vfd_hal.scenario import Scenario
@@ -165,3 +166,62 @@ def test_a_cell_config_with_a_task_and_no_scenario(tmp_path):
     bad.write_text(text.replace("[0.58, 0.03, 0]]", "[0.58, 0.03]]"))
     with pytest.raises(ConfigError, match="task.marks_m"):
         load_config(bad, load_backends=False)
+
+
+def _crease_layout(angle_deg: float, marks_y: float = 0.015) -> Scenario:
+    # seed 8181's layout 21: a +44° crease 13° off perpendicular, two marks on the tilted side
+    disc = ({"kind": "crease", "angle_deg": angle_deg, "point_m": [0.0, 0.0079],
+             "direction_deg": 282.64} if angle_deg else {"kind": "flat"})
+    return Scenario.model_validate({
+        "surface": {"discontinuity": disc},
+        "marks": {"center_m": [-0.0001, marks_y], "spacing_m": 0.0669, "size_m": 0.012},
+        "path": {"start_m": [-0.0514, 0.0079], "end_m": [0.0126, 0.0079],
+                 "speed_mps": 0.01127},
+        "robot_base_m": [0.0, 0.0, 0.0]})
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_view_check_predicts_each_rendered_marks_extent(seed):
+    # the check bounds each mark by its rim lifted onto the surface, as the marks are painted:
+    # the rendered mark's pixels lie within its predicted box (to 1 px of the raster's
+    # rounding), and fill it to within 1.5 px
+    from vfd_sim.analytic_render import AnalyticRenderer
+    from vfd_sim.render import Mark, mock_cell_intrinsics
+
+    rng = np.random.default_rng(seed)
+    sc = _crease_layout(float(rng.choice([-1, 1]) * rng.uniform(20, 45)),
+                        float(rng.uniform(-0.01, 0.015)))
+    task = Task.from_scenario(sc)
+    intr = mock_cell_intrinsics()
+    K_cell = intr.matrix()
+    T_cam = task._contact_pose(float(rng.uniform(0, task.duration_s)), T_TOOL_CAM) @ T_TOOL_CAM
+    rims = task.mark_rims()
+    for i, c in enumerate(task.marks_world):
+        one = AnalyticRenderer(intr, sc.surface_model(), [Mark(tuple(c), size_m=0.012, grey=5)],
+                               background=60).render(T_cam, laser_on=False)
+        v, u = np.nonzero(one < 30)
+        uv = project(K_cell, T_cam, rims[i])
+        lo, hi = uv.min(axis=0), uv.max(axis=0)
+        if lo.min() < 0 or hi[0] > intr.width - 1 or hi[1] > intr.height - 1:
+            continue   # partly outside: the check would refuse it anyway
+        got_lo, got_hi = np.array([u.min(), v.min()]), np.array([u.max(), v.max()])
+        box = (i, lo, hi, got_lo, got_hi)
+        assert np.all(got_lo >= lo - 1.0) and np.all(got_hi <= hi + 1.0), box
+        assert np.all(got_lo <= lo + 1.5) and np.all(got_hi >= hi - 1.5), box
+
+
+def test_the_view_check_refuses_a_tilted_mark_a_level_disc_would_let_through():
+    # seed 8181's layout 21 was admitted by a check that bounded each mark by a level disc of
+    # its size (15 px of radius: 3 px inside the 2 px margin); painted on the 44° side, 40 mm
+    # up, it images 40×33 px near the image's top-right corner and the run lost it at the top
+    # border (`features_lost` at 1.16 s). Its rim says so before the arm moves.
+    task = Task.from_scenario(_crease_layout(44.32))
+    problems = task.view_problems(K, W, H, T_TOOL_CAM)
+    assert problems and problems[0].startswith("mark 2 at the ready pose"), problems
+    assert "mark 40×33 px" in problems[0], problems
+    # a level disc of the mark's size, at its centre's depth, would have passed the margin
+    T_cam = task.ready_pose(T_TOOL_CAM, 0.0) @ T_TOOL_CAM
+    c = task.marks_world[2]
+    (u, v), = project(K, T_cam, c[None])
+    r = F * task.mark_size_m / 2 / float((c - T_cam[:3, 3]) @ T_cam[:3, 2])
+    assert min(u - r, W - 1 - u - r, v - r, H - 1 - v - r) > 2.0 + 0.5, (u, v, r)

@@ -187,35 +187,57 @@ class Task:
         return ImageTrajectory(K, self.marks_world, lambda t: self.tool_pose(t, T_tool_cam),
                                T_tool_cam)
 
+    def mark_rims(self, samples: int = 32) -> np.ndarray:
+        """(4, samples, 3) world points on each mark's rim: a circle of the mark's diameter
+        in world x, y, lifted onto the surface where its height is known (as the marks are
+        painted). On a tilted part the rim's high side is nearer the camera, so it images
+        farther out than a level disc of the same size would: by 3–4 px for a 12 mm mark
+        16 cm away on a 44° crease near the image's corner."""
+        a = np.linspace(0.0, 2.0 * math.pi, samples, endpoint=False)
+        ring = 0.5 * self.mark_size_m * np.stack([np.cos(a), np.sin(a)], axis=1)
+        rims = np.repeat(self.marks_world[:, None, :], samples, axis=1).copy()
+        rims[:, :, :2] += ring
+        if self.surface_height is not None:
+            for i in range(len(rims)):
+                dz = self.marks_world[i, 2] - self.surface_height(*self.marks_world[i, :2])
+                rims[i, :, 2] = [self.surface_height(x, y) + dz for x, y in rims[i, :, :2]]
+        return rims
+
     def view_problems(self, K: np.ndarray, width: int, height: int, T_tool_cam: np.ndarray,
                       clearance_m: float = 0.0, margin_px: float = 2.0,
                       samples: int = 41) -> list[str]:
         """Why the marks cannot be seen whole from the ready pose and all along the path
-        (empty: they can). Each entry names the mark, the time, where it would be and by
+        (empty: they can). A mark is seen whole when its rim (`mark_rims`) lies `margin_px`
+        inside the image. Each entry names the mark, the time, where it would be and by
         how much it leaves the image (px), for a person to move the marks or the path."""
         K = np.asarray(K, dtype=np.float64)
         T_tool_cam = np.asarray(T_tool_cam, dtype=np.float64)
         times = [(-1.0, self.ready_pose(T_tool_cam, clearance_m))] + [
             (float(t), self._contact_pose(float(t), T_tool_cam))
             for t in np.linspace(0.0, self.duration_s, max(samples, 2))]
+        rims = self.mark_rims()
+        n, k = rims.shape[:2]
         problems: list[str] = []
         for t, T_tool in times:
             T_cam = T_tool @ T_tool_cam
-            depth = (self.marks_world - T_cam[:3, 3]) @ T_cam[:3, 2]
+            depth = (rims.reshape(-1, 3) - T_cam[:3, 3]) @ T_cam[:3, 2]
             where = "at the ready pose" if t < 0 else f"at t = {t:.2f} s"
             if np.any(depth <= 1e-6):
-                i = int(np.argmin(depth))
-                problems.append(f"mark {i} {where} is behind the camera (depth {depth[i]:.3f} m)")
+                i = int(np.argmin(depth)) // k
+                problems.append(f"mark {i} {where} is behind the camera (depth "
+                                f"{depth.min():.3f} m)")
                 continue
-            uv = project(K, T_cam, self.marks_world)
-            r = K[0, 0] * self.mark_size_m / 2 / depth + margin_px
-            out = np.maximum.reduce([r - uv[:, 0], uv[:, 0] + r - (width - 1),
-                                     r - uv[:, 1], uv[:, 1] + r - (height - 1)])
+            uv = project(K, T_cam, rims.reshape(-1, 3)).reshape(n, k, 2)
+            lo, hi = uv.min(axis=1), uv.max(axis=1)
+            out = np.maximum.reduce([margin_px - lo[:, 0], hi[:, 0] + margin_px - (width - 1),
+                                     margin_px - lo[:, 1], hi[:, 1] + margin_px - (height - 1)])
+            centre = project(K, T_cam, self.marks_world)
             for i in np.flatnonzero(out > 0):
                 problems.append(
-                    f"mark {int(i)} {where} would be at ({uv[i, 0]:.0f}, {uv[i, 1]:.0f}) px, "
-                    f"{out[i]:.0f} px outside the {width}×{height} image (mark radius "
-                    f"{r[i] - margin_px:.0f} px, margin {margin_px:g} px)")
+                    f"mark {int(i)} {where} would be at ({centre[i, 0]:.0f}, "
+                    f"{centre[i, 1]:.0f}) px, {out[i]:.1f} px outside the {width}×{height} "
+                    f"image (mark {hi[i, 0] - lo[i, 0]:.0f}×{hi[i, 1] - lo[i, 1]:.0f} px, "
+                    f"margin {margin_px:g} px)")
             if problems and t < 0:
                 break  # the ready pose alone says it: the rest repeats it
         if len(problems) > 4:
