@@ -156,3 +156,27 @@ def test_a_step_edge_from_few_ring_ends_keeps_the_boundary_direction():
     finally:
         tri._fused_direction = fused
     assert max(line_error(ln.p1, ln.p2, case.truth)) > 2.0
+
+
+def test_perturbations_are_seeded_mono8_and_named():
+    from vfd_hal.bench.light_family import PERTURBATIONS, perturb
+
+    img = next(iter(cases(1, 3, ("step",), ("scene",)))).image
+    for name in PERTURBATIONS:
+        a = perturb(img, name, np.random.default_rng(1))
+        b = perturb(img, name, np.random.default_rng(1))
+        assert a.dtype == np.uint8 and a.shape == img.shape and np.array_equal(a, b), name
+    assert np.array_equal(perturb(img, "none", np.random.default_rng(1)), img)
+    # speckle multiplies: the dark background stays dark, the stripes spread
+    sp = perturb(img, "speckle0.25", np.random.default_rng(1)).astype(float)
+    lit = img >= 0.8 * img.max()
+    assert 0.18 <= np.std(sp[lit] / img[lit]) <= 0.27
+    with pytest.raises(ValueError, match="unknown perturbation 'blur9'"):
+        perturb(img, "blur9", np.random.default_rng(1))
+
+
+def test_bench_light_names_an_unknown_perturbation(capsys):
+    assert main(["bench", "light", "--random", "1", "--perturb", "blur9"]) != 0
+    err = capsys.readouterr().err
+    assert "--perturb" in err and "speckle0.25" in err
+

@@ -8,7 +8,10 @@ calibration file would give it. A step or crease image is a hit when the detecto
 line lies within `--tol-px` (both end points) and `--tol-deg` of the truth line; a flat
 image is a hit when no line is returned.
 
-JSON: {"seed", "n_per_kind", "tolerance": {"px", "deg"}, "ranges": {...},
+`--perturb NAME` first changes every image as another camera or renderer might
+(`light_family.PERTURBATIONS`: gamma, JPEG, dimmed stripes, vignetting, per-pixel speckle).
+
+JSON: {"seed", "n_per_kind", "perturbation", "tolerance": {"px", "deg"}, "ranges": {...},
        "by_kind": {kind: {"cases", "hits", "hit_rate", "no_line", "wrong_line",
                           "offset_px": {"p50", "p90", "p99", "max"},
                           "angle_deg": {...}}},            (errors of the lines returned)
@@ -23,6 +26,8 @@ import json
 
 import numpy as np
 
+from vfd_hal.errors import InputError
+
 HELP = "structured-light hit rate on a seeded randomised image family (two renderers)"
 TARGET = 0.95
 
@@ -35,6 +40,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--kind", choices=("step", "crease", "flat", "all"), default="all")
     p.add_argument("--tol-px", type=float, default=2.0)
     p.add_argument("--tol-deg", type=float, default=2.0)
+    p.add_argument("--perturb", default="none", metavar="NAME",
+                   help="change every image as another camera or renderer might first: "
+                        "none, gamma0.6, gamma1.8, jpeg60, dim0.5, vignette0.35, speckle0.15, "
+                        "speckle0.25 (vfd_hal/bench/light_family.py: PERTURBATIONS)")
 
 
 def _pct(x: list[float]) -> dict:
@@ -46,17 +55,19 @@ def _pct(x: list[float]) -> dict:
 
 
 def evaluate(n: int, seed: int, renderers=("synth", "scene"), kinds=("step", "crease", "flat"),
-             tol_px: float = 2.0, tol_deg: float = 2.0) -> dict:
-    from vfd_hal.bench.light_family import RANGES, cases, line_error
+             tol_px: float = 2.0, tol_deg: float = 2.0, perturbation: str = "none") -> dict:
+    from vfd_hal.bench.light_family import RANGES, cases, line_error, perturb
     from vfd_hal.fusion.light import LightConfig, StructuredLightDetector
 
     rows = []
-    for c in cases(n, seed, kinds, renderers):
+    for i, c in enumerate(cases(n, seed, kinds, renderers)):
         cfg = LightConfig.for_geometry(c.K, c.laser_offset_m, c.laser_axis, c.half_angles_deg,
                                        (c.image.shape[1], c.image.shape[0]))
         det = StructuredLightDetector(cfg)
         det.set_camera(c.K)
-        lines = det.detect(c.image).lines
+        img = c.image if perturbation == "none" else \
+            perturb(c.image, perturbation, np.random.default_rng([seed, i, 7]))
+        lines = det.detect(img).lines
         row = {"kind": c.kind, "renderer": c.renderer, "lines": len(lines),
                **{k: (round(v, 3) if isinstance(v, float) else v) for k, v in c.params.items()}}
         if c.truth is None:
@@ -85,7 +96,7 @@ def evaluate(n: int, seed: int, renderers=("synth", "scene"), kinds=("step", "cr
                  for k in kinds} for rd in renderers}
     total = sum(r["hit"] for r in rows) / max(len(rows), 1)
     return {"seed": seed, "n_per_kind": n, "renderers": list(renderers),
-            "tolerance": {"px": tol_px, "deg": tol_deg},
+            "perturbation": perturbation, "tolerance": {"px": tol_px, "deg": tol_deg},
             "ranges": {k: v for k, v in RANGES.items()}, "by_kind": by_kind,
             "by_renderer": by_r, "hit_rate": total, "target_hit_rate": TARGET,
             "meets_target": all(s["hit_rate"] >= TARGET for s in by_kind.values()),
@@ -94,10 +105,15 @@ def evaluate(n: int, seed: int, renderers=("synth", "scene"), kinds=("step", "cr
 
 def run(args: argparse.Namespace) -> int:
     if args.random < 1:
-        from vfd_hal.errors import InputError
         raise InputError(f"--random must be ≥ 1, got {args.random}")
     renderers = ("synth", "scene") if args.renderer == "both" else (args.renderer,)
     kinds = ("step", "crease", "flat") if args.kind == "all" else (args.kind,)
-    doc = evaluate(args.random, args.seed, renderers, kinds, args.tol_px, args.tol_deg)
+    from vfd_hal.bench.light_family import PERTURBATIONS
+
+    if args.perturb not in PERTURBATIONS:
+        raise InputError(f"--perturb: unknown perturbation {args.perturb!r}; known: "
+                         f"{', '.join(PERTURBATIONS)}")
+    doc = evaluate(args.random, args.seed, renderers, kinds, args.tol_px, args.tol_deg,
+                   args.perturb)
     print(json.dumps(doc, indent=2, default=float))
     return 0

@@ -412,6 +412,52 @@ def cases(n: int, seed: int, kinds=KINDS, renderers=("synth", "scene")):
                 yield draw_case(rng, kind, renderer)
 
 
+def _gamma(img: np.ndarray, g: float) -> np.ndarray:
+    return np.clip(255.0 * (img / 255.0) ** g, 0, 255)
+
+
+def _jpeg(img: np.ndarray, quality: int) -> np.ndarray:
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    return cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+
+
+def _dim(img: np.ndarray, f: float) -> np.ndarray:
+    bg = float(np.median(img))
+    return bg + (img.astype(np.float64) - bg) * f
+
+
+def _vignette(img: np.ndarray, k: float) -> np.ndarray:
+    h, w = img.shape
+    y, x = np.mgrid[0:h, 0:w]
+    r = np.hypot((x - w / 2) / (w / 2), (y - h / 2) / (h / 2))
+    return img * (1.0 - k * r * r)
+
+
+# What another camera, lens or renderer does to the same image, for `vfd bench light
+# --perturb`: each takes a mono8 image and a seeded generator and returns a mono8 image.
+# "speckle" is per-pixel (uncorrelated) multiplicative noise, as a laser on a diffuse
+# surface gives with a lens that resolves the speckle grains; the synth renderer's own
+# speckle is correlated over ~1 px and only on the stripes.
+PERTURBATIONS: dict[str, object] = {
+    "none": lambda im, rng: im,
+    "gamma0.6": lambda im, rng: _gamma(im, 0.6),
+    "gamma1.8": lambda im, rng: _gamma(im, 1.8),
+    "jpeg60": lambda im, rng: _jpeg(im, 60),
+    "dim0.5": lambda im, rng: _dim(im, 0.5),
+    "vignette0.35": lambda im, rng: _vignette(im, 0.35),
+    "speckle0.15": lambda im, rng: im * (1.0 + 0.15 * rng.standard_normal(im.shape)),
+    "speckle0.25": lambda im, rng: im * (1.0 + 0.25 * rng.standard_normal(im.shape)),
+}
+
+
+def perturb(img: np.ndarray, name: str, rng: np.random.Generator) -> np.ndarray:
+    """`img` as `PERTURBATIONS[name]` changes it (mono8 in, mono8 out)."""
+    if name not in PERTURBATIONS:
+        raise ValueError(f"unknown perturbation {name!r}; known: {', '.join(PERTURBATIONS)}")
+    out = PERTURBATIONS[name](img, rng)
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
 def line_error(p1, p2, truth: np.ndarray) -> tuple[float, float]:
     """(max distance px of the segment's end points to the truth line, angle difference °)."""
     d = truth[1] - truth[0]
