@@ -180,3 +180,48 @@ def test_bench_light_names_an_unknown_perturbation(capsys):
     err = capsys.readouterr().err
     assert "--perturb" in err and "speckle0.25" in err
 
+
+def test_a_speckled_flat_gets_no_line_from_the_contour_pipeline():
+    # per-pixel speckle of 25 % fragments the stripes: the surface stage reads the rings but
+    # its flat test (98.5 % within 0.35 px) fails. The contour pipeline alone draws break lines
+    # on some of these frames; where the stage read the rings, its verdict stands: no line.
+    import cv2
+
+    from vfd_hal.bench.light_family import perturb
+    from vfd_hal.fusion.triangulation import UNREAD_RINGS
+
+    no_line = contour_lines = 0
+    for i, case in enumerate(cases(8, 11, ("flat",))):
+        img = perturb(case.image, "speckle0.25", np.random.default_rng([11, i, 7]))
+        det = detector_for(case)
+        no_line += not det.detect(img).lines
+        trace: list[str] = []
+        det.crease_line(img, trace)
+        assert trace and not trace[0].startswith(UNREAD_RINGS), trace
+        _, binary = det._smooth_binary(img)
+        raw = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+        contour_lines += bool(det._contour_lines(binary, img.shape, raw).lines)
+    assert no_line >= 15, no_line          # of 16 (one frame: a false crease)
+    assert contour_lines >= 2, contour_lines
+
+
+def test_the_contour_pipeline_runs_where_the_stage_cannot_read_the_rings(monkeypatch):
+    import cv2
+
+    # the stage's verdict stands where it read the rings; where it could not (too few
+    # complete rays or points), the paper's contour pipeline gives the frame's lines
+    case = next(iter(cases(1, 13, ("step",), ("scene",))))
+    det = detector_for(case)
+    _, binary = det._smooth_binary(case.image)
+    raw = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    want = det._contour_lines(binary, case.image.shape, raw).lines
+    assert want and want[0].kind == "break"
+
+    def unread(smooth, binary, K, trace=None, contours=None):
+        trace.append("no complete ray")
+
+    monkeypatch.setattr(det.crease_finder, "find", unread)
+    got = det.detect(case.image).lines
+    assert [ln.kind for ln in got] == [ln.kind for ln in want]
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_allclose([a.p1, a.p2], [b.p1, b.p2], atol=1e-9)

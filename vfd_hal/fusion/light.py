@@ -54,7 +54,7 @@ scales are then derived once from the geometry, `ring_geometry.RingGeometry`) ev
 crossing is triangulated and the frame is one plane (no line), a crease (two planes meeting
 on a line: `kind="crease"`) or a step (two parallel planes: `kind="step"`). With
 `surface_stage: first` it decides and the contour pipeline above (`kind="break"`) runs only
-where it cannot read the rings or finds no line between two surfaces.
+where it cannot read the rings (too few complete rays or points: `UNREAD_RINGS`).
 """
 
 from __future__ import annotations
@@ -70,7 +70,12 @@ from pydantic import BaseModel, ConfigDict, Field
 from vfd_hal.calibration import paper_half_angles
 from vfd_hal.fusion import ring_kernels as rk
 from vfd_hal.fusion.ring_geometry import RingGeometry, ring_geometry
-from vfd_hal.fusion.triangulation import CreaseFinder, CreaseParams, RingLaserCalibration
+from vfd_hal.fusion.triangulation import (
+    UNREAD_RINGS,
+    CreaseFinder,
+    CreaseParams,
+    RingLaserCalibration,
+)
 
 
 class LightConfig(BaseModel):
@@ -659,8 +664,11 @@ class StructuredLightDetector:
             ln = self._surface(smooth, binary, raw, trace)
             if ln is not None:
                 return LightResult(lines=[ln])
-            if trace and trace[0].startswith("flat"):
-                return LightResult()             # the stage saw one plane: no discontinuity
+            if trace and not trace[0].startswith(UNREAD_RINGS):
+                # the stage read the rings and found one plane, or no line between two: the
+                # contour pipeline's breaks would come from the stripes' texture (speckle,
+                # noise), not from the surface (docs/light.md, "No contour fallback")
+                return LightResult()
         res = self._contour_lines(binary, gray.shape, raw)
         if staged and c.surface_stage == "fallback" and (not res.lines or c.crease_check_breaks) \
                 and (res.lines or sum(pl.closed for pl in res.polylines) >= c.crease_min_rings):

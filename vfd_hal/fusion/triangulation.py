@@ -82,6 +82,10 @@ class RingLaserCalibration:
         return cls(o, a / n, th)
 
 
+# how a trace starts where the stage could not read the rings (the contour pipeline may)
+UNREAD_RINGS = ("no complete ray", "too few points")
+
+
 @dataclass(frozen=True, slots=True)
 class CreaseParams:
     """Parameters of the crease stage (LightConfig's `crease_*` fields)."""
