@@ -127,3 +127,44 @@ def test_latencies_record_ignores_warmup_and_duplicates() -> None:
     rec.record(7, 0)
     assert rec.received == 1 and rec.extra == 2
     assert rec.ns[1] > 0 and rec.ns[0] == -1 and rec.ns[2] == -1
+
+
+def test_the_echo_closes_while_pings_still_arrive() -> None:
+    # a ping delivered on a zenoh thread while the echo is closed must neither make close()
+    # fail ("RuntimeError: Already borrowed": undeclaring a publisher inside its put) nor be
+    # echoed after it
+    import threading
+    import time
+
+    from vfd_hal.transport import TransportConfig, open_session
+
+    session = open_session(TransportConfig())
+    try:
+        for _ in range(20):
+            echo = loop.Echo(session, "echoclose")
+            pongs: list[int] = []
+            sub = session.declare_subscriber("vfd/echoclose/bench/pong",
+                                             lambda s, pongs=pongs: pongs.append(1))
+            ping = session.declare_publisher("vfd/echoclose/bench/ping")
+            stop = threading.Event()
+
+            def flood(ping=ping, stop=stop) -> None:
+                while not stop.is_set():
+                    ping.put(b"x" * 64)
+
+            th = threading.Thread(target=flood)
+            th.start()
+            deadline = time.monotonic() + 2.0
+            while not pongs and time.monotonic() < deadline:
+                time.sleep(1e-4)
+            echo.close()                    # raised now and then before the lock
+            time.sleep(0.05)                # the pongs put before it arrive
+            n = len(pongs)
+            time.sleep(0.05)                # pings still flooding: no pong any more
+            stop.set()
+            th.join()
+            ping.undeclare()
+            sub.undeclare()
+            assert n > 0 and len(pongs) == n
+    finally:
+        session.close()

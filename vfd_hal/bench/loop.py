@@ -324,15 +324,31 @@ def _handler(fn: Callable[[zenoh.Sample], None], direct: bool) -> Any:
     return direct_callback(fn) if direct else fn  # a bare callable: zenoh's default, indirect
 
 
-def start_echo(session: zenoh.Session, cell: str, direct: bool = False) -> list[Any]:
-    """Bare zenoh echo: every payload on bench/ping is put back unchanged on bench/pong."""
-    pub = _publisher(session, key(cell, "bench", "pong"))
+class Echo:
+    """Bare zenoh echo: every payload on bench/ping is put back unchanged on bench/pong.
 
-    def on_ping(sample: zenoh.Sample) -> None:
-        pub.put(sample.payload.to_bytes())
+    `close()` undeclares the publisher only once no callback is inside its `put`: a late
+    ping (a warm-up one, delivered after the measurement had all its pongs) would otherwise
+    be putting on it from a zenoh thread, and zenoh-python refuses to undeclare an object
+    in use ("RuntimeError: Already borrowed", seen in CI)."""
 
-    sub = session.declare_subscriber(key(cell, "bench", "ping"), _handler(on_ping, direct))
-    return [sub, pub]
+    def __init__(self, session: zenoh.Session, cell: str, direct: bool = False) -> None:
+        self._pub = _publisher(session, key(cell, "bench", "pong"))
+        self._lock = threading.Lock()
+        self._closed = False
+        self._sub = session.declare_subscriber(key(cell, "bench", "ping"),
+                                               _handler(self._on_ping, direct))
+
+    def _on_ping(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            if not self._closed:
+                self._pub.put(sample.payload.to_bytes())
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        with self._lock:
+            self._closed = True
+        self._pub.undeclare()
 
 
 def start_detector(bus: Bus) -> ForceJumpDetector:
@@ -435,14 +451,12 @@ def bench_one_process(cell: str, signal: Signal) -> dict[str, Any]:
         try:
             # the baseline with the callbacks of a wall-clock Bus (zenoh's threaded ones);
             # beside it, for reference, the same echo with direct callbacks (a lockstep Bus's)
-            echo = start_echo(session, cell, direct=False)
+            echo = Echo(session, cell, direct=False)
             baseline = measure_baseline(session, cell, len(signal.forces), direct=False)
-            for e in echo:
-                e.undeclare()
-            echo = start_echo(session, cell, direct=True)
+            echo.close()
+            echo = Echo(session, cell, direct=True)
             direct = measure_baseline(session, cell, len(signal.forces), direct=True)
-            for e in echo:
-                e.undeclare()
+            echo.close()
             with Bus(cell=cell, session=session, accounting=False) as bus:  # as on the wall clock
                 start_detector(bus)
                 pipeline = measure_pipeline(bus, signal)
@@ -466,13 +480,12 @@ def _free_port() -> int:
 def child_main(endpoint: str, cell: str) -> None:
     """The child process: detector and bare echo, connected to `endpoint`, until stdin EOF."""
     with Bus(TransportConfig(connect=[endpoint]), cell=cell, accounting=False) as bus:
-        handles = start_echo(bus.session, cell)
+        echo = Echo(bus.session, cell)
         start_detector(bus)
         sys.stdout.write("ready\n")
         sys.stdout.flush()
         sys.stdin.read()  # the parent closes our stdin to stop us (or dies)
-        for h in handles:
-            h.undeclare()
+        echo.close()
 
 
 def bench_two_processes(cell: str, signal: Signal) -> dict[str, Any]:
