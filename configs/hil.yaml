@@ -29,8 +29,10 @@ devices:
     # the emulator is a process of its own (socketcand server on a free loopback port); this
     # process computes the scenario's contact wrench before each request and shares it: a
     # real sensor answers within 1 ms, this one may need more on a busy machine
+    # prefetch: the next request goes out as a reply is taken, answered while the node
+    # publishes and sleeps (a reading is then up to 2 ms old, stamped at its request)
     params: {interface: socketcand, channel: vfd-hil, emulator: {source: shared, process: true},
-             timeout_s: 0.2}
+             timeout_s: 0.2, prefetch_s: 0.002}
 
   camera:
     backend: mock

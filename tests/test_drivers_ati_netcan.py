@@ -601,3 +601,52 @@ def test_socketcan_vcan_round_trip():
         w = ft.read()
         assert np.all(np.abs(w.force - wrench[:3]) <= F_TOL)
         assert np.all(np.abs(w.torque - wrench[3:]) <= T_TOL)
+
+
+# -- prefetch ------------------------------------------------------------------------------
+def test_prefetch_serves_the_answer_to_the_request_sent_after_the_last_read(channel):
+    current = [[1.0, 2.0, 3.0, 0.0, 0.0, 0.0]]
+    ctx = DeviceContext(shared={"ft.wrench_source": lambda: current[0]})
+    with vfd_hal.open_device("ft", "ati-netcan", context=ctx, interface="virtual",
+                             channel=channel, emulator={"source": "shared"}, timeout_s=T_OK,
+                             prefetch_s=0.5) as ft:
+        served = ft.emulator.requests_served
+        first = ft.read()                      # nothing outstanding: asked and answered now
+        np.testing.assert_allclose(first.force, [1.0, 2.0, 3.0], atol=F_TOL)
+        t_after_first = ft.context.now()
+        time.sleep(0.05)                       # the next request, sent then, is answered
+        current[0] = [-40.0, 0.0, 55.5, 1.25, 0.0, -0.75]
+        w = ft.read()                          # that answer: the wrench of its request
+        np.testing.assert_allclose(w.force, [1.0, 2.0, 3.0], atol=F_TOL)
+        assert first.header.stamp <= w.header.stamp <= t_after_first   # the request's time
+        w = ft.read()
+        np.testing.assert_allclose(w.force, [-40.0, 0.0, 55.5], atol=F_TOL)
+        np.testing.assert_allclose(w.torque, [1.25, 0.0, -0.75], atol=T_TOL)
+        time.sleep(0.05)
+        assert ft.emulator.requests_served == served + 3 + 1   # one more, sent after the 3rd
+
+
+def test_prefetch_asks_afresh_when_the_outstanding_request_is_too_old(channel):
+    current = [[1.0, 0.0, 0.0, 0.0, 0.0, 0.0]]
+    ctx = DeviceContext(shared={"ft.wrench_source": lambda: current[0]})
+    with vfd_hal.open_device("ft", "ati-netcan", context=ctx, interface="virtual",
+                             channel=channel, emulator={"source": "shared"}, timeout_s=T_OK,
+                             prefetch_s=0.01) as ft:
+        ft.read()
+        time.sleep(0.1)                        # 10 × prefetch_s: that answer is stale
+        current[0] = [7.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+        before = ft.context.now()
+        w = ft.read()
+        assert abs(w.force[0] - 7.0) <= F_TOL and w.header.stamp >= before
+
+
+def test_prefetch_times_out_when_the_sensor_stops_answering(channel):
+    with vfd_hal.open_device("ft", "ati-netcan", interface="virtual", channel=channel,
+                             emulator={"wrench": [0, 0, 9.0, 0, 0, 0]}, timeout_s=0.2,
+                             prefetch_s=1.0) as ft:
+        ft.read()
+        time.sleep(0.05)                       # the outstanding request is answered
+        ft.emulator.silence()
+        assert abs(ft.read().force[2] - 9.0) <= F_TOL   # that answer
+        with pytest.raises(DeviceTimeout, match=r"no answer to read SG data within 200 ms"):
+            ft.read()                          # the request sent after it: none

@@ -10,6 +10,14 @@ cannot report its units: give `force_unit` and `torque_unit` from the calibratio
 Wrenches are returned in N and N·m whatever the calibration's units; an unknown unit code
 refuses to configure.
 
+With `prefetch_s` > 0 the next request goes out as soon as a reply is taken: the sensor
+answers while the node publishes and sleeps, and the next `read()` takes that answer if it
+comes within `prefetch_s` of the request (else it asks afresh). A 1 kHz poll then does not
+wait a round trip per cycle (in HIL on 2 shared cores the round trip to the emulator's
+process took 0.6 ms of the 1 ms period); the price is a reading up to `prefetch_s` old,
+stamped with its request's time. The manual's protocol is request/reply with one request
+outstanding at a time, which this keeps (§7.2: the sensor answers each "read SG data").
+
 Bias (tare) lives in software: `tare(n_samples)` averages gauges.
 
 Faults: a critical status bit (manual table 4.3: data unusable), a malformed frame, a CAN
@@ -101,6 +109,11 @@ class AtiNetCanParams(CanBusParams):
     torque_unit: TorqueUnit | None = Field(None, description="torque unit of the calibration, "
                                            "for firmware before 3.7")
     frame_id: str = Field("ft_sensor", description="frame_id of the published wrenches")
+    prefetch_s: float = Field(
+        0.0, ge=0.0, le=1.0, description="send the next 'read SG data' request as soon as a "
+        "reply is taken and use its answer at the next read if that read comes within this "
+        "many seconds of the request (0: off, every read one request and its reply). The "
+        "reading is then up to this old; its stamp is the request's time")
     emulator: AtiNetCanEmulatorParams | None = Field(
         None, description="start an ATI Net CAN emulator on the same bus: in-process "
         "(interface virtual or socketcan) or with `process: true` in its own process "
@@ -121,6 +134,8 @@ class AtiNetCanSensor(ForceTorqueSensor):
         self._bus: can.BusABC | None = None
         self._emulator: AtiNetCanEmulator | AtiEmulatorProcess | None = None
         self._wrench_feed = None  # (source, SharedVector): process mode with source shared
+        # a prefetched SG request (prefetch_s > 0): (monotonic time, context time) of its send
+        self._pending: tuple[float, float] | None = None
         self._seq = 0
         self.serial: str = ""
         self.firmware: tuple[int, int, int] = (0, 0, 0)
@@ -184,6 +199,7 @@ class AtiNetCanSensor(ForceTorqueSensor):
         # Empty the receive queue (a flood may have left thousands of stale frames), then
         # the cause must be gone: one clean SG read (no critical status) or we stay in FAULT.
         bus = self._require_bus()
+        self._pending = None  # its reply, if any, is drained below
         dropped, empty = drain_can(bus, budget_s=_RECOVER_DRAIN_S)
         if not empty:
             raise DeviceFault(f"{self._where()}: the receive queue is still filling after "
@@ -195,11 +211,14 @@ class AtiNetCanSensor(ForceTorqueSensor):
         self._release()
 
     def _read(self) -> Wrench:
-        gauges = self._read_gauges()
+        if self.params.prefetch_s > 0.0:
+            gauges, stamp = self._read_gauges_prefetched()
+        else:
+            gauges, stamp = self._read_gauges(), self.context.now()
         w = p.wrench_from_gauges(self.calibration_matrix, gauges, self.bias,
                                  self.counts_per_force, self.counts_per_torque) * self.unit_scale
         self._seq += 1
-        return Wrench(w[:3], w[3:], Header(self.context.now(), self._seq, self.params.frame_id))
+        return Wrench(w[:3], w[3:], Header(stamp, self._seq, self.params.frame_id))
 
     def identity(self) -> dict:
         """Serial number, firmware, active calibration and counts per unit, as the sensor
@@ -284,10 +303,43 @@ class AtiNetCanSensor(ForceTorqueSensor):
         return cpf, cpt, fcode, tcode
 
     def _read_gauges(self) -> np.ndarray:
-        if self._wrench_feed is not None:  # process mode, source shared: the model's newest
+        """One SG request and its reply (a prefetched request's reply, if one is still to
+        come, is skipped as stale or drained before the next request)."""
+        self._pending = None
+        self._feed_wrench()
+        frames = self._transact(p.request_sg(self.params.base_id), [p.READ_SG_A, p.READ_SG_B])
+        return self._gauges(frames)
+
+    def _read_gauges_prefetched(self) -> tuple[np.ndarray, float]:
+        """The reply to the request sent at the end of the previous read, if that was within
+        `prefetch_s` (else a fresh request and reply); then the next request goes out, so
+        the sensor answers while the caller publishes and waits for its next cycle instead
+        of within the read. Returns the gauges and the time of their request."""
+        pending, self._pending = self._pending, None
+        request = p.request_sg(self.params.base_id)
+        opcodes = [p.READ_SG_A, p.READ_SG_B]
+        if pending is not None and time.monotonic() - pending[0] <= self.params.prefetch_s:
+            frames = self._replies(request, opcodes, pending[0] + self.params.timeout_s)
+            stamp = pending[1]
+        else:  # none outstanding, or too old: its reply is drained as stale
+            stamp = self.context.now()
+            self._feed_wrench()
+            frames = self._transact(request, opcodes)
+        gauges = self._gauges(frames)
+        self._feed_wrench()
+        self._send(request)
+        self._pending = (time.monotonic(), self.context.now())
+        return gauges, stamp
+
+    def _feed_wrench(self) -> None:
+        """Process mode, source shared: the model's wrench of this moment, for the request
+        about to go out."""
+        if self._wrench_feed is not None:
             source, shared = self._wrench_feed
             shared.write(np.asarray(source(), dtype=np.float64).reshape(6))
-        frames = self._transact(p.request_sg(self.params.base_id), [p.READ_SG_A, p.READ_SG_B])
+
+    def _gauges(self, frames: list[p.Frame]) -> np.ndarray:
+        """Gauges of an SG reply; a critical status bit is a DeviceFault."""
         status, gauges = self._decode(p.decode_sg, *frames)
         critical = p.critical_status(status)
         if critical:
@@ -305,17 +357,25 @@ class AtiNetCanSensor(ForceTorqueSensor):
     def _transact(self, request: p.Frame, opcodes: list[int]) -> list[p.Frame]:
         """Send `request`, collect one reply frame per opcode of `opcodes`, in that order,
         within `timeout_s`. Frames that cannot belong to this reply are skipped."""
+        drain_can(self._require_bus(), max_frames=_DRAIN_LIMIT)  # stale earlier replies
+        self._send(request)
+        return self._replies(request, opcodes, time.monotonic() + self.params.timeout_s)
+
+    def _send(self, request: p.Frame) -> None:
         bus = self._require_bus()
         try:
-            drain_can(bus, max_frames=_DRAIN_LIMIT)  # stale replies to an earlier request
             bus.send(can.Message(arbitration_id=request.arbitration_id, data=request.data,
                                  is_extended_id=False), timeout=self.params.timeout_s)
         except (can.CanError, OSError) as exc:  # OSError: socketcand's TCP link is gone
             self._check_emulator_process()
             raise DeviceFault(f"{self._where()}: CAN send failed: {exc}") from exc
+
+    def _replies(self, request: p.Frame, opcodes: list[int], deadline: float) -> list[p.Frame]:
+        """One reply frame per opcode of `opcodes` to `request` (sent), by `deadline`
+        (time.monotonic)."""
+        bus = self._require_bus()
         name = p.opcode_name(request.opcode)
         replies: list[p.Frame] = []
-        deadline = time.monotonic() + self.params.timeout_s
         late = 0  # frames taken after the deadline
         while len(replies) < len(opcodes):
             remaining = deadline - time.monotonic()
