@@ -225,3 +225,12 @@ def test_the_contour_pipeline_runs_where_the_stage_cannot_read_the_rings(monkeyp
     assert [ln.kind for ln in got] == [ln.kind for ln in want]
     for a, b in zip(got, want, strict=True):
         np.testing.assert_allclose([a.p1, a.p2], [b.p1, b.p2], atol=1e-9)
+
+
+def test_bench_light_reports_progress_on_stderr_and_json_on_stdout(capfd):
+    assert main(["bench", "light", "--random", "2", "--kind", "flat", "--renderer", "synth",
+                 "--seed", "5"]) == 0
+    out, err = capfd.readouterr()
+    doc = json.loads(out)
+    assert doc["by_kind"]["flat"]["cases"] == 2
+    assert "1/2" in err and "2/2" in err and "flat synth #1" in err

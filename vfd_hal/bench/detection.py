@@ -173,13 +173,17 @@ def run_suite(config_path: Path, files: list[Path], jobs: int = 1,
 
 
 class ProgressBar:
-    """A scenario-granular bar on stderr: rewritten in place on a terminal, else one line
-    per finished scenario."""
+    """A bar on stderr, one step per finished item (a scenario, an image): rewritten in
+    place on a terminal, else one line per `every` finished items (and at the last)."""
 
     WIDTH = 24
 
-    def __init__(self, total: int, stream=sys.stderr, enabled: bool = True) -> None:
+    def __init__(self, total: int, stream=None, enabled: bool = True,
+                 every: int = 1) -> None:
+        # sys.stderr of the moment, not of the import (a test's capture may have replaced it)
+        stream = sys.stderr if stream is None else stream
         self.total, self.stream, self.enabled = total, stream, enabled
+        self.every = max(int(every), 1)
         self.tty = hasattr(stream, "isatty") and stream.isatty()
         self.done = 0
         self.t0 = time.perf_counter()
@@ -205,8 +209,11 @@ class ProgressBar:
 
     def finished(self, row: dict) -> None:
         self.done += 1
+        last = self.done == self.total
+        if not self.tty and not last and self.done % self.every:
+            return
         note = f"{row['name']}: {row['status']} ({row.get('wall_time_s') or 0:.1f} s)"
-        self._emit(note, final=not self.tty or self.done == self.total)
+        self._emit(note, final=not self.tty or last)
 
 
 # -- scoring ---------------------------------------------------------------------------------

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
 
 import numpy as np
 
@@ -55,12 +56,16 @@ def _pct(x: list[float]) -> dict:
 
 
 def evaluate(n: int, seed: int, renderers=("synth", "scene"), kinds=("step", "crease", "flat"),
-             tol_px: float = 2.0, tol_deg: float = 2.0, perturbation: str = "none") -> dict:
+             tol_px: float = 2.0, tol_deg: float = 2.0, perturbation: str = "none",
+             progress=None) -> dict:
+    """Hit rates on the family; `progress` (a `bench.detection.ProgressBar` of n ×
+    kinds × renderers items) is told of each image."""
     from vfd_hal.bench.light_family import RANGES, cases, line_error, perturb
     from vfd_hal.fusion.light import LightConfig, StructuredLightDetector
 
     rows = []
     for i, c in enumerate(cases(n, seed, kinds, renderers)):
+        t0 = time.perf_counter()
         cfg = LightConfig.for_geometry(c.K, c.laser_offset_m, c.laser_axis, c.half_angles_deg,
                                        (c.image.shape[1], c.image.shape[0]))
         det = StructuredLightDetector(cfg)
@@ -79,6 +84,10 @@ def evaluate(n: int, seed: int, renderers=("synth", "scene"), kinds=("step", "cr
         else:
             row["hit"] = False
         rows.append(row)
+        if progress is not None:
+            progress.finished({"name": f"{c.kind} {c.renderer} #{i}",
+                               "status": "hit" if row["hit"] else "miss",
+                               "wall_time_s": time.perf_counter() - t0})
 
     def summary(sel: list[dict]) -> dict:
         hits = sum(r["hit"] for r in sel)
@@ -113,7 +122,10 @@ def run(args: argparse.Namespace) -> int:
     if args.perturb not in PERTURBATIONS:
         raise InputError(f"--perturb: unknown perturbation {args.perturb!r}; known: "
                          f"{', '.join(PERTURBATIONS)}")
+    from vfd_hal.bench.detection import ProgressBar
+
+    total = args.random * len(renderers) * len(kinds)
     doc = evaluate(args.random, args.seed, renderers, kinds, args.tol_px, args.tol_deg,
-                   args.perturb)
+                   args.perturb, ProgressBar(total, every=max(total // 10, 1)))
     print(json.dumps(doc, indent=2, default=float))
     return 0

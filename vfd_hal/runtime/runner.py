@@ -60,9 +60,12 @@ WATCHES = {"arm": "controller", "laser": "detector"}
 class Progress:
     """One status line on a terminal (rewritten in place), else a line every 10 %."""
 
-    def __init__(self, stream=sys.stderr, enabled: bool = True) -> None:
+    def __init__(self, stream=None, enabled: bool = True) -> None:
+        # sys.stderr of the moment, not of the import (a test's capture may have replaced it
+        # and closed the one of then: isatty() on it raised, even with progress off)
+        stream = sys.stderr if stream is None else stream
         self.stream, self.enabled = stream, enabled
-        self.tty = stream.isatty()
+        self.tty = enabled and stream.isatty()
         self._last_decile = -1
         self._t0 = time.perf_counter()
 
