@@ -66,3 +66,57 @@ def test_four_marks_found_and_ordered_through_a_laser_stripe() -> None:
     gray[10:20, 150:160] = 20  # a fifth blob as large as the marks: ambiguous
     gray[5:25, 145:165] = 20
     assert extract_marks(gray) is None
+
+
+def test_few_blobs_with_holes_and_nested_ones_match_the_labelling_and_the_statistics() -> None:
+    # the path for few components (the marks' frames): rings with a blob in their hole,
+    # blobs on the border, specks; against scipy's labelling and, bit for bit, against
+    # OpenCV's per-component statistics (the path of noisy images)
+    import cv2
+
+    from vfd_hal.control import features
+
+    rng = np.random.default_rng(11)
+    for trial in range(40):
+        gray = np.full((240, 320), 200, np.uint8)
+        for _ in range(rng.integers(3, 12)):
+            x, y = int(rng.integers(-5, 320)), int(rng.integers(-5, 240))
+            r = int(rng.integers(1, 14))
+            if rng.random() < 0.4:          # a ring, and sometimes a blob in its hole
+                cv2.circle(gray, (x, y), r + 4, 10, 2)
+                if rng.random() < 0.5:
+                    cv2.circle(gray, (x, y), max(r - 3, 1), 10, -1)
+            else:
+                cv2.rectangle(gray, (x, y), (x + r, y + int(rng.integers(1, 12))), 10, -1)
+        for bridge in (1, 5):
+            got = dark_blobs(gray, 32, min_area=3, bridge_px=bridge)
+            mask = (gray < 32).astype(np.uint8)
+            if bridge > 1:
+                mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((bridge, bridge), np.uint8))
+            stats = features._blobs_from_stats(mask, 3, (240 * 320) // 20, 1)
+            assert len(got) == len(stats), trial
+            for (a, c), (b, d) in zip(got, stats, strict=True):
+                assert a == b and np.array_equal(c, d), trial
+            if bridge == 1:
+                ref = _oracle(gray, 32, 3, 1)
+                key = lambda b: (b[0], round(float(b[1][0]), 6), round(float(b[1][1]), 6))  # noqa: E731
+                assert sorted(map(key, got)) == sorted(map(key, ref)), trial
+
+
+def test_a_frames_blobs_are_found_once_for_both_nodes_of_a_process() -> None:
+    from vfd_hal.runtime import app_nodes
+
+    gray = np.full((240, 320), 180, np.uint8)
+    gray[40:56, 40:56] = 20
+    first = app_nodes.frame_blobs(gray, 32)
+    assert app_nodes.frame_blobs(gray, 32) is first          # the same frame: found once
+    assert app_nodes.frame_blobs(gray, 60) is not first      # another threshold: again
+    other = gray.copy()                                      # equal pixels, another frame
+    other[100:110, 200:210] = 20
+    got = app_nodes.frame_blobs(other, 32)
+    want = dark_blobs(other, 32)
+    assert [a for a, _ in got] == [a for a, _ in want] == [256, 100]
+    assert all(np.array_equal(c, d) for (_, c), (_, d) in zip(got, want, strict=True))
+    del other, got                                           # a freed frame never matches
+    fresh = np.full((240, 320), 180, np.uint8)
+    assert app_nodes.frame_blobs(fresh, 32) == []

@@ -20,14 +20,17 @@ import numpy as np
 
 def extract_marks(gray: np.ndarray, threshold: int = 32, min_area: int = 6,
                   max_area: int | None = None, reference: np.ndarray | None = None,
-                  border_px: int = 1, bridge_px: int = 5) -> np.ndarray | None:
+                  border_px: int = 1, bridge_px: int = 5,
+                  blobs: list[tuple[int, np.ndarray]] | None = None) -> np.ndarray | None:
     """Centroids (4×2, px) of the four marks, or None if not exactly four are found.
 
     With `reference` (4×2, e.g. the previous or desired features) the result is ordered to
     match it (nearest assignment over the 24 permutations); without, counter-clockwise
-    (in image coordinates) starting from the top-left-most mark.
+    (in image coordinates) starting from the top-left-most mark. `blobs`: `dark_blobs` of
+    this image with these parameters, if the caller has them already.
     """
-    keep = dark_blobs(gray, threshold, min_area, max_area, border_px, bridge_px)
+    keep = blobs if blobs is not None else dark_blobs(gray, threshold, min_area, max_area,
+                                                      border_px, bridge_px)
     if len(keep) < 4:
         return None
     pts = np.array([c for _, c in keep[:4]], dtype=np.float64)
@@ -46,13 +49,50 @@ def dark_blobs(gray: np.ndarray, threshold: int = 32, min_area: int = 6,
     if bridge_px > 1:
         mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _square(bridge_px))
     h, w = gray.shape
+    max_area = max_area if max_area is not None else (h * w) // 20
+    contours, hierarchy = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+    if len(contours) > _FEW_COMPONENTS:  # a noisy image: all statistics in one pass
+        return _blobs_from_stats(mask, min_area, max_area, border_px)
+    # Few components (the marks, a few specks): the labels without OpenCV's per-component
+    # statistics (33 µs on 320×240, with them 126 µs: the stats pass was the cost) and the
+    # statistics of the candidates only. Each component's outer border (the top level of
+    # findContours' two-level hierarchy, where a component inside another's hole is top
+    # level too; both trace 8-connected components) bounds it, and the pixel moments of its
+    # label inside that box are its exact area and centroid, as the statistics give them.
+    _, labels = cv2.connectedComponentsWithAlgorithm(mask, 8, _label_type(h, w),
+                                                     cv2.CCL_SPAGHETTI)
+    found = []
+    tops = hierarchy[0, :, 3] if hierarchy is not None else ()
+    for c, parent in zip(contours, tops, strict=True):
+        if parent != -1:
+            continue                              # the border of a hole
+        x, y, bw, bh = cv2.boundingRect(c)
+        if (bw * bh < min_area
+                # a mark cut by the border has a biased centroid
+                or x < border_px or y < border_px
+                or x + bw > w - border_px or y + bh > h - border_px):
+            continue
+        k = int(labels[c[0, 0, 1], c[0, 0, 0]])
+        m = cv2.moments((labels[y:y + bh, x:x + bw] == k).view(np.uint8), True)
+        a = m["m00"]
+        if min_area <= a <= max_area:
+            # sums over the whole image's coordinates (exact integers), then one division
+            found.append((int(a), k, np.array([(m["m10"] + x * a) / a, (m["m01"] + y * a) / a])))
+    found.sort(key=lambda f: (-f[0], f[1]))       # largest first, ties by label
+    return [(a, centroid) for a, _, centroid in found]
+
+
+_FEW_COMPONENTS = 64  # borders (outer and holes) up to which candidates are measured one by one
+
+
+def _blobs_from_stats(mask: np.ndarray, min_area: int, max_area: int,
+                      border_px: int) -> list[tuple[int, np.ndarray]]:
+    h, w = mask.shape
     n, labels, stats, centroids = cv2.connectedComponentsWithStatsWithAlgorithm(
         mask, 8, _label_type(h, w), cv2.CCL_SPAGHETTI)
-    max_area = max_area if max_area is not None else (h * w) // 20
     # vectorised over the components: a noisy image has hundreds of one-pixel ones
     x, y, bw, bh, area = stats[1:].T
     ok = ((area >= min_area) & (area <= max_area)
-          # a mark cut by the border has a biased centroid
           & (x >= border_px) & (y >= border_px)
           & (x + bw <= w - border_px) & (y + bh <= h - border_px))
     idx = np.flatnonzero(ok) + 1

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import bisect
 import math
+import weakref
 
 import numpy as np
 
@@ -101,8 +102,29 @@ class PlannerMixin:
 
     def _marks(self, data: np.ndarray, threshold: int, reference: np.ndarray):
         """The four mark centroids, in ideal pinhole pixels."""
-        s = extract_marks(data, threshold, reference=reference)
+        s = extract_marks(data, threshold, reference=reference,
+                          blobs=frame_blobs(data, threshold))
         return self.undistort.points(s) if s is not None and self.undistort else s
+
+
+# (the frame, weakly; its threshold; its dark blobs): one tuple, replaced whole
+_LAST_BLOBS: tuple[weakref.ref, int, list] | None = None
+
+
+def frame_blobs(data: np.ndarray, threshold: int) -> list:
+    """`dark_blobs` of a camera frame, found once per frame and threshold in this process.
+
+    In one process the detector and the controller receive the same decoded `Image` (the
+    bus decodes a sample once for all its local subscribers, and messages are read-only):
+    its marks were extracted twice, 0.18 s of a 4.1 s lockstep PyBullet run. Across
+    processes each finds its own."""
+    global _LAST_BLOBS
+    last = _LAST_BLOBS
+    if last is not None and last[0]() is data and last[1] == threshold:
+        return last[2]
+    blobs = dark_blobs(data, threshold)
+    _LAST_BLOBS = (weakref.ref(data), threshold, blobs)
+    return blobs
 
 
 class ControllerNode(Node, PlannerMixin):
