@@ -357,7 +357,11 @@ class AtiNetCanSensor(ForceTorqueSensor):
     def _transact(self, request: p.Frame, opcodes: list[int]) -> list[p.Frame]:
         """Send `request`, collect one reply frame per opcode of `opcodes`, in that order,
         within `timeout_s`. Frames that cannot belong to this reply are skipped."""
-        drain_can(self._require_bus(), max_frames=_DRAIN_LIMIT)  # stale earlier replies
+        try:
+            drain_can(self._require_bus(), max_frames=_DRAIN_LIMIT)  # stale earlier replies
+        except (can.CanError, OSError) as exc:  # OSError: socketcand's TCP link is gone
+            self._check_emulator_process()
+            raise DeviceFault(f"{self._where()}: CAN send failed: {exc}") from exc
         self._send(request)
         return self._replies(request, opcodes, time.monotonic() + self.params.timeout_s)
 
