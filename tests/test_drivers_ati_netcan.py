@@ -604,12 +604,17 @@ def test_socketcan_vcan_round_trip():
 
 
 # -- prefetch ------------------------------------------------------------------------------
+def _prefetching(channel: str, current: list, prefetch_s: float):
+    """A prefetching driver against the in-process emulator serving `current[0]`."""
+    ctx = DeviceContext(shared={"ft.wrench_source": lambda: current[0]})
+    return vfd_hal.open_device("ft", "ati-netcan", context=ctx, interface="virtual",
+                               channel=channel, emulator={"source": "shared"},
+                               timeout_s=T_OK, prefetch_s=prefetch_s)
+
+
 def test_prefetch_serves_the_answer_to_the_request_sent_after_the_last_read(channel):
     current = [[1.0, 2.0, 3.0, 0.0, 0.0, 0.0]]
-    ctx = DeviceContext(shared={"ft.wrench_source": lambda: current[0]})
-    with vfd_hal.open_device("ft", "ati-netcan", context=ctx, interface="virtual",
-                             channel=channel, emulator={"source": "shared"}, timeout_s=T_OK,
-                             prefetch_s=0.5) as ft:
+    with _prefetching(channel, current, 0.5) as ft:
         served = ft.emulator.requests_served
         first = ft.read()                      # nothing outstanding: asked and answered now
         np.testing.assert_allclose(first.force, [1.0, 2.0, 3.0], atol=F_TOL)
@@ -628,10 +633,7 @@ def test_prefetch_serves_the_answer_to_the_request_sent_after_the_last_read(chan
 
 def test_prefetch_asks_afresh_when_the_outstanding_request_is_too_old(channel):
     current = [[1.0, 0.0, 0.0, 0.0, 0.0, 0.0]]
-    ctx = DeviceContext(shared={"ft.wrench_source": lambda: current[0]})
-    with vfd_hal.open_device("ft", "ati-netcan", context=ctx, interface="virtual",
-                             channel=channel, emulator={"source": "shared"}, timeout_s=T_OK,
-                             prefetch_s=0.01) as ft:
+    with _prefetching(channel, current, 0.01) as ft:
         ft.read()
         time.sleep(0.1)                        # 10 × prefetch_s: that answer is stale
         current[0] = [7.0, 0.0, 0.0, 0.0, 0.0, 0.0]

@@ -315,17 +315,16 @@ class AtiNetCanSensor(ForceTorqueSensor):
         `prefetch_s` (else a fresh request and reply); then the next request goes out, so
         the sensor answers while the caller publishes and waits for its next cycle instead
         of within the read. Returns the gauges and the time of their request."""
-        pending, self._pending = self._pending, None
+        pending = self._pending
         request = p.request_sg(self.params.base_id)
-        opcodes = [p.READ_SG_A, p.READ_SG_B]
         if pending is not None and time.monotonic() - pending[0] <= self.params.prefetch_s:
-            frames = self._replies(request, opcodes, pending[0] + self.params.timeout_s)
+            self._pending = None
+            gauges = self._gauges(self._replies(request, [p.READ_SG_A, p.READ_SG_B],
+                                                pending[0] + self.params.timeout_s))
             stamp = pending[1]
         else:  # none outstanding, or too old: its reply is drained as stale
             stamp = self.context.now()
-            self._feed_wrench()
-            frames = self._transact(request, opcodes)
-        gauges = self._gauges(frames)
+            gauges = self._read_gauges()
         self._feed_wrench()
         self._send(request)
         self._pending = (time.monotonic(), self.context.now())

@@ -117,11 +117,12 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--random must be ≥ 1, got {args.random}")
     renderers = ("synth", "scene") if args.renderer == "both" else (args.renderer,)
     kinds = ("step", "crease", "flat") if args.kind == "all" else (args.kind,)
-    from vfd_hal.bench.light_family import PERTURBATIONS
+    from vfd_hal.bench.light_family import check_perturbation
 
-    if args.perturb not in PERTURBATIONS:
-        raise InputError(f"--perturb: unknown perturbation {args.perturb!r}; known: "
-                         f"{', '.join(PERTURBATIONS)}")
+    try:  # before any image is drawn
+        check_perturbation(args.perturb)
+    except ValueError as exc:
+        raise InputError(f"--perturb: {exc}") from None
     from vfd_hal.bench.detection import ProgressBar
 
     total = args.random * len(renderers) * len(kinds)

@@ -450,10 +450,15 @@ PERTURBATIONS: dict[str, object] = {
 }
 
 
-def perturb(img: np.ndarray, name: str, rng: np.random.Generator) -> np.ndarray:
-    """`img` as `PERTURBATIONS[name]` changes it (mono8 in, mono8 out)."""
+def check_perturbation(name: str) -> None:
+    """ValueError naming the known perturbations unless `name` is one."""
     if name not in PERTURBATIONS:
         raise ValueError(f"unknown perturbation {name!r}; known: {', '.join(PERTURBATIONS)}")
+
+
+def perturb(img: np.ndarray, name: str, rng: np.random.Generator) -> np.ndarray:
+    """`img` as `PERTURBATIONS[name]` changes it (mono8 in, mono8 out)."""
+    check_perturbation(name)
     out = PERTURBATIONS[name](img, rng)
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 

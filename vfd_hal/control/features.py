@@ -88,7 +88,7 @@ _FEW_COMPONENTS = 64  # borders (outer and holes) up to which candidates are mea
 def _blobs_from_stats(mask: np.ndarray, min_area: int, max_area: int,
                       border_px: int) -> list[tuple[int, np.ndarray]]:
     h, w = mask.shape
-    n, labels, stats, centroids = cv2.connectedComponentsWithStatsWithAlgorithm(
+    _, _, stats, centroids = cv2.connectedComponentsWithStatsWithAlgorithm(
         mask, 8, _label_type(h, w), cv2.CCL_SPAGHETTI)
     # vectorised over the components: a noisy image has hundreds of one-pixel ones
     x, y, bw, bh, area = stats[1:].T
