@@ -79,6 +79,16 @@ def test_latency_counts_and_ratios(doc: dict, mode: str) -> None:
         for q in ("p50", "p99"):
             want = part[f"{q}_us"] / base[f"{q}_us"]
             assert r["ratio_to_baseline"][name][q] == pytest.approx(want, abs=1e-3)
+    # the echo's events: one per jump interval, each delivered, compared with the events
+    be = base["event"]
+    assert be["every"] == JUMP_EVERY and be["sent"] == ev["jumps_injected"] == be["received"]
+    assert be["payload_bytes"] > base["payload_bytes"]  # an encoded DetectionEvent is larger
+    _ordered(be)
+    same = r["ratio_to_same_rate_echo"]
+    assert same["sample_to_glr"] == r["ratio_to_baseline"]["sample_to_glr"]
+    for q in ("p50", "p99"):
+        assert same["sample_to_event"][q] == pytest.approx(ev[f"{q}_us"] / be[f"{q}_us"],
+                                                           abs=1e-3)
 
 
 def test_one_process_budget_flag_and_two_process_endpoint(doc: dict) -> None:
@@ -168,3 +178,38 @@ def test_the_echo_closes_while_pings_still_arrive() -> None:
             assert n > 0 and len(pongs) == n
     finally:
         session.close()
+
+
+def test_the_echo_puts_every_nth_sample_as_an_event_first() -> None:
+    # the baseline's events run at the detector's event rate, each before its pong, and are
+    # the size of an encoded DetectionEvent (direct callbacks: delivered in put's order)
+    from vfd_hal.transport import TransportConfig, direct_callback, open_session
+
+    session = open_session(TransportConfig())
+    got: list[tuple[str, int, int]] = []
+
+    def on(name: str):
+        def cb(sample) -> None:
+            raw = sample.payload.to_bytes()
+            got.append((name, loop._RAW.unpack_from(raw)[0], len(raw)))
+        return direct_callback(cb)
+
+    try:
+        echo = loop.Echo(session, "echoev", direct=True, event_every=3)
+        subs = [session.declare_subscriber(f"vfd/echoev/bench/{k}", on(k))
+                for k in ("pong", "event")]
+        ping = session.declare_publisher("vfd/echoev/bench/ping")
+        for seq in range(-1, 10):
+            ping.put(loop._raw_payload(seq, 0, 68))
+        echo.close()
+        for sub in subs:
+            sub.undeclare()
+        ping.undeclare()
+    finally:
+        session.close()
+    events = [(seq, n) for name, seq, n in got if name == "event"]
+    assert [seq for seq, _ in events] == [3, 6, 9]  # not the warm-up (−1) nor 0
+    assert {n for _, n in events} == {loop._event_size()}
+    assert [seq for name, seq, _ in got if name == "pong"] == list(range(-1, 10))
+    for seq, _ in events:  # each event arrived before its sample's pong
+        assert got.index(("event", seq, loop._event_size())) < got.index(("pong", seq, 68))

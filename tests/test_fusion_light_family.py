@@ -234,3 +234,45 @@ def test_bench_light_reports_progress_on_stderr_and_json_on_stdout(capfd):
     doc = json.loads(out)
     assert doc["by_kind"]["flat"]["cases"] == 2
     assert "1/2" in err and "2/2" in err and "flat synth #1" in err
+
+
+def test_a_steps_ring_shift_and_ring_spacing_are_those_of_its_geometry():
+    """`shift_px` (how far the step moves the rings at its line) against the small-step
+    parallax by similar triangles: raised by h, the laser's spot at the line's point P moves
+    (o − P)·h/o_z sideways (o: the apex, o_z its height) and, seen from the camera at height
+    Z, a point raised by h moves (P − c)·h/Z away from the camera's foot c: the image moves
+    f/Z times their sum (≈ f·b·h/Z², b the baseline, when o_z = Z). The ring spacing against
+    f·tan(0.77°)·D/Z (D: the apex's distance to the pattern along the axis)."""
+    from vfd_hal.bench import light_family as lf
+
+    for i in range(8):
+        sc = lf._draw_scene(np.random.default_rng([91, i]), "step")
+        R, t = sc.T_world_cam[:3, :3], sc.T_world_cam[:3, 3]
+        o = R @ sc.apex + t
+        f, Z = sc.K[0, 0], t[2]
+        move = (o[:2] - sc.point) / o[2] + (sc.point - t[:2]) / Z
+        for h in (1e-4, 2e-4):                 # small: the linear parallax holds
+            sc.height_m = h * np.sign(sc.height_m)
+            assert sc.shift_px == pytest.approx(f / Z * h * np.hypot(*move), rel=0.05)
+        a = R @ sc.axis
+        D = -o[2] / a[2]                       # along the axis to the base plane
+        assert sc.ring_spacing_px == pytest.approx(f * np.tan(np.radians(0.77)) * D / Z,
+                                                   rel=0.1)
+        sc.kind = "flat"
+        assert sc.shift_px == 0.0
+
+
+def test_bench_light_breaks_steps_down_by_their_ring_shift(capsys):
+    assert main(["bench", "light", "--random", "3", "--seed", "5", "--kind", "step"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    steps = doc["by_kind"]["step"]
+    for name in ("shift_px", "shift_over_ring_spacing"):
+        bins = doc["steps_by"][name]
+        assert sum(b["cases"] for b in bins) == steps["cases"] == 6
+        assert sum(b["hits"] for b in bins) == steps["hits"]
+        los = [b["range"][0] for b in bins]
+        assert los == sorted(los)
+        for b in bins:
+            assert b["hit_rate"] == pytest.approx(b["hits"] / b["cases"], abs=1e-3)
+    assert main(["bench", "light", "--random", "1", "--seed", "5", "--kind", "crease"]) == 0
+    assert "steps_by" not in json.loads(capsys.readouterr().out)

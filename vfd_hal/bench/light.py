@@ -16,7 +16,17 @@ JSON: {"seed", "n_per_kind", "perturbation", "tolerance": {"px", "deg"}, "ranges
                           "offset_px": {"p50", "p90", "p99", "max"},
                           "angle_deg": {...}}},            (errors of the lines returned)
        "by_renderer": {renderer: {kind: {...}}}, "hit_rate": float, "meets_target": bool,
-       "target_hit_rate": 0.95, "misses": [{case description}, ...]}
+       "target_hit_rate": 0.95,
+       "steps_by": {"shift_px": [{"range": [lo, hi], "cases", "hits", "hit_rate"}, ...],
+                    "shift_over_ring_spacing": [...]},   (with steps: where they are missed)
+       "misses": [{case description}, ...]}
+
+`shift_px`: how far the step moves the rings in the image at its line (the laser ray through
+the line met at the raised side's height); `ring_spacing_px`: the rings' mean radial spacing
+in the image. Steps are missed most where the shift is under ~2 px (the far side's
+crossings sit within noise of the near plane) and where it is more than ~1.5 ring spacings
+(the rings of one side continue into other rings of the other: which ring a crossing is
+becomes ambiguous); see docs/light.md, "Limits".
 """
 
 from __future__ import annotations
@@ -31,6 +41,20 @@ from vfd_hal.errors import InputError
 
 HELP = "structured-light hit rate on a seeded randomised image family (two renderers)"
 TARGET = 0.95
+SHIFT_BINS_PX = (0.0, 1.0, 2.0, 3.0, 5.0, 10.0, 20.0, float("inf"))
+SHIFT_OVER_SPACING_BINS = (0.0, 0.25, 0.5, 1.0, 1.5, 2.0, float("inf"))
+
+
+def _binned(rows: list[dict], value, edges: tuple[float, ...]) -> list[dict]:
+    """Hit rate of `rows` per bin [lo, hi) of value(row); empty bins left out."""
+    out = []
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        sel = [r for r in rows if lo <= value(r) < hi]
+        if sel:
+            hits = sum(r["hit"] for r in sel)
+            out.append({"range": [lo, hi if np.isfinite(hi) else None], "cases": len(sel),
+                        "hits": hits, "hit_rate": round(hits / len(sel), 3)})
+    return out
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -104,12 +128,19 @@ def evaluate(n: int, seed: int, renderers=("synth", "scene"), kinds=("step", "cr
     by_r = {rd: {k: summary([r for r in rows if r["kind"] == k and r["renderer"] == rd])
                  for k in kinds} for rd in renderers}
     total = sum(r["hit"] for r in rows) / max(len(rows), 1)
-    return {"seed": seed, "n_per_kind": n, "renderers": list(renderers),
-            "perturbation": perturbation, "tolerance": {"px": tol_px, "deg": tol_deg},
-            "ranges": {k: v for k, v in RANGES.items()}, "by_kind": by_kind,
-            "by_renderer": by_r, "hit_rate": total, "target_hit_rate": TARGET,
-            "meets_target": all(s["hit_rate"] >= TARGET for s in by_kind.values()),
-            "misses": [r for r in rows if not r["hit"]]}
+    doc = {"seed": seed, "n_per_kind": n, "renderers": list(renderers),
+           "perturbation": perturbation, "tolerance": {"px": tol_px, "deg": tol_deg},
+           "ranges": {k: v for k, v in RANGES.items()}, "by_kind": by_kind,
+           "by_renderer": by_r, "hit_rate": total, "target_hit_rate": TARGET,
+           "meets_target": all(s["hit_rate"] >= TARGET for s in by_kind.values())}
+    steps = [r for r in rows if r["kind"] == "step"]
+    if steps:
+        doc["steps_by"] = {
+            "shift_px": _binned(steps, lambda r: r["shift_px"], SHIFT_BINS_PX),
+            "shift_over_ring_spacing": _binned(
+                steps, lambda r: r["shift_px"] / r["ring_spacing_px"], SHIFT_OVER_SPACING_BINS)}
+    doc["misses"] = [r for r in rows if not r["hit"]]
+    return doc
 
 
 def run(args: argparse.Namespace) -> int:

@@ -92,6 +92,22 @@ class _Scene:
     blur: float = 0.0
     patches: list = field(default_factory=list)   # (x, y, radius_m, albedo)
     speckle: float = 0.0
+    ring_spacing_px: float = 0.0  # mean radial spacing of the rings on the base plane, image
+
+    @property
+    def shift_px(self) -> float:
+        """How far a step moves the rings in the image at its line: the laser ray through
+        the line's point on the base plane, met at the raised side's height instead (0 but
+        for steps)."""
+        if self.kind != "step":
+            return 0.0
+        R, t = self.T_world_cam[:3, :3], self.T_world_cam[:3, 3]
+        o = R @ self.apex + t
+        P = np.array([self.point[0], self.point[1], 0.0])
+        X = o + (P - o) * ((self.height_m - o[2]) / (P[2] - o[2]))
+        q = (np.stack([P, X]) - t) @ R @ self.K.T
+        uv = q[:, :2] / q[:, 2:3]
+        return float(np.linalg.norm(uv[1] - uv[0]))
 
     @property
     def normal(self) -> np.ndarray:     # in-plane normal to the positive (raised) side
@@ -150,6 +166,9 @@ def _draw_scene(rng: np.random.Generator, kind: str) -> _Scene:
     n = np.array([-d[1], d[0]])
     p = c_w[:2] + n * rng.uniform(-1, 1) * R["line_offset_over_pattern"] * r_out
     sc = _Scene(w, h, K, T, apex, axis, half, kind, p, d)
+    centre = (((c_w - T[:3, 3]) @ Rc) @ K.T)
+    sc.ring_spacing_px = float(np.linalg.norm(uv - centre[:2] / centre[2], axis=1).mean()
+                               / len(half))
     if kind == "step":
         sc.height_m = _u(rng, R["step_height_mm"]) * 1e-3 * (1 if rng.random() < 0.5 else -1)
     elif kind == "crease":
@@ -357,7 +376,8 @@ def draw_case(rng: np.random.Generator, kind: str, renderer: str = "synth") -> L
               "baseline_m": float(np.linalg.norm(sc.apex)),
               "step_mm": sc.height_m * 1e3, "crease_deg": float(np.degrees(sc.crease_rad)),
               "noise": sc.noise, "blur": sc.blur, "intensity": sc.intensity,
-              "background": sc.background, "thickness_deg": sc.thickness_deg}
+              "background": sc.background, "thickness_deg": sc.thickness_deg,
+              "ring_spacing_px": sc.ring_spacing_px, "shift_px": sc.shift_px}
     return LightCase(kind, renderer, img, truth_line(sc), sc.K, tuple(map(float, sc.apex)),
                      tuple(map(float, sc.axis)), tuple(map(float, sc.half_deg)), params)
 

@@ -27,8 +27,14 @@ connects to it.
 Baseline, measured in the same run and in the same topology: the detector is replaced by a
 bare zenoh echo (``declare_subscriber`` callback → ``put`` on another key; zenoh's threaded
 callbacks, as a wall-clock Bus runs its own), with raw bytes
-(seq, stamp) padded to the size of the encoded ``Wrench``, no codec and no ``Bus``. Ratios
-are pipeline ÷ baseline, p50 by p50 and p99 by p99. The runtime's ``DetectorNode`` drains
+(seq, stamp) padded to the size of the encoded ``Wrench``, no codec and no ``Bus``; every
+``--jump-every``-th sample it also puts on a second key first (raw bytes the size of an
+encoded ``DetectionEvent``), so its events run at the detector's event rate: a key used a few
+times a second is delivered slower than one used at 1 kHz (see `Echo`). Ratios are pipeline ÷
+baseline, p50 by p50 and p99 by p99: both outputs against the 1 kHz pongs
+(``ratio_to_baseline``), and the events against the echo's events
+(``ratio_to_same_rate_echo``; ``meets_budget`` reads the first: a few dozen events make a
+noisy p99). The runtime's ``DetectorNode`` drains
 its inbox at its own step instead of in the callback, which adds up to one period of its
 rate on top of these figures.
 
@@ -314,6 +320,11 @@ def _wrench_size() -> int:
     return len(codec.encode(Wrench(np.zeros(3), np.zeros(3), Header(0.0, 0, "ft"))))
 
 
+def _event_size() -> int:
+    return len(codec.encode(DetectionEvent("force_only", 0.0, 0.0, np.zeros(3), np.zeros(3),
+                                           header=Header(0.0, 0, "world"))))
+
+
 def _publisher(session: zenoh.Session, k: str) -> zenoh.Publisher:
     # The same QoS as vfd_hal.transport.Publisher, so the baseline differs by codec/Bus only.
     return session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK,
@@ -325,30 +336,48 @@ def _handler(fn: Callable[[zenoh.Sample], None], direct: bool) -> Any:
 
 
 class Echo:
-    """Bare zenoh echo: every payload on bench/ping is put back unchanged on bench/pong.
+    """Bare zenoh echo: every payload on bench/ping is put back unchanged on bench/pong, and
+    with `event_every` > 0 the payload of every `event_every`-th sample (seq > 0, a multiple)
+    also on bench/event first, padded to an encoded `DetectionEvent`'s size: the detector's
+    two outputs at their own rates. A key used a few times a second is slower to deliver than
+    one used at 1 kHz (zenoh's delivery thread for it sleeps between samples: measured here,
+    a bare echo at 4 Hz p50 180 µs, at 1 kHz 40 µs), so events are compared with events.
 
     `close()` undeclares the publisher only once no callback is inside its `put`: a late
     ping (a warm-up one, delivered after the measurement had all its pongs) would otherwise
     be putting on it from a zenoh thread, and zenoh-python refuses to undeclare an object
     in use ("RuntimeError: Already borrowed", seen in CI)."""
 
-    def __init__(self, session: zenoh.Session, cell: str, direct: bool = False) -> None:
+    def __init__(self, session: zenoh.Session, cell: str, direct: bool = False,
+                 event_every: int = 0) -> None:
         self._pub = _publisher(session, key(cell, "bench", "pong"))
+        self._every = event_every
+        self._event_pub = _publisher(session, key(cell, "bench", "event")) if event_every \
+            else None
+        self._event_size = _event_size()
         self._lock = threading.Lock()
         self._closed = False
         self._sub = session.declare_subscriber(key(cell, "bench", "ping"),
                                                _handler(self._on_ping, direct))
 
     def _on_ping(self, sample: zenoh.Sample) -> None:
+        raw = sample.payload.to_bytes()
         with self._lock:
-            if not self._closed:
-                self._pub.put(sample.payload.to_bytes())
+            if self._closed:
+                return
+            if self._event_pub is not None:
+                seq = _RAW.unpack_from(raw)[0]
+                if seq > 0 and seq % self._every == 0:  # first, as the detector does
+                    self._event_pub.put(raw + bytes(max(0, self._event_size - len(raw))))
+            self._pub.put(raw)
 
     def close(self) -> None:
         self._sub.undeclare()
         with self._lock:
             self._closed = True
         self._pub.undeclare()
+        if self._event_pub is not None:
+            self._event_pub.undeclare()
 
 
 def start_detector(bus: Bus) -> ForceJumpDetector:
@@ -362,21 +391,22 @@ def start_detector(bus: Bus) -> ForceJumpDetector:
     def on_wrench(w: Wrench) -> None:
         h = w.header
         g = det.update(h.stamp, w.force)
-        glr_pub.put(GlrSample(g.glr, g.jump_time, np.atleast_1d(g.jump_vector), g.alarm,
-                              threshold, Header(h.stamp, h.seq, "ft")))
-        if g.alarm and h.seq >= 0:
+        if g.alarm and h.seq >= 0:  # the event first, as the runtime's DetectorNode does
             t_event = g.jump_time if np.isfinite(g.jump_time) else h.stamp
             event_pub.put(DetectionEvent("force_only", t_event, g.glr,
                                          np.atleast_1d(g.jump_vector), nowhere,
                                          header=Header(h.stamp, h.seq, "world")))
+        glr_pub.put(GlrSample(g.glr, g.jump_time, np.atleast_1d(g.jump_vector), g.alarm,
+                              threshold, Header(h.stamp, h.seq, "ft")))
 
     bus.subscribe(bus.key("ft", "wrench"), Wrench, on_wrench)
     return det
 
 
-def measure_baseline(session: zenoh.Session, cell: str, n: int,
-                     direct: bool = False) -> dict[str, Any]:
-    """Bare put → echo → subscriber latency, raw bytes the size of an encoded Wrench."""
+def measure_baseline(session: zenoh.Session, cell: str, n: int, direct: bool = False,
+                     event_every: int = 0) -> dict[str, Any]:
+    """Bare put → echo → subscriber latency, raw bytes the size of an encoded Wrench; with
+    `event_every` (the echo's too) also that of the echo's events (`Echo`)."""
     rec = Latencies(n)
     size = _wrench_size()
 
@@ -384,18 +414,31 @@ def measure_baseline(session: zenoh.Session, cell: str, n: int,
         seq, stamp = _RAW.unpack_from(sample.payload.to_bytes())
         rec.record(seq, stamp)
 
-    sub = session.declare_subscriber(key(cell, "bench", "pong"), _handler(on_pong, direct))
+    def on_event(sample: zenoh.Sample) -> None:
+        rec.record_event(_RAW.unpack_from(sample.payload.to_bytes())[1])
+
+    subs = [session.declare_subscriber(key(cell, "bench", "pong"), _handler(on_pong, direct))]
+    events = (n - 1) // event_every if event_every else 0
+    if event_every:
+        subs.append(session.declare_subscriber(key(cell, "bench", "event"),
+                                               _handler(on_event, direct)))
     pub = _publisher(session, key(cell, "bench", "ping"))
     try:
         _sensor_loop(lambda seq, st: pub.put(_raw_payload(seq, st, size)), n, rec.warm.is_set)
-        rec.wait_all(DRAIN_TIMEOUT_S)
+        rec.wait_all(DRAIN_TIMEOUT_S, events=events)
     finally:
-        sub.undeclare()
+        for s in subs:
+            s.undeclare()
         pub.undeclare()
     got = rec.ns[rec.ns >= 0]
-    return {"path": "put → bare echo → subscriber callback", "payload_bytes": size,
-            "sent": n, "received": int(got.size), "lost": n - int(got.size),
-            **_pct(got / 1e3)}
+    out = {"path": "put → bare echo → subscriber callback", "payload_bytes": size,
+           "sent": n, "received": int(got.size), "lost": n - int(got.size),
+           **_pct(got / 1e3)}
+    if event_every:
+        ev = np.asarray(rec.events, dtype=np.float64)
+        out["event"] = {"every": event_every, "payload_bytes": _event_size(), "sent": events,
+                        "received": int(ev.size), **_pct(ev / 1e3)}
+    return out
 
 
 def measure_pipeline(bus: Bus, signal: Signal) -> dict[str, Any]:
@@ -438,10 +481,20 @@ def measure_pipeline(bus: Bus, signal: Signal) -> dict[str, Any]:
 
 
 def _with_ratios(baseline: dict[str, Any], pipeline: dict[str, Any]) -> dict[str, Any]:
-    ratios = {name: {"p50": _ratio(pipeline[name]["p50_us"], baseline["p50_us"]),
-                     "p99": _ratio(pipeline[name]["p99_us"], baseline["p99_us"])}
-              for name in ("sample_to_glr", "sample_to_event")}
-    return {"baseline": baseline, **pipeline, "ratio_to_baseline": ratios}
+    """Pipeline ÷ baseline, p50 by p50 and p99 by p99: against the echo's 1 kHz pongs
+    (`ratio_to_baseline`) and, for the events, against the echo's events at the same rate
+    (`ratio_to_same_rate_echo`, if the baseline has them)."""
+    def ratio(p: dict, b: dict) -> dict[str, float]:
+        return {q: _ratio(p[f"{q}_us"], b[f"{q}_us"]) for q in ("p50", "p99")}
+
+    out = {"baseline": baseline, **pipeline,
+           "ratio_to_baseline": {name: ratio(pipeline[name], baseline)
+                                 for name in ("sample_to_glr", "sample_to_event")}}
+    if "event" in baseline:
+        out["ratio_to_same_rate_echo"] = {
+            "sample_to_glr": out["ratio_to_baseline"]["sample_to_glr"],
+            "sample_to_event": ratio(pipeline["sample_to_event"], baseline["event"])}
+    return out
 
 
 def bench_one_process(cell: str, signal: Signal) -> dict[str, Any]:
@@ -451,11 +504,14 @@ def bench_one_process(cell: str, signal: Signal) -> dict[str, Any]:
         try:
             # the baseline with the callbacks of a wall-clock Bus (zenoh's threaded ones);
             # beside it, for reference, the same echo with direct callbacks (a lockstep Bus's)
-            echo = Echo(session, cell, direct=False)
-            baseline = measure_baseline(session, cell, len(signal.forces), direct=False)
+            every = signal.every
+            echo = Echo(session, cell, direct=False, event_every=every)
+            baseline = measure_baseline(session, cell, len(signal.forces), direct=False,
+                                        event_every=every)
             echo.close()
-            echo = Echo(session, cell, direct=True)
-            direct = measure_baseline(session, cell, len(signal.forces), direct=True)
+            echo = Echo(session, cell, direct=True, event_every=every)
+            direct = measure_baseline(session, cell, len(signal.forces), direct=True,
+                                      event_every=every)
             echo.close()
             with Bus(cell=cell, session=session, accounting=False) as bus:  # as on the wall clock
                 start_detector(bus)
@@ -465,6 +521,8 @@ def bench_one_process(cell: str, signal: Signal) -> dict[str, Any]:
     out = _with_ratios(baseline, pipeline)
     out["baseline_direct_callbacks"] = direct
     out["ratio_to_direct_baseline"] = _with_ratios(direct, pipeline)["ratio_to_baseline"]
+    # the budget against the 1 kHz echo: the same-rate one has a few dozen events, whose
+    # p99 is their maximum (one slow wake-up of the echo's event thread would pass the flag)
     ratio = out["ratio_to_baseline"]["sample_to_event"]["p99"]
     out["budget_event_p99_ratio"] = LATENCY_BUDGET_RATIO
     out["meets_budget"] = bool(np.isfinite(ratio) and ratio <= LATENCY_BUDGET_RATIO)
@@ -477,10 +535,10 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def child_main(endpoint: str, cell: str) -> None:
+def child_main(endpoint: str, cell: str, event_every: int = 0) -> None:
     """The child process: detector and bare echo, connected to `endpoint`, until stdin EOF."""
     with Bus(TransportConfig(connect=[endpoint]), cell=cell, accounting=False) as bus:
-        echo = Echo(bus.session, cell)
+        echo = Echo(bus.session, cell, event_every=event_every)
         start_detector(bus)
         sys.stdout.write("ready\n")
         sys.stdout.flush()
@@ -493,7 +551,8 @@ def bench_two_processes(cell: str, signal: Signal) -> dict[str, Any]:
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(_REPO), env.get("PYTHONPATH")]))
-    code = f"from vfd_hal.bench.loop import child_main; child_main({endpoint!r}, {cell!r})"
+    code = (f"from vfd_hal.bench.loop import child_main; "
+            f"child_main({endpoint!r}, {cell!r}, {signal.every})")
     with _switch_interval(5e-4), Bus(TransportConfig(listen=[endpoint]), cell=cell,
                                      accounting=False) as bus:
         child = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE,
@@ -503,7 +562,8 @@ def bench_two_processes(cell: str, signal: Signal) -> dict[str, Any]:
             if line.strip() != "ready":
                 raise TransportError(f"detector process did not start (exit code "
                                    f"{child.wait(5)}); see its stderr above")
-            baseline = measure_baseline(bus.session, cell, len(signal.forces))
+            baseline = measure_baseline(bus.session, cell, len(signal.forces),
+                                        event_every=signal.every)
             pipeline = measure_pipeline(bus, signal)
         finally:
             child.stdin.close()

@@ -28,6 +28,7 @@ from vfd_hal.control.features import dark_blobs, extract_marks
 from vfd_hal.control.trajectory import ImageTrajectory
 from vfd_hal.control.visual_force import VisualForceController
 from vfd_hal.fusion.force import ForceJumpDetector
+from vfd_hal.fusion.force import GlrSample as GlrUpdate  # the detector's result, not the message
 from vfd_hal.fusion.gate import FusionGate
 from vfd_hal.fusion.light import LightConfig, StructuredLightDetector
 from vfd_hal.fusion.tracking import LineMap, LineTracker
@@ -502,10 +503,16 @@ class DetectorNode(Node, PlannerMixin):
     def _wrench(self, w: Wrench) -> None:
         t = w.header.stamp
         g = self.force.update(t, w.force)
+        if self.p_c is not None:
+            # the detections first: a listener waits for an event, the GLR trace can wait
+            # for the gate (`vfd bench loop`: sample → event)
+            self._gate(t, g, w.header.seq)
         self.glr_pub.put(GlrSample(g.glr, g.jump_time, np.atleast_1d(g.jump_vector), g.alarm,
                                    self.force.config.threshold, Header(t, w.header.seq, "ft")))
-        if self.p_c is None:
-            return
+
+    def _gate(self, t: float, g: GlrUpdate, seq: int) -> None:
+        """The fusion gate on one force sample's GLR result `g`: fused and force-only
+        detections."""
         decision = self.gate.update(t, g, self.line, self.p_c)
         t_jump = g.jump_time if math.isfinite(g.jump_time) else t
         if not decision.force_only_alarm:
@@ -519,7 +526,7 @@ class DetectorNode(Node, PlannerMixin):
                     and not self._line_confirmed and self.plane_line is not None):
                 self._confirm_line()
                 self._fused(t, t_jump, (g.glr, np.atleast_1d(g.jump_vector),
-                                        float(decision.distance_px)), w.header.seq)
+                                        float(decision.distance_px)), seq)
             return
         dist = decision.window_distance_px
         # One discontinuity, one detection: once an alarm has confirmed the tracked line,
@@ -528,9 +535,9 @@ class DetectorNode(Node, PlannerMixin):
         if fused:
             self._confirm_line()
         event = (g.glr, np.atleast_1d(g.jump_vector), float("nan") if dist is None else dist)
-        self._emit_detection("force_only", t_jump, event, t, w.header.seq)
+        self._emit_detection("force_only", t_jump, event, t, seq)
         if fused:
-            self._fused(t, t_jump, event, w.header.seq)
+            self._fused(t, t_jump, event, seq)
 
     def _confirm_line(self) -> None:
         """The current line has its detection: one discontinuity, one detection."""
