@@ -56,6 +56,21 @@ def scan_rays(prof, thr, step, mx, my, w, h):
 
 
 @jit
+def ray_maps(cx, cy, cos_r, sin_r, n_r):
+    """The sample positions of the rays from (cx, cy) as cv2.remap's float32 maps: the first
+    n_r columns of the tables cos·r, sin·r (n_rays, ≥ n_r) offset by the centre, each sum
+    rounded once to float32 (as numpy's (c + t).astype(float32))."""
+    n = cos_r.shape[0]
+    mx = np.empty((n, n_r), np.float32)
+    my = np.empty((n, n_r), np.float32)
+    for i in range(n):
+        for j in range(n_r):
+            mx[i, j] = np.float32(cx + cos_r[i, j])
+            my[i, j] = np.float32(cy + sin_r[i, j])
+    return mx, my
+
+
+@jit
 def ray_crossings(prof, thr, step, mx, my, w, h, phi, cos_phi, sin_phi, centre, n_rings,
                   recover_tol):
     """Stripe crossings of the rays (vfd_hal/fusion/triangulation.ring_crossings): the runs
@@ -269,58 +284,77 @@ def _cone_xyz(Kinv, u, v, c2, o, a, oa, oo, s_hint):
 
 
 @jit
-def _cone_point(Kinv, u, v, c2, o, a, oa, oo, s_hint, out):
-    """`_cone_xyz` written into out (3,); returns its validity."""
-    ok, x, y, z = _cone_xyz(Kinv, u, v, c2, o, a, oa, oo, s_hint)
-    out[0], out[1], out[2] = x, y, z
-    return ok
-
-
-@jit
 def cone_points(Kinv, uv, c2, o, a, s_hint):
     """Each pixel uv (N, 2) on the cone of cos²α = c2[i], the root nearer s_hint[i]: the
-    points X (N, 3) and their validity (`_cone_point`)."""
+    points X (N, 3) and their validity (`_cone_xyz`)."""
     n = uv.shape[0]
     X = np.empty((n, 3))
     ok = np.empty(n, np.bool_)
     oa = o[0] * a[0] + o[1] * a[1] + o[2] * a[2]
     oo = o[0] * o[0] + o[1] * o[1] + o[2] * o[2]
     for i in range(n):
-        ok[i] = _cone_point(Kinv, uv[i, 0], uv[i, 1], c2[i], o, a, oa, oo, s_hint[i], X[i])
+        ok[i], X[i, 0], X[i, 1], X[i, 2] = _cone_xyz(Kinv, uv[i, 0], uv[i, 1], c2[i], o, a,
+                                                    oa, oo, s_hint[i])
     return X, ok
 
 
 @jit(inline="always")
-def _point_g(Kinv, u, v, cx, cy, c2, o, a, oa, oo, s_hint, max_g, out):
-    """`_cone_point` of pixel (u, v) into out, and its depth sensitivity g: the distance
-    between the points of (u, v) ± ½r̂ (r̂: the unit ray from the ring centre (cx, cy)), in
-    metres per pixel along the ray. Returns (g, valid: all three real and g ≤ max_g)."""
+def _point_g(Kinv, u, v, cx, cy, c2, o, a, oa, oo, s_hint, max_g):
+    """`_cone_xyz` of pixel (u, v) and its depth sensitivity g: the distance between the
+    points of (u, v) ± ½r̂ (r̂: the unit ray from the ring centre (cx, cy)), in metres per
+    pixel along the ray. Returns (g, valid: all three real and g ≤ max_g, x, y, z): values,
+    not a row written in place (a row view per point costs a reference count each)."""
     r0, r1 = u - cx, v - cy
     ln = max(math.sqrt(r0 * r0 + r1 * r1), 1e-9)
     r0, r1 = r0 / ln, r1 / ln
     v0, x, y, z = _cone_xyz(Kinv, u, v, c2, o, a, oa, oo, s_hint)
-    out[0], out[1], out[2] = x, y, z
     v1, p0, p1, p2 = _cone_xyz(Kinv, u + 0.5 * r0, v + 0.5 * r1, c2, o, a, oa, oo, s_hint)
     v2, m0, m1, m2 = _cone_xyz(Kinv, u - 0.5 * r0, v - 0.5 * r1, c2, o, a, oa, oo, s_hint)
     e0, e1, e2 = p0 - m0, p1 - m1, p2 - m2
     g = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
-    return g, v0 and v1 and v2 and g <= max_g
+    return g, v0 and v1 and v2 and g <= max_g, x, y, z
 
 
 @jit
 def triangulate_g(Kinv, uv, centre, c2, o, a, s_hint, max_g):
     """Each crossing uv (N, 2) on the cone of cos²α = c2[i]: its point X (N, 3), its depth
-    sensitivity g (N,) (`_point_g`) and its validity."""
+    sensitivity g (N,) (`_point_g`) and its validity. The points go to contiguous columns
+    first (the loop then vectorises: 2× faster), then into X."""
     n = uv.shape[0]
     X = np.empty((n, 3))
     g = np.empty(n)
     ok = np.empty(n, np.bool_)
+    xs, ys, zs = np.empty(n), np.empty(n), np.empty(n)
     oa = o[0] * a[0] + o[1] * a[1] + o[2] * a[2]
     oo = o[0] * o[0] + o[1] * o[1] + o[2] * o[2]
+    cx, cy = centre[0], centre[1]
     for i in range(n):
-        g[i], ok[i] = _point_g(Kinv, uv[i, 0], uv[i, 1], centre[0], centre[1], c2[i], o, a,
-                               oa, oo, s_hint, max_g, X[i])
+        g[i], ok[i], xs[i], ys[i], zs[i] = _point_g(Kinv, uv[i, 0], uv[i, 1], cx, cy, c2[i],
+                                                     o, a, oa, oo, s_hint, max_g)
+    for i in range(n):
+        X[i, 0], X[i, 1], X[i, 2] = xs[i], ys[i], zs[i]
     return X, g, ok
+
+
+@jit
+def compact(ok, X, g, uv, ring, ray, rank, count):
+    """The valid crossings only (ok (N,) true): X, g, uv, ring, ray, rank, count in one
+    pass (the same rows as numpy's boolean indexing of each)."""
+    k = 0
+    for i in range(ok.shape[0]):
+        k += ok[i]
+    Xo, go, uvo = np.empty((k, 3)), np.empty(k), np.empty((k, 2))
+    ringo, rayo = np.empty(k, ring.dtype), np.empty(k, ray.dtype)
+    ranko, counto = np.empty(k, rank.dtype), np.empty(k, count.dtype)
+    k = 0
+    for i in range(ok.shape[0]):
+        if ok[i]:
+            Xo[k, 0], Xo[k, 1], Xo[k, 2] = X[i, 0], X[i, 1], X[i, 2]
+            go[k] = g[i]
+            uvo[k, 0], uvo[k, 1] = uv[i, 0], uv[i, 1]
+            ringo[k], rayo[k], ranko[k], counto[k] = ring[i], ray[i], rank[i], count[i]
+            k += 1
+    return Xo, go, uvo, ringo, rayo, ranko, counto
 
 
 @jit
@@ -342,11 +376,12 @@ def all_readings(Kinv, uv, centre, c2tab, ring, rank, count, X0, g0, o, a, s_hin
             lab = min(max(c, 0), R - 1)
             La[i, j] = lab
             if lab == ring[i]:
-                Xa[i, j] = X0[i]
+                Xa[i, j, 0], Xa[i, j, 1], Xa[i, j, 2] = X0[i, 0], X0[i, 1], X0[i, 2]
                 gg, ok = g0[i], True
             else:
-                gg, ok = _point_g(Kinv, uv[i, 0], uv[i, 1], centre[0], centre[1], c2tab[lab],
-                                  o, a, oa, oo, s_hint, max_g, Xa[i, j])
+                gg, ok, Xa[i, j, 0], Xa[i, j, 1], Xa[i, j, 2] = _point_g(
+                    Kinv, uv[i, 0], uv[i, 1], centre[0], centre[1], c2tab[lab], o, a, oa, oo,
+                    s_hint, max_g)
             ga[i, j] = gg if ok and 0 <= c < R else np.inf
     return Xa, ga, La
 
@@ -366,11 +401,12 @@ def every_reading(Kinv, uv, centre, c2tab, ring, X0, g0, o, a, s_hint, max_g):
         for k in range(R):
             La[i, k] = k
             if k == ring[i]:
-                Xa[i, k] = X0[i]
+                Xa[i, k, 0], Xa[i, k, 1], Xa[i, k, 2] = X0[i, 0], X0[i, 1], X0[i, 2]
                 ga[i, k] = g0[i]
                 continue
-            gg, ok = _point_g(Kinv, uv[i, 0], uv[i, 1], centre[0], centre[1], c2tab[k], o, a,
-                              oa, oo, s_hint, max_g, Xa[i, k])
+            gg, ok, Xa[i, k, 0], Xa[i, k, 1], Xa[i, k, 2] = _point_g(
+                Kinv, uv[i, 0], uv[i, 1], centre[0], centre[1], c2tab[k], o, a, oa, oo,
+                s_hint, max_g)
             ga[i, k] = gg if ok else np.inf
     return Xa, ga, La
 
@@ -480,7 +516,7 @@ def fit_plane_masked(X, w, mask):
     k = 0
     for i in range(mask.shape[0]):
         if mask[i]:
-            Xs[k] = X[i]
+            Xs[k, 0], Xs[k, 1], Xs[k, 2] = X[i, 0], X[i, 1], X[i, 2]
             ws[k] = w[i]
             k += 1
     return fit_plane_w(Xs, ws)
@@ -586,13 +622,19 @@ def ransac_plane(X, g, w, tol_px, idx, stride):
     if k == 0:
         return best
     tol = tol_px * g
+    # the subsample as contiguous columns and a branch-free count: the compiler vectorises
+    # the scoring loop (the same products and sums per point, so the same counts)
+    m = (n + stride - 1) // stride
+    xs, ys, zs, ts = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+    for j in range(m):
+        i = j * stride
+        xs[j], ys[j], zs[j], ts[j] = X[i, 0], X[i, 1], X[i, 2], tol[i]
     top, h = -1, 0
     for t in range(k):
+        n0, n1, n2, o = nr[t, 0], nr[t, 1], nr[t, 2], off[t]
         cnt = 0
-        for i in range(0, n, stride):
-            dd = abs(X[i, 0] * nr[t, 0] + X[i, 1] * nr[t, 1] + X[i, 2] * nr[t, 2] - off[t])
-            if dd <= tol[i]:
-                cnt += 1
+        for j in range(m):
+            cnt += abs(xs[j] * n0 + ys[j] * n1 + zs[j] * n2 - o) <= ts[j]
         if cnt > top:
             top, h = cnt, t
     best = within(X, nr[h], off[h], tol)
@@ -635,8 +677,9 @@ def _fit_readings(Xa, ga, sel, k):
     n = 0
     for i in range(sel.shape[0]):
         if sel[i]:
-            Xs[n] = Xa[i, k[i]]
-            gg = ga[i, k[i]]
+            j = k[i]
+            Xs[n, 0], Xs[n, 1], Xs[n, 2] = Xa[i, j, 0], Xa[i, j, 1], Xa[i, j, 2]
+            gg = ga[i, j]
             ws[n] = 1 / gg ** 2
             n += 1
     return fit_plane_w(Xs, ws)
@@ -1027,7 +1070,7 @@ def plane_labels(a, b, ka, kb, La, Xa):
     for i in range(n):
         k = ka[i] if a[i] else kb[i]
         ring[i] = La[i, k]
-        P3[i] = Xa[i, k]
+        P3[i, 0], P3[i, 1], P3[i, 2] = Xa[i, k, 0], Xa[i, k, 1], Xa[i, k, 2]
         if a[i]:
             labels[i] = 0
             na += 1
@@ -1037,6 +1080,113 @@ def plane_labels(a, b, ka, kb, La, Xa):
             nb += 1
             seen[1, ring[i]] = True
     return labels, ring, P3, na, nb, seen[0].sum(), seen[1].sum()
+
+
+@jit
+def line_tls(P):
+    """Total least-squares line through the points P (M ≥ 1, 2): their mean and the unit
+    principal direction of their 2×2 scatter (closed form: half the angle of
+    (sxx − syy, 2 sxy))."""
+    n = P.shape[0]
+    m0, m1 = 0.0, 0.0
+    for i in range(n):
+        m0 += P[i, 0]
+        m1 += P[i, 1]
+    m0, m1 = m0 / n, m1 / n
+    sxx, syy, sxy = 0.0, 0.0, 0.0
+    for i in range(n):
+        q0, q1 = P[i, 0] - m0, P[i, 1] - m1
+        sxx += q0 * q0
+        syy += q1 * q1
+        sxy += q0 * q1
+    th = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
+    return np.array([m0, m1]), np.array([math.cos(th), math.sin(th)])
+
+
+@jit
+def line_scatter(q, m, d):
+    """Of the points q (k, 2) about the line (m, unit d): the variance (rad²) of the
+    least-squares direction, σ² / Σ tᵢ² (σ² the residual variance, k − 2 degrees of freedom;
+    tᵢ the positions along the line from the points' centroid; inf with k < 3), and the
+    points' span along the line (max − min of (q − m)·d)."""
+    k = q.shape[0]
+    if k == 0:
+        return np.inf, 0.0
+    nx, ny = -d[1], d[0]
+    c0, c1 = 0.0, 0.0
+    for i in range(k):
+        c0 += q[i, 0]
+        c1 += q[i, 1]
+    c0, c1 = c0 / k, c1 / k
+    rr, tt = 0.0, 0.0
+    lo, hi = np.inf, -np.inf
+    for i in range(k):
+        r = (q[i, 0] - m[0]) * nx + (q[i, 1] - m[1]) * ny
+        t = (q[i, 0] - c0) * d[0] + (q[i, 1] - c1) * d[1]
+        a = (q[i, 0] - m[0]) * d[0] + (q[i, 1] - m[1]) * d[1]
+        rr += r * r
+        tt += t * t
+        lo, hi = min(lo, a), max(hi, a)
+    var = np.inf if k < 3 else (rr / (k - 2)) / max(tt, 1e-12)
+    return var, hi - lo
+
+
+@jit
+def signed_distances(P, m, nrm):
+    """(P − m)·nrm per point of P (M, 2): signed distances to the line through m with unit
+    normal nrm."""
+    out = np.empty(P.shape[0])
+    for i in range(P.shape[0]):
+        out[i] = (P[i, 0] - m[0]) * nrm[0] + (P[i, 1] - m[1]) * nrm[1]
+    return out
+
+
+@jit
+def rms_distance(P, m, nrm):
+    """The root mean square of the signed distances of P (M ≥ 1, 2) to the line through m
+    with unit normal nrm."""
+    s = 0.0
+    for i in range(P.shape[0]):
+        r = (P[i, 0] - m[0]) * nrm[0] + (P[i, 1] - m[1]) * nrm[1]
+        s += r * r
+    return math.sqrt(s / P.shape[0])
+
+
+@jit
+def median_distance(P, labels, label, m, nrm):
+    """The median signed distance of the points of P (M, 2) labelled `label` to the line
+    through m with unit normal nrm (nan if none is)."""
+    k = 0
+    for i in range(P.shape[0]):
+        k += labels[i] == label
+    r = np.empty(k)
+    k = 0
+    for i in range(P.shape[0]):
+        if labels[i] == label:
+            r[k] = (P[i, 0] - m[0]) * nrm[0] + (P[i, 1] - m[1]) * nrm[1]
+            k += 1
+    return np.median(r) if k else np.nan
+
+
+@jit
+def grey_median(img, step):
+    """The median grey level of a mono8 image from every `step`-th pixel of every
+    `step`-th row: the first level whose cumulative count reaches half of them."""
+    hist = np.zeros(256, np.int64)
+    h, w = img.shape
+    for y in range(0, h, step):
+        for x in range(0, w, step):
+            hist[img[y, x]] += 1
+    total = 0
+    for v in range(256):
+        total += hist[v]
+    half = 0.5 * total
+    cum = 0
+    for v in range(256):
+        cum += hist[v]
+        if cum >= half:
+            return v
+    return 255
 
 
 @jit
@@ -1366,6 +1516,7 @@ def warm_up() -> None:
         cone_points(Kinv, uv, c2, o, a, np.full(4, 0.2))
         X0, g0, _ = triangulate_g(Kinv, uv, np.array([160.0, 120.0]), c2, o, a, 0.2, 1.0)
         r4 = np.array([0, 1, 2, 3])
+        compact(np.array([True, False, True, True]), X0, g0, uv, r4, r4, r4, r4)
         all_readings(Kinv, uv, np.array([160.0, 120.0]), c2, r4, r4, np.full(4, 3), X0, g0,
                      o, a, 0.2, 1.0)
         c2r = np.cos(np.array([0.02, 0.03, 0.04])) ** 2
@@ -1417,6 +1568,9 @@ def warm_up() -> None:
         ro = [t.copy() for t in (ph, np.cos(ph), np.sin(ph))]
         for t in ro:
             t.flags.writeable = False
+        rtab = np.outer(np.cos(ph), np.arange(0, 20, 0.5))
+        rtab.flags.writeable = False
+        ray_maps(160.0, 120.0, rtab, rtab, 8)
         for tabs in ((ph, np.cos(ph), np.sin(ph)), ro):
             ray_crossings(prof, 70.0, 0.5, mx, my, 320, 240, *tabs, np.array([160.0, 120.0]),
                           2, 0.25)
@@ -1430,4 +1584,10 @@ def warm_up() -> None:
                   np.array([0.0, 0.0, 1.0]), 0.2, np.array([160.0, 120.0]),
                   np.array([0.0, 1.0]), 8.0, 6.0, 70.0, 20.0, 1.0)
         two_planes(Xa, ga, nn, c, nn, c + 0.01, 0.35, 1)
+        m2, d2 = line_tls(sq)
+        line_scatter(sq, m2, d2)
+        signed_distances(sq, m2, d2)
+        rms_distance(sq, m2, d2)
+        median_distance(sq, lab6, 1, m2, d2)
+        grey_median(img, 8)
         _warmed = True

@@ -56,6 +56,7 @@ import cv2
 import numpy as np
 
 from vfd_hal.fusion import ring_kernels as rk
+from vfd_hal.fusion.step_edge import upper_ring_ends
 
 
 @dataclass(frozen=True, slots=True)
@@ -277,8 +278,7 @@ def _crossings_from(smooth: np.ndarray, rect: tuple[int, int, int, int], centre:
     reach = float(np.hypot(np.array([bx, bx + bw, bx, bx + bw]) - centre[0],
                            np.array([by, by, by + bh, by + bh]) - centre[1]).max()) + 2.0
     n_r = min(int(np.ceil(min(reach, p.max_radius_px) / p.ray_step_px)), cos_r.shape[1])
-    mx = (centre[0] + cos_r[:, :n_r]).astype(np.float32)
-    my = (centre[1] + sin_r[:, :n_r]).astype(np.float32)
+    mx, my = rk.ray_maps(float(centre[0]), float(centre[1]), cos_r, sin_r, n_r)
     prof = cv2.remap(smooth, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                      borderValue=0)
     # runs above threshold on each ray (the first sample is in the hole, the last ends
@@ -328,6 +328,13 @@ def fit_plane(X: np.ndarray, g: np.ndarray | None = None) -> tuple[np.ndarray, f
 def _fit_plane_w(X: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, float]:
     """`fit_plane` with the weights 1/g² given (the callers fit many subsets)."""
     n, c = rk.fit_plane_w(X, w)
+    return n, float(c)
+
+
+def _fit_plane_masked(X: np.ndarray, w: np.ndarray, mask: np.ndarray
+                      ) -> tuple[np.ndarray, float]:
+    """`_fit_plane_w` of the points where mask is true (without copying them out first)."""
+    n, c = rk.fit_plane_masked(X, w, mask)
     return n, float(c)
 
 
@@ -393,11 +400,7 @@ class SurfaceFit:
 def _fit_line_tls(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Total least-squares line through points (M, 2): their mean and the principal
     direction of their 2×2 scatter (closed form)."""
-    m = P.mean(axis=0)
-    Q = P - m
-    sxx, syy, sxy = float(Q[:, 0] @ Q[:, 0]), float(Q[:, 1] @ Q[:, 1]), float(Q[:, 0] @ Q[:, 1])
-    th = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
-    return m, np.array([np.cos(th), np.sin(th)])
+    return rk.line_tls(np.ascontiguousarray(P, dtype=np.float64))
 
 
 def _ransac_line(P: np.ndarray, tol: float) -> np.ndarray:
@@ -450,12 +453,12 @@ def fit_surface(X: np.ndarray, g: np.ndarray, ring: np.ndarray, ray: np.ndarray,
         if np.count_nonzero(inl_b) < 3:
             stop("plane too small")
         else:
-            pa, pb = _fit_plane_w(X[inl_a], w[inl_a]), _fit_plane_w(X[inl_b], w[inl_b])
+            pa, pb = _fit_plane_masked(X, w, inl_a), _fit_plane_masked(X, w, inl_b)
             Xa, ga, La = all_labels() if all_labels is not None else \
                 (X[:, None], g[:, None], ring[:, None])
             fit = _two_plane_fit(pa, pb, Xa, ga, La, ray, uv, K, p, stop, trace)
     if fit is None and every_reading is not None and na >= 3:
-        pa = _fit_plane_w(X[inl_a], w[inl_a])
+        pa = _fit_plane_masked(X, w, inl_a)
         Xe, ge, Le = every_reading()
         delta, support = rk.parallel_offset(Xe, ge, pa[0], pa[1], float(p.plane_tol_px),
                                             float(p.min_step_m))
@@ -501,7 +504,7 @@ def _cap_crease(X, g, w, nn, cc, ray, ring, uv, K, p: CreaseParams
     note = f"residual cap z {z:.1f}, mean {mean:.2f} px ({np.count_nonzero(cap)} points)"
     if np.count_nonzero(~cap) < p.min_side_points:
         return None, note
-    pa, pb = _fit_plane_w(X[~cap], w[~cap]), _fit_plane_w(X[cap], w[cap])
+    pa, pb = _fit_plane_masked(X, w, ~cap), _fit_plane_masked(X, w, cap)
     ang = float(np.degrees(np.arccos(min(1.0, abs(float(pa[0] @ pb[0]))))))
     if ang < p.min_angle_deg:
         return None, note + f": planes {ang:.1f}° apart"
@@ -691,7 +694,8 @@ def _step_line(pa, pb, P3, labels, ray, ring, uv, K, p, ang, trace) -> SurfaceFi
             m, d = _fit_line_tls(bpts[inl])
             if d[0] < 0 or (d[0] == 0 and d[1] < 0):
                 d = -d
-            if not _separated((uv - m) @ np.array([-d[1], d[0]]), labels, p):
+            side = rk.signed_distances(uv, m, np.array([-d[1], d[0]]))
+            if not _separated(side, labels, p):
                 m, why = None, "step: not separated"
     if m is None:
         # the line between the two planes' points instead (few rays pass from one plane to
@@ -704,21 +708,23 @@ def _step_line(pa, pb, P3, labels, ray, ring, uv, K, p, ang, trace) -> SurfaceFi
             return stop("step: no separating line")
         if d[0] < 0 or (d[0] == 0 and d[1] < 0):
             d = -d
-        inl = np.abs((bpts - m) @ np.array([-d[1], d[0]])) <= 2 * p.boundary_tol_px
-        if not _separated((uv - m) @ np.array([-d[1], d[0]]), labels, p):
+        nrm_px = np.array([-d[1], d[0]])
+        inl = np.abs(rk.signed_distances(bpts, m, nrm_px)) <= 2 * p.boundary_tol_px
+        side = rk.signed_distances(uv, m, nrm_px)
+        if not _separated(side, labels, p):
             return stop("step: not separated (separating line)")
     nrm_px = np.array([-d[1], d[0]])
-    side = (uv - m) @ nrm_px
     # step height: the planes' depth difference at the line's middle (camera ray there)
-    ray_m = _pixel_ray(K, m[0], m[1])
-    za = pa[1] / float(pa[0] @ ray_m)
-    zb = pb[1] / float(pb[0] @ ray_m)
-    if abs(za - zb) * float(np.linalg.norm(ray_m)) < p.min_step_m:
+    r0, r1, r2 = _pixel_ray(K, m[0], m[1])
+    na, nb = pa[0], pb[0]
+    za = pa[1] / (na[0] * r0 + na[1] * r1 + na[2] * r2)
+    zb = pb[1] / (nb[0] * r0 + nb[1] * r1 + nb[2] * r2)
+    if abs(za - zb) * math.sqrt(r0 * r0 + r1 * r1 + r2 * r2) < p.min_step_m:
         return stop("step: too low")
     up = pa if za < zb else pb
     x0, u3 = _line_on_plane(K, up, m, d)
     p1, p2 = _segment(m, d, uv, side, p)
-    resid = float(np.sqrt(np.mean(((bpts[inl] - m) @ nrm_px) ** 2))) if inl.any() else 0.0
+    resid = float(rk.rms_distance(bpts[inl], m, nrm_px)) if inl.any() else 0.0
     return SurfaceFit("step", (pa, pb), labels, x0, u3, p1, p2, resid, ang,
                       step_m=float(zb - za), rings=ring, upper=0 if za < zb else 1,
                       between=between,
@@ -730,12 +736,7 @@ def _direction_variance(q: np.ndarray, m: np.ndarray, d: np.ndarray) -> float:
     """Variance (rad²) of the direction of the least-squares line (m, d) through the points
     q (k, 2): σ² / Σ tᵢ², σ² the residual variance (k − 2 degrees of freedom), tᵢ the
     points' positions along the line from their centroid; inf with fewer than 3 points."""
-    k = len(q)
-    if k < 3:
-        return math.inf
-    r = (q - m) @ np.array([-d[1], d[0]])
-    t = (q - q.mean(axis=0)) @ d
-    return float(np.sum(r * r) / (k - 2)) / max(float(np.sum(t * t)), 1e-12)
+    return float(rk.line_scatter(np.ascontiguousarray(q, dtype=np.float64), m, d)[0])
 
 
 def _midpoint_direction_variance(q: np.ndarray, m: np.ndarray, d: np.ndarray,
@@ -744,10 +745,10 @@ def _midpoint_direction_variance(q: np.ndarray, m: np.ndarray, d: np.ndarray,
     scatter (`_direction_variance`) and their bias. A midpoint lies up to half a ring
     spacing off the edge, by an amount that need not average out along the line: taken as
     a tilt of up to ±(spacing/2) over the midpoints' span L, uniform, (spacing/2)²/(3 L²)."""
-    span = float(np.ptp((q - m) @ d)) if len(q) else 0.0
+    var, span = rk.line_scatter(np.ascontiguousarray(q, dtype=np.float64), m, d)
     if span <= 0.0:
         return math.inf
-    return _direction_variance(q, m, d) + (0.5 * spacing_px) ** 2 / (3.0 * span * span)
+    return float(var) + (0.5 * spacing_px) ** 2 / (3.0 * span * span)
 
 
 def _fused_direction(d0: np.ndarray, v0: float, d1: np.ndarray, v1: float) -> np.ndarray:
@@ -765,28 +766,33 @@ def _fused_direction(d0: np.ndarray, v0: float, d1: np.ndarray, v1: float) -> np
 def _background(img: np.ndarray) -> float:
     """The median grey level of a mono8 image, from every 8th pixel of every 8th row (a
     level for the ring-end test, not a measurement)."""
-    cum = np.cumsum(np.bincount(img[::8, ::8].ravel(), minlength=256))
-    return float(np.searchsorted(cum, 0.5 * cum[-1]))
+    return float(rk.grey_median(img, 8))
 
 
-def _pixel_ray(K: np.ndarray, u: float, v: float) -> np.ndarray:
+def _pixel_ray(K: np.ndarray, u: float, v: float) -> tuple[float, float, float]:
     """K⁻¹(u, v, 1): by back-substitution for a camera matrix (upper triangular, K₂₂ = 1),
-    else a solve."""
+    else a solve. Plain floats (the callers do a few products with them)."""
     if K[1, 0] == 0.0 and K[2, 0] == 0.0 and K[2, 1] == 0.0 and K[2, 2] == 1.0:
-        y = (float(v) - K[1, 2]) / K[1, 1]
-        return np.array([(float(u) - K[0, 1] * y - K[0, 2]) / K[0, 0], y, 1.0])
-    return np.linalg.solve(K, np.array([u, v, 1.0]))
+        y = (float(v) - float(K[1, 2])) / float(K[1, 1])
+        return (float(u) - float(K[0, 1]) * y - float(K[0, 2])) / float(K[0, 0]), y, 1.0
+    r = np.linalg.solve(K, np.array([u, v, 1.0]))
+    return float(r[0]), float(r[1]), float(r[2])
 
 
 def _line_on_plane(K: np.ndarray, plane: tuple[np.ndarray, float], m: np.ndarray,
                    d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The 3-D line on `plane` that projects to the image line through m along d: a point
     (at m) and the unit direction."""
-    r1 = _pixel_ray(K, m[0], m[1])
-    r2 = _pixel_ray(K, m[0] + d[0], m[1] + d[1])
-    x0 = r1 * (plane[1] / float(plane[0] @ r1))
-    x1 = r2 * (plane[1] / float(plane[0] @ r2))
-    return x0, (x1 - x0) / np.linalg.norm(x1 - x0)
+    n, c = plane
+    n0, n1, n2 = float(n[0]), float(n[1]), float(n[2])
+    a0, a1, a2 = _pixel_ray(K, m[0], m[1])
+    b0, b1, b2 = _pixel_ray(K, m[0] + d[0], m[1] + d[1])
+    sa = c / (n0 * a0 + n1 * a1 + n2 * a2)
+    sb = c / (n0 * b0 + n1 * b1 + n2 * b2)
+    x0 = np.array([a0 * sa, a1 * sa, a2 * sa])
+    e0, e1, e2 = b0 * sb - x0[0], b1 * sb - x0[1], b2 * sb - x0[2]
+    ln = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+    return x0, np.array([e0 / ln, e1 / ln, e2 / ln])
 
 
 class CreaseFinder:
@@ -833,7 +839,9 @@ class CreaseFinder:
             return None
         s0 = axis_depth_hint(K, cr.centre, self.laser, self._Kinv(K))
         X, g, ok = self._triangulate(K, cr, cr.ring, s0)
-        return X[ok], g[ok], cr.take(ok), s0
+        X, g, uv, ring, ray, rank, count = rk.compact(ok, X, g, cr.uv, cr.ring, cr.ray, cr.rank,
+                                                      cr.count)
+        return X, g, Crossings(uv, ring, ray, cr.centre, rank, count), s0
 
     def all_labels(self, K: np.ndarray, cr: Crossings, s0: float,
                    X0: np.ndarray | None = None, g0: np.ndarray | None = None
@@ -890,19 +898,17 @@ class CreaseFinder:
         a line through ≥ 4 of them (or 3 spread over ≥ 3 ring spacings; RANSAC within
         `edge_tol_px`, least squares) within 15° of the first line (30° with ≥ 6) replaces
         it; else the first line stays."""
-        from vfd_hal.fusion.step_edge import upper_ring_ends
-
         p = self.params
         d0 = fit.p2 - fit.p1
-        d0 = d0 / np.linalg.norm(d0)
+        d0 = d0 / math.hypot(d0[0], d0[1])
         m0 = (fit.p1 + fit.p2) / 2
-        side = (cr.uv[fit.labels == fit.upper] - m0) @ np.array([-d0[1], d0[0]])
+        side = rk.median_distance(cr.uv, fit.labels, fit.upper, m0, np.array([-d0[1], d0[0]]))
         # the line between the planes' points may lie anywhere in the gap between them:
         # search twice as far from it
         search = p.edge_search_px * (2.0 if fit.between else 1.0)
         ends = upper_ring_ends(smooth, K, self.laser.offset_m, self.laser.axis,
                                self.laser.half_angles_rad, fit.planes[fit.upper], m0, d0,
-                               float(np.sign(np.median(side))), search + 2.0, search,
+                               float(np.sign(side)), search + 2.0, search,
                                p.threshold, _background(smooth))
         why = f"step: {len(ends)} arc ends"
         if len(ends) >= 3:
@@ -910,27 +916,27 @@ class CreaseFinder:
             # ≥ 4 ends on one line, or 3 spread over ≥ 3 ring spacings (chance does not
             # put three stripe ends that far apart within a pixel of one line)
             q = ends[inl]
-            spread = float(np.ptp(q @ d0)) if len(q) else 0.0
-            enough = inl.sum() >= 4 or (inl.sum() == 3 and spread >= 3.0 * p.edge_search_px)
+            k = len(q)
+            spread = float(rk.line_scatter(q, m0, d0)[1])
+            enough = k >= 4 or (k == 3 and spread >= 3.0 * p.edge_search_px)
             if enough:
                 m, d = _fit_line_tls(q)
                 if d[0] < 0 or (d[0] == 0 and d[1] < 0):
                     d = -d
                 # the first line's direction is poor where few rays pass from one plane
                 # to the other: more ends may turn it further
-                turn = 15.0 if inl.sum() < 6 else 30.0
-                if abs(float(d @ d0)) >= np.cos(np.deg2rad(turn)):
+                turn = 15.0 if k < 6 else 30.0
+                if abs(float(d[0] * d0[0] + d[1] * d0[1])) >= math.cos(math.radians(turn)):
                     if math.isfinite(fit.dir_var):
                         # a few ends on part of a long line fix its offset (m, their mean)
                         # better than its angle: the two directions weighted by their variances
                         d = _fused_direction(d0, fit.dir_var, d, _direction_variance(q, m, d))
                     nrm = np.array([-d[1], d[0]])
-                    side = (cr.uv - m) @ nrm
-                    fit.p1, fit.p2 = _segment(m, d, cr.uv, side, p)
-                    fit.residual_px = float(np.sqrt(np.mean(((ends[inl] - m) @ nrm) ** 2)))
+                    fit.p1, fit.p2 = _segment(m, d, cr.uv, rk.signed_distances(cr.uv, m, nrm), p)
+                    fit.residual_px = float(rk.rms_distance(q, m, nrm))
                     up = fit.planes[fit.upper]
                     fit.line_point, fit.line_dir = _line_on_plane(K, up, m, d)
-                    why += f", {int(inl.sum())} on the edge line"
+                    why += f", {k} on the edge line"
                 else:
                     why += ", their line is off the first one"
         if trace is not None:
