@@ -32,6 +32,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -127,6 +128,20 @@ def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def node_env(base: Mapping[str, str]) -> dict[str, str]:
+    """The environment of a node process: `base` with one thread per numerical library.
+    One BLAS thread: a node's small matrices gain nothing from a thread pool, and pool
+    threads at normal priority would make a real-time thread wait on them while it holds
+    the interpreter lock (measured: an 86 ms stall of the PA-10's sender). One OpenCV thread
+    unless `base` sets OPENCV_FOR_THREADS_NUM: its pool splits a 320×240 blur or remap
+    across the cores, which gains a node nothing and costs the other nodes' processes CPU
+    (measured: the cell light path at 100 frames/s used 1.6× the CPU time with the pool,
+    the same wall time per frame)."""
+    return {**base, "PYTHONUNBUFFERED": "1", "OPENBLAS_NUM_THREADS": "1",
+            "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+            "OPENCV_FOR_THREADS_NUM": base.get("OPENCV_FOR_THREADS_NUM", "1")}
 
 
 class Supervisor:
@@ -321,14 +336,10 @@ class Supervisor:
                 "report": str(proc.report_path), "duration_s": self.duration_s}
         proc.spec_path.write_text(json.dumps(spec))
         log = proc.log_path.open("wb")
-        # one BLAS thread: a node's small matrices gain nothing from a thread pool, and
-        # pool threads at normal priority would make a real-time thread wait on them while
-        # it holds the interpreter lock (measured: an 86 ms stall of the PA-10's sender)
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", "OPENBLAS_NUM_THREADS": "1",
-               "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
         proc.popen = subprocess.Popen(
             [sys.executable, "-m", "vfd_hal.runtime.worker", str(proc.spec_path)],
-            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            env=node_env(os.environ),
             start_new_session=True)  # Ctrl-C reaches the supervisor, which stops them
         log.close()
         self.procs.append(proc)
