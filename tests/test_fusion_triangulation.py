@@ -259,3 +259,19 @@ def test_boundary_kernel_matches_a_lexsort():
         mid, got_lo, got_hi = rk.boundary(labels, ray, uv)
         assert np.array_equal(got_lo, lo[chg]) and np.array_equal(got_hi, hi[chg])
         assert np.allclose(mid, (uv[lo[chg]] + uv[hi[chg]]) / 2)
+
+
+def test_a_contours_area_is_its_moments_m00():
+    """ring_centre filters the holes by cv2.contourArea and takes the centroid from
+    cv2.moments: the two must agree exactly (both exact sums over integer vertices), for
+    both chain approximations, on random seeded blobs with holes."""
+    rng = np.random.default_rng(5)
+    n = 0
+    for k in range(60):
+        noise = rng.random((120, 160)).astype(np.float32)
+        img = (cv2.GaussianBlur(noise, (0, 0), 2 + k % 5) > 0.5).astype(np.uint8) * 255
+        for mode in (cv2.CHAIN_APPROX_NONE, cv2.CHAIN_APPROX_SIMPLE):
+            for c in cv2.findContours(img, cv2.RETR_CCOMP, mode)[0]:
+                assert cv2.contourArea(c) == cv2.moments(c)["m00"]
+                n += 1
+    assert n > 1000

@@ -164,13 +164,15 @@ def ring_centre(binary: np.ndarray, contours: tuple | None = None,
     if hier is None:
         return None
     best, best_a = None, np.inf
-    for c, h in zip(cs, hier[0], strict=True):
-        if h[3] < 0:                       # an outer boundary, not a hole
-            continue
-        m = cv2.moments(c)
-        if m["m00"] < 6.0 or m["m00"] >= best_a:      # noise specks inside a stripe
+    # the holes (inner boundaries) only; a hole's area is its moments' m00 (both exact
+    # sums over integer vertices), and the cheaper one decides before the moments are taken
+    for i in np.flatnonzero(hier[0][:, 3] >= 0).tolist():
+        c = cs[i]
+        area = cv2.contourArea(c)
+        if area < 6.0 or area >= best_a:      # noise specks inside a stripe
             continue
         if cv2.pointPolygonTest(c, c0, False) >= 0:
+            m = cv2.moments(c)
             best, best_a = np.array([m["m10"] / m["m00"], m["m01"] / m["m00"]]), m["m00"]
     return best
 
