@@ -4,7 +4,10 @@ Each kernel is the loop form of the numpy code it replaced, operation for operat
 same formulas in the same order; only sums may round their last bit differently), so that
 the detector's outputs stay those of the guard set (tests/data/light_guard.json). What a
 frame costs is not the arithmetic but the number of array passes: per crossing, one pass
-here instead of ~20 numpy temporaries there.
+here instead of ~20 numpy temporaries there. Inside a loop, index elements (`X[i, 0]`), never
+rows (`X[i]`): a row is an array object with a reference count per iteration (the
+triangulation ran 2× slower through them), and keep hot loops over contiguous columns
+without branches where they can be, so that they vectorise (docs/light.md, "Speed").
 
 Compilation: `cache=True` (the machine code is kept beside this file, or in numba's user
 cache directory when this folder is read-only; with neither, compiled per process) and
@@ -609,14 +612,15 @@ def ransac_plane(X, g, w, tol_px, idx, stride):
     off = np.empty(H)
     k = 0
     for t in range(H):
-        a, b, c = X[idx[t, 0]], X[idx[t, 1]], X[idx[t, 2]]
-        u0, u1, u2 = b[0] - a[0], b[1] - a[1], b[2] - a[2]
-        v0, v1, v2 = c[0] - a[0], c[1] - a[1], c[2] - a[2]
+        ia, ib, ic = idx[t, 0], idx[t, 1], idx[t, 2]
+        a0, a1, a2 = X[ia, 0], X[ia, 1], X[ia, 2]
+        u0, u1, u2 = X[ib, 0] - a0, X[ib, 1] - a1, X[ib, 2] - a2
+        v0, v1, v2 = X[ic, 0] - a0, X[ic, 1] - a1, X[ic, 2] - a2
         c0, c1, c2 = u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0
         ln = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
         if ln > 1e-12:
             nr[k, 0], nr[k, 1], nr[k, 2] = c0 / ln, c1 / ln, c2 / ln
-            off[k] = nr[k, 0] * a[0] + nr[k, 1] * a[1] + nr[k, 2] * a[2]
+            off[k] = nr[k, 0] * a0 + nr[k, 1] * a1 + nr[k, 2] * a2
             k += 1
     best = np.zeros(n, np.bool_)
     if k == 0:
