@@ -57,6 +57,8 @@ CONTROL_BOUNDS: Bounds = {
     "align_gain": (0.0, 100.0),
     "approach_mps": (0.0, 1.0),
     "approach_below_fraction": (0.0, 1.0),
+    "normal_min_force_n": (0.0, FORCE_LIMIT_N),
+    "normal_max_tilt_deg": (0.0, 90.0),
 }
 FORCE_BOUNDS: Bounds = {
     "rate_hz": (RATE_HZ["ge"], RATE_HZ["le"]),

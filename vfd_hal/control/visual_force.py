@@ -41,6 +41,7 @@ Velocity limits scale the whole twist by one factor so its direction is kept.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -80,6 +81,41 @@ class ControlConfig(BaseModel):
         0.0, ge=0, description="out of contact (F below approach_below_fraction·F_d) the tool "
         "moves towards the surface at least this fast (m/s); 0: eq. 3 alone")
     approach_below_fraction: float = Field(0.2, gt=0, le=1, description="see approach_mps")
+    normal: Literal["tool_axis", "force"] = Field(
+        "tool_axis", description="the surface normal n of the force loop: the tool axis (a "
+        "surface facing the tool, as in the paper's experiment), or the direction in which the "
+        "tool pushes, from the measured contact force (`contact_normal`): the tool then "
+        "follows a surface that tilts under it, a steep crease")
+    normal_min_force_n: float = Field(
+        2.0, ge=0, description="normal: force — below this contact force the tool axis")
+    normal_max_tilt_deg: float = Field(
+        60.0, gt=0, lt=90, description="normal: force — n at most this far from the tool axis")
+
+
+def contact_normal(force_tool, axis=_EZ, min_force_n: float = 2.0,
+                   max_tilt_deg: float = 60.0) -> tuple[np.ndarray, float]:
+    """The direction in which the tool pushes on the surface and the contact force (N) along
+    it, from the measured force on the tool `force_tool` (3,) (what the surface exerts on it,
+    in the tool frame): n = −F/|F| and |F|. Without friction n is the surface normal; sliding
+    friction tilts it towards the motion by atan(μ), which the tangential projection turns
+    into a slight lift that the force loop takes back. Below `min_force_n` (no contact, or
+    too little force for a direction) n is `axis` and the force −F·axis; n is kept within
+    `max_tilt_deg` of `axis` (a collision's sideways force must not turn the loop around)."""
+    f = np.asarray(force_tool, dtype=np.float64)
+    a = np.asarray(axis, dtype=np.float64)
+    mag = float(np.linalg.norm(f))
+    if not np.isfinite(mag) or mag < min_force_n:
+        return a.copy(), -float(f @ a)
+    n = -f / mag
+    cos_t = float(n @ a)
+    cap = math.cos(math.radians(max_tilt_deg))
+    if cos_t < cap:
+        side = n - cos_t * a
+        ln = float(np.linalg.norm(side))
+        side = side / ln if ln > 1e-12 else np.zeros(3)
+        n = cap * a + math.sqrt(1.0 - cap * cap) * side
+        return n, float(-f @ n)         # the push's component along the capped normal
+    return n, mag
 
 
 @dataclass(frozen=True, slots=True)

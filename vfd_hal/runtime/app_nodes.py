@@ -26,7 +26,7 @@ from vfd_hal.calibration import Calibration, Undistorter
 from vfd_hal.config import HealthConfig
 from vfd_hal.control.features import dark_blobs, extract_marks
 from vfd_hal.control.trajectory import ImageTrajectory
-from vfd_hal.control.visual_force import VisualForceController
+from vfd_hal.control.visual_force import VisualForceController, contact_normal
 from vfd_hal.fusion.force import ForceJumpDetector
 from vfd_hal.fusion.force import GlrSample as GlrUpdate  # the detector's result, not the message
 from vfd_hal.fusion.gate import FusionGate
@@ -142,6 +142,10 @@ class ControllerNode(Node, PlannerMixin):
         self._init_planner(task, geometry, health)
         # the force loop pushes along the tool axis, expressed in the camera frame
         self.normal_cam = self.T_tool_cam[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+        # the F/T sensor's axes in the tool frame (`control.normal: force`)
+        T_flange_ft = (geometry.ft_sensor.matrix() if geometry.ft_sensor is not None
+                       else np.eye(4))
+        self.R_tool_ft = (np.linalg.inv(geometry.T_flange_tool()) @ T_flange_ft)[:3, :3]
         self.law: VisualForceController | None = None
         self.s: np.ndarray | None = None
         self.pose: Pose | None = None
@@ -171,7 +175,10 @@ class ControllerNode(Node, PlannerMixin):
             self.pose = pose
         wrenches = self.wrench_inbox.drain(t)
         if wrenches:  # mean over the samples since the last step: less noise in the loop
-            self.force_n = float(np.mean([contact_force(w) for w in wrenches]))
+            if self.cfg.control.normal == "force":
+                self._force_normal(wrenches)
+            else:
+                self.force_n = float(np.mean([contact_force(w) for w in wrenches]))
             self.max_force_n = max(self.max_force_n, self.force_n)
             self._force_stamp = wrenches[-1].header.stamp
         img = self.image_inbox.latest(t)
@@ -214,6 +221,16 @@ class ControllerNode(Node, PlannerMixin):
         v_tip = v_cam + np.cross(w_cam, r_cam_to_tip)
         self._seq += 1
         self.pub.put(Twist(v_tip, w_cam, Header(t, self._seq, "base")))
+
+    def _force_normal(self, wrenches) -> None:
+        """`control.normal: force`: the force loop's normal and force from the mean measured
+        force of the step's samples, in the tool frame (`contact_normal`)."""
+        c = self.cfg.control
+        f_ft = np.mean([w.force for w in wrenches], axis=0)
+        n_tool, self.force_n = contact_normal(self.R_tool_ft @ f_ft, min_force_n=
+                                              c.normal_min_force_n,
+                                              max_tilt_deg=c.normal_max_tilt_deg)
+        self.normal_cam = self.T_tool_cam[:3, :3].T @ n_tool
 
     def _force_stale(self, t: float) -> bool:
         """Whether the newest F/T sample is older than `max_force_age_ms`: then the loop
