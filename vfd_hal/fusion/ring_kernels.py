@@ -171,16 +171,48 @@ def ray_crossings(prof, thr, step, mx, my, w, h, phi, cos_phi, sin_phi, centre, 
     return True, uv, o_ring, o_ray, o_rank, o_cnt
 
 
+@jit(inline="always")
+def _centroid(P):
+    """The mean of the points P (M ≥ 1, 2), summed in order."""
+    n = P.shape[0]
+    c0, c1 = 0.0, 0.0
+    for i in range(n):
+        c0 += P[i, 0]
+        c1 += P[i, 1]
+    return c0 / n, c1 / n
+
+
+@jit(inline="always")
+def _masked_tls(P, mask):
+    """Total least squares over the points of P (M, 2) where mask is true: their count k,
+    mean (m0, m1) and the angle th of the principal direction of their 2×2 scatter (half
+    the angle of (sxx − syy, 2 sxy)); (0, 0, 0, 0) for no point."""
+    k = 0
+    m0, m1 = 0.0, 0.0
+    for i in range(P.shape[0]):
+        if mask[i]:
+            k += 1
+            m0 += P[i, 0]
+            m1 += P[i, 1]
+    if k == 0:
+        return 0, 0.0, 0.0, 0.0
+    m0, m1 = m0 / k, m1 / k
+    sxx, sxy, syy = 0.0, 0.0, 0.0
+    for i in range(P.shape[0]):
+        if mask[i]:
+            q0, q1 = P[i, 0] - m0, P[i, 1] - m1
+            sxx += q0 * q0
+            sxy += q0 * q1
+            syy += q1 * q1
+    return k, m0, m1, 0.5 * math.atan2(2.0 * sxy, sxx - syy)
+
+
 @jit
 def boundary(labels, ray, uv):
     """Midpoints of consecutive crossings on one ray (ordered by their distance from the
     crossings' mean) whose planes differ (both labelled): (M, 2), and the index pairs."""
     n = uv.shape[0]
-    mu0, mu1 = 0.0, 0.0
-    for i in range(n):
-        mu0 += uv[i, 0]
-        mu1 += uv[i, 1]
-    mu0, mu1 = mu0 / n, mu1 / n
+    mu0, mu1 = _centroid(uv)
     key = np.empty(n)
     for i in range(n):
         key[i] = math.hypot(uv[i, 0] - mu0, uv[i, 1] - mu1)
@@ -1003,25 +1035,9 @@ def ransac_line(P, tol):
     for q in range(n):
         best[q] = abs((P[q, 0] - P[bi, 0]) * nx + (P[q, 1] - P[bi, 1]) * ny) <= tol
     for _ in range(2):
-        k = 0
-        mx, my = 0.0, 0.0
-        for q in range(n):
-            if best[q]:
-                k += 1
-                mx += P[q, 0]
-                my += P[q, 1]
+        k, mx, my, th = _masked_tls(P, best)      # th: the line's direction
         if k < 2:
             break
-        mx, my = mx / k, my / k
-        sxx, sxy, syy = 0.0, 0.0, 0.0
-        for q in range(n):
-            if best[q]:
-                ux, uy = P[q, 0] - mx, P[q, 1] - my
-                sxx += ux * ux
-                sxy += ux * uy
-                syy += uy * uy
-        # the principal direction of the 2×2 scatter: the line's direction
-        th = 0.5 * math.atan2(2 * sxy, sxx - syy)
         nx, ny = -math.sin(th), math.cos(th)
         for q in range(n):
             best[q] = abs((P[q, 0] - mx) * nx + (P[q, 1] - my) * ny) <= tol
@@ -1091,19 +1107,7 @@ def line_tls(P):
     """Total least-squares line through the points P (M ≥ 1, 2): their mean and the unit
     principal direction of their 2×2 scatter (closed form: half the angle of
     (sxx − syy, 2 sxy))."""
-    n = P.shape[0]
-    m0, m1 = 0.0, 0.0
-    for i in range(n):
-        m0 += P[i, 0]
-        m1 += P[i, 1]
-    m0, m1 = m0 / n, m1 / n
-    sxx, syy, sxy = 0.0, 0.0, 0.0
-    for i in range(n):
-        q0, q1 = P[i, 0] - m0, P[i, 1] - m1
-        sxx += q0 * q0
-        syy += q1 * q1
-        sxy += q0 * q1
-    th = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
+    _, m0, m1, th = _masked_tls(P, np.ones(P.shape[0], np.bool_))
     return np.array([m0, m1]), np.array([math.cos(th), math.sin(th)])
 
 
@@ -1117,11 +1121,7 @@ def line_scatter(q, m, d):
     if k == 0:
         return np.inf, 0.0
     nx, ny = -d[1], d[0]
-    c0, c1 = 0.0, 0.0
-    for i in range(k):
-        c0 += q[i, 0]
-        c1 += q[i, 1]
-    c0, c1 = c0 / k, c1 / k
+    c0, c1 = _centroid(q)
     rr, tt = 0.0, 0.0
     lo, hi = np.inf, -np.inf
     for i in range(k):

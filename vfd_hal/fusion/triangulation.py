@@ -136,11 +136,6 @@ class Crossings:
     rank: np.ndarray | None = None
     count: np.ndarray | None = None
 
-    def take(self, sel: np.ndarray) -> Crossings:
-        return Crossings(self.uv[sel], self.ring[sel], self.ray[sel], self.centre,
-                         None if self.rank is None else self.rank[sel],
-                         None if self.count is None else self.count[sel])
-
 
 def ring_centre(binary: np.ndarray, contours: tuple | None = None,
                 rect: tuple[int, int, int, int] | None = None) -> np.ndarray | None:
@@ -696,7 +691,8 @@ def _step_line(pa, pb, P3, labels, ray, ring, uv, K, p, ang, trace) -> SurfaceFi
             m, d = _fit_line_tls(bpts[inl])
             if d[0] < 0 or (d[0] == 0 and d[1] < 0):
                 d = -d
-            side = rk.signed_distances(uv, m, np.array([-d[1], d[0]]))
+            nrm_px = np.array([-d[1], d[0]])
+            side = rk.signed_distances(uv, m, nrm_px)
             if not _separated(side, labels, p):
                 m, why = None, "step: not separated"
     if m is None:
@@ -715,7 +711,6 @@ def _step_line(pa, pb, P3, labels, ray, ring, uv, K, p, ang, trace) -> SurfaceFi
         side = rk.signed_distances(uv, m, nrm_px)
         if not _separated(side, labels, p):
             return stop("step: not separated (separating line)")
-    nrm_px = np.array([-d[1], d[0]])
     # step height: the planes' depth difference at the line's middle (camera ray there)
     r0, r1, r2 = _pixel_ray(K, m[0], m[1])
     na, nb = pa[0], pb[0]
