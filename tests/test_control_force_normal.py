@@ -40,6 +40,11 @@ def test_the_tilt_is_capped_and_the_force_taken_along_the_capped_normal():
     assert f == pytest.approx(20.0 * math.sin(math.radians(60)) + 1.0 * 0.5)
 
 
+def test_a_pull_along_the_axis_keeps_the_axis_and_reads_as_no_push():
+    n, f = contact_normal([0.0, 0.0, 5.0])          # the surface pulls the tool (adhesion)
+    assert np.allclose(n, [0, 0, 1]) and f == pytest.approx(-5.0)
+
+
 def test_the_config_keeps_the_papers_axis_by_default():
     assert ControlConfig().normal == "tool_axis"
     with pytest.raises(ValueError):

@@ -112,8 +112,9 @@ def contact_normal(force_tool, axis=_EZ, min_force_n: float = 2.0,
     if cos_t < cap:
         side = n - cos_t * a
         ln = float(np.linalg.norm(side))
-        side = side / ln if ln > 1e-12 else np.zeros(3)
-        n = cap * a + math.sqrt(1.0 - cap * cap) * side
+        if ln <= 1e-12:                 # a pull straight along the axis: no tilt to keep
+            return a.copy(), -float(f @ a)
+        n = cap * a + math.sqrt(1.0 - cap * cap) * (side / ln)
         return n, float(-f @ n)         # the push's component along the capped normal
     return n, mag
 
