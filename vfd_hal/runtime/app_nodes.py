@@ -51,9 +51,11 @@ def cell_light_config(cfg: LightConfig, geometry: Calibration) -> LightConfig:
     return cfg
 
 
-def contact_force(w: Wrench) -> float:
-    """Normal contact force (N, > 0 pressing): the surface pushes the tool along −z_sensor."""
-    return -float(w.force[2])
+def contact_force(force_ft: np.ndarray, R_tool_ft: np.ndarray) -> float:
+    """Normal contact force (N, > 0 pressing) along the tool axis: the surface pushes the
+    tool along −z_tool. `R_tool_ft` turns the sensor's axes into the tool's (the calibration's
+    sensor mount: a sensor mounted tilted or upside down reads the push on other axes)."""
+    return -float(R_tool_ft[2] @ force_ft)
 
 
 def _px(points) -> str:
@@ -142,10 +144,6 @@ class ControllerNode(Node, PlannerMixin):
         self._init_planner(task, geometry, health)
         # the force loop pushes along the tool axis, expressed in the camera frame
         self.normal_cam = self.T_tool_cam[:3, :3].T @ np.array([0.0, 0.0, 1.0])
-        # the F/T sensor's axes in the tool frame (`control.normal: force`)
-        T_flange_ft = (geometry.ft_sensor.matrix() if geometry.ft_sensor is not None
-                       else np.eye(4))
-        self.R_tool_ft = (np.linalg.inv(geometry.T_flange_tool()) @ T_flange_ft)[:3, :3]
         self.law: VisualForceController | None = None
         self.s: np.ndarray | None = None
         self.pose: Pose | None = None
@@ -157,6 +155,10 @@ class ControllerNode(Node, PlannerMixin):
         self._force_stamp: float | None = None   # of the newest F/T sample
         self._stale_since: float | None = None   # F/T data too old since (s)
         self.stale_holds = 0                      # steps held for want of fresh F/T data
+        # the F/T sensor's axes in the tool frame
+        T_flange_ft = (geometry.ft_sensor.matrix() if geometry.ft_sensor is not None
+                       else np.eye(4))
+        self.R_tool_ft = (np.linalg.inv(geometry.T_flange_tool()) @ T_flange_ft)[:3, :3]
 
     @property
     def force_desired_n(self) -> float:
@@ -178,7 +180,8 @@ class ControllerNode(Node, PlannerMixin):
             if self.cfg.control.normal == "force":
                 self._force_normal(wrenches)
             else:
-                self.force_n = float(np.mean([contact_force(w) for w in wrenches]))
+                self.force_n = float(np.mean([contact_force(w.force, self.R_tool_ft)
+                                              for w in wrenches]))
             self.max_force_n = max(self.max_force_n, self.force_n)
             self._force_stamp = wrenches[-1].header.stamp
         img = self.image_inbox.latest(t)
