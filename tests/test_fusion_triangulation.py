@@ -275,3 +275,38 @@ def test_a_contours_area_is_its_moments_m00():
                 assert cv2.contourArea(c) == cv2.moments(c)["m00"]
                 n += 1
     assert n > 1000
+
+
+def test_ransac_line_with_many_points_finds_the_line_as_well_as_all_pairs():
+    """ransac_line tries the pairs of at most `LINE_PAIR_POINTS` points (evenly strided), so
+    a step frame's 150–280 boundary midpoints cost O(m² n), not O(n³): on seeded sets of a
+    line (10–30 % of the points, 0.5 px noise) among uniform outliers it finds the line as
+    well as all pairs do (mostly the very same inliers); with no more points than the cap
+    it is all pairs."""
+    from vfd_hal.fusion import ring_kernels as rk
+    from vfd_hal.fusion.triangulation import LINE_PAIR_POINTS
+    rng = np.random.default_rng(11)
+
+    def error(P, inliers, th):                              # (angle °, offset px)
+        m, d = rk.line_tls(P[inliers])
+        nt = np.array([-np.sin(th), np.cos(th)])
+        return np.degrees(np.arcsin(min(1.0, abs(d @ nt)))), abs((m - [160, 120]) @ nt)
+
+    same = 0
+    for t in range(40):
+        n = int(rng.integers(LINE_PAIR_POINTS + 1, 300))
+        k = int(n * rng.uniform(0.1, 0.3))
+        th = rng.uniform(0, np.pi)
+        s = rng.uniform(-60, 60, k)
+        on = np.c_[160 + s * np.cos(th), 120 + s * np.sin(th)] + rng.normal(0, 0.5, (k, 2))
+        order = rng.permutation(n)
+        P = np.ascontiguousarray(np.r_[on, rng.uniform(0, 320, (n - k, 2))][order])
+        got = rk.ransac_line(P, 2.0, LINE_PAIR_POINTS)
+        every = rk.ransac_line(P, 2.0, n)
+        assert (got & (order < k)).sum() >= 0.9 * k, t     # the line's points are found
+        (a, o), (a_all, o_all) = error(P, got, th), error(P, every, th)
+        assert a <= a_all + 0.5 and o <= o_all + 0.5, (t, a, a_all, o, o_all)
+        same += np.array_equal(got, every)
+    assert same >= 35
+    P = rng.uniform(0, 100, (LINE_PAIR_POINTS, 2))
+    assert np.array_equal(rk.ransac_line(P, 2.0, LINE_PAIR_POINTS), rk.ransac_line(P, 2.0, 10**6))

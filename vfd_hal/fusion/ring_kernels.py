@@ -1002,16 +1002,25 @@ def split_line(uv, fa, fb, n_dirs, min_side):
 
 
 @jit
-def ransac_line(P, tol):
-    """Inlier mask of the line through two of the points P (M, 2) (all pairs) with the most
-    points within tol (ties: the smaller summed distance, capped at tol), refined twice by
-    total least squares (vfd_hal/fusion/triangulation._ransac_line)."""
+def ransac_line(P, tol, m):
+    """Inlier mask of the line through two of the points P (M, 2) with the most points
+    within tol (ties: the smaller summed distance, capped at tol), refined twice by total
+    least squares (vfd_hal/fusion/triangulation._ransac_line). The pairs are all pairs of
+    at most `m` of the points (every point where M ≤ m, else m evenly strided in P's
+    order), scored on all M: O(m² M), where all pairs of the 150–280 boundary midpoints a
+    step frame can have cost O(M³), 5–8 ms."""
     n = P.shape[0]
     best = np.ones(n, np.bool_)
     top = -np.inf
     found = False
-    for i in range(n):
-        for j in range(i + 1, n):
+    k = min(n, m)
+    idx = np.empty(k, np.int64)
+    for a in range(k):
+        idx[a] = a if k == n else (a * (n - 1)) // (k - 1)
+    for a in range(k):
+        i = idx[a]
+        for b in range(a + 1, k):
+            j = idx[b]
             dx, dy = P[j, 0] - P[i, 0], P[j, 1] - P[i, 1]
             ln = math.hypot(dx, dy)
             if ln <= 1e-9:
@@ -1533,7 +1542,7 @@ def warm_up() -> None:
         P3 = np.column_stack((sq, np.array([0.2, 0.2, 0.2, 0.21, 0.22, 0.23])))
         side_planes(sq, P3, np.ones(6), np.array([0, 0, 0, 1, 1, 1]), np.array([3.0, 0.0]),
                     np.array([0.0, 1.0]), K, 2, 3, 0.999)
-        ransac_line(sq, 1.0)
+        ransac_line(sq, 1.0, 64)
         split_line(sq, np.array([True, True, True, False, False, True]),
                    np.array([False, False, True, True, True, True]), 4, 1)
         cp = np.array([[0.0, 0], [1, 0], [2, 0], [2, 1], [2, 2], [1, 2], [0, 2], [0, 1]] * 4)

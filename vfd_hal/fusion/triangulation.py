@@ -85,6 +85,10 @@ class RingLaserCalibration:
 
 # how a trace starts where the stage could not read the rings (the contour pipeline may)
 UNREAD_RINGS = ("no complete ray", "too few points")
+# RANSAC lines try the pairs of at most this many points (evenly strided beyond it), so a
+# frame's cost stays bounded: up to 64 (every frame of the cell and of the guard set) it is
+# all pairs; a step frame of another geometry can have 280 boundary midpoints
+LINE_PAIR_POINTS = 64
 
 
 @dataclass(frozen=True, slots=True)
@@ -402,8 +406,9 @@ def _fit_line_tls(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _ransac_line(P: np.ndarray, tol: float) -> np.ndarray:
     """Inlier mask of the line through two of the points with the most points within tol
-    (all pairs: boundary points are few), refined by least squares."""
-    return rk.ransac_line(np.ascontiguousarray(P, dtype=np.float64), float(tol))
+    (all pairs of up to `LINE_PAIR_POINTS` of them), refined by least squares."""
+    return rk.ransac_line(np.ascontiguousarray(P, dtype=np.float64), float(tol),
+                          LINE_PAIR_POINTS)
 
 
 def fit_surface(X: np.ndarray, g: np.ndarray, ring: np.ndarray, ray: np.ndarray,
