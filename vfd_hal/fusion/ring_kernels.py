@@ -725,11 +725,13 @@ def _fit_readings(Xa, ga, sel, k):
 def two_planes(Xa, ga, na, ca, nb, cb, tol, rounds):
     """`rounds` times: every point to the nearer of planes A and B with its best reading
     (`best_label`), unless neither is within tol; both planes refitted on their points.
-    Returns (ok, a, b, ka, kb, na, ca, nb, cb): ok false when a plane kept < 3 points; the
-    assignment is the last round's, the planes refitted after it."""
+    Returns (ok, a, b, ka, kb, both, na, ca, nb, cb): ok false when a plane kept < 3
+    points; the assignment is the last round's (`both`: the points within tol of both
+    planes, given to the nearer), the planes refitted after it."""
     n = Xa.shape[0]
     a = np.zeros(n, np.bool_)
     b = np.zeros(n, np.bool_)
+    both = np.zeros(n, np.bool_)
     ka = np.zeros(n, np.int64)
     kb = np.zeros(n, np.int64)
     for _ in range(rounds):
@@ -740,13 +742,14 @@ def two_planes(Xa, ga, na, ca, nb, cb, tol, rounds):
             none = min(da[i], db[i]) > tol
             a[i] = da[i] <= db[i] and not none
             b[i] = not a[i] and not none
+            both[i] = max(da[i], db[i]) <= tol
             cnt_a += a[i]
             cnt_b += b[i]
         if cnt_a < 3 or cnt_b < 3:
-            return False, a, b, ka, kb, na, ca, nb, cb
+            return False, a, b, ka, kb, both, na, ca, nb, cb
         na, ca = _fit_readings(Xa, ga, a, ka)
         nb, cb = _fit_readings(Xa, ga, b, kb)
-    return True, a, b, ka, kb, na, ca, nb, cb
+    return True, a, b, ka, kb, both, na, ca, nb, cb
 
 
 @jit
@@ -1155,6 +1158,27 @@ def signed_distances(P, m, nrm):
 
 
 @jit
+def wrong_side(P, labels, both, upper, m, nrm, margin):
+    """(wrong, n_upper, n_lower): the points of P (M, 2) labelled `upper` more than `margin`
+    behind the line through m with unit normal nrm (nrm points to the upper side), plus
+    those of the other plane (label 0 or 1, not `upper`) more than `margin` in front of
+    it, of those that fit only their own plane (`both` false); and the two planes' point
+    counts."""
+    w = nu = nl = 0
+    for i in range(P.shape[0]):
+        if labels[i] < 0 or both[i]:
+            continue
+        r = (P[i, 0] - m[0]) * nrm[0] + (P[i, 1] - m[1]) * nrm[1]
+        if labels[i] == upper:
+            nu += 1
+            w += r < -margin
+        else:
+            nl += 1
+            w += r > margin
+    return w, nu, nl
+
+
+@jit
 def rms_distance(P, m, nrm):
     """The root mean square of the signed distances of P (M ≥ 1, 2) to the line through m
     with unit normal nrm."""
@@ -1543,6 +1567,8 @@ def warm_up() -> None:
         side_planes(sq, P3, np.ones(6), np.array([0, 0, 0, 1, 1, 1]), np.array([3.0, 0.0]),
                     np.array([0.0, 1.0]), K, 2, 3, 0.999)
         ransac_line(sq, 1.0, 64)
+        wrong_side(sq, np.array([0, 0, 0, 1, 1, 1]), np.zeros(6, np.bool_), 0, np.array([3.0, 0.0]),
+                   np.array([-1.0, 0.0]), 0.5)
         split_line(sq, np.array([True, True, True, False, False, True]),
                    np.array([False, False, True, True, True, True]), 4, 1)
         cp = np.array([[0.0, 0], [1, 0], [2, 0], [2, 1], [2, 2], [1, 2], [0, 2], [0, 1]] * 4)

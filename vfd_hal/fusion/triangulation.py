@@ -117,6 +117,10 @@ class CreaseParams:
     refine_step: bool = True          # step line on the upper rings' arc ends (step_edge.py)
     edge_search_px: float = 6.0       # arc ends this far from the first step line are used
     edge_tol_px: float = 1.0          # RANSAC inlier distance of the arc ends
+    edge_max_wrong: int = 4           # the arc ends' line may leave this many more labelled
+    edge_max_wrong_fraction: float = 0.01  # crossings (or this share of the smaller plane's)
+                                      # on the wrong side than the first line, or it is not
+                                      # the edge (`_refine_step`)
     cap_z: float = 8.0                # a "flat" frame's residual cap this significant …
     cap_offset_sigma: float = 1.5     # … and offset by this × the residual RMS on average …
     cap_max_fraction: float = 0.15    # … holding at most this share of the crossings is
@@ -396,6 +400,8 @@ class SurfaceFit:
                                         # points (no boundary midpoints): less certain
     dir_var: float = math.inf           # step: variance (rad²) of the first line's direction
                                         # from its boundary midpoints (inf: none)
+    both: np.ndarray | None = None      # step: the points that fit both planes (labelled by
+                                        # the nearer, or by side): no evidence of the edge
 
 
 def _fit_line_tls(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -527,7 +533,7 @@ def _two_plane_fit(pa, pb, Xa, ga, La, ray, uv, K, p: CreaseParams, stop, trace
     """From the planes pa, pb: each point to the nearer with its best reading (three
     rounds, both refitted), the side checks, then the crease or step line."""
     n = len(uv)
-    ok, a, b, ka, kb, na_, ca_, nb_, cb_ = rk.two_planes(
+    ok, a, b, ka, kb, both, na_, ca_, nb_, cb_ = rk.two_planes(
         np.ascontiguousarray(Xa), np.ascontiguousarray(ga), pa[0], float(pa[1]), pb[0],
         float(pb[1]), float(p.plane_tol_px), 3)
     if not ok:
@@ -560,7 +566,7 @@ def _two_plane_fit(pa, pb, Xa, ga, La, ray, uv, K, p: CreaseParams, stop, trace
                 got = _side_refine(first, P3, g_sel, ray, lab_ring, uv, K, p, trace)
                 fit = None if got is first else got
     if fit is None:
-        fit = _step_line(pa, pb, P3, labels, ray, lab_ring, uv, K, p, ang, trace)
+        fit = _step_line(pa, pb, P3, labels, ray, lab_ring, uv, K, p, ang, trace, both)
     if fit is None and p.split_max_wrong > 0 and ang < p.min_angle_deg:
         fit = _split_step(pa, pb, Xa, ga, La, ray, uv, K, p, ang, trace)
     return fit
@@ -594,7 +600,8 @@ def _split_step(pa, pb, Xa, ga, La, ray, uv, K, p: CreaseParams, ang, trace
     labels = np.where(on_b, np.where(fb, 1, -1), np.where(fa, 0, -1))
     k = np.where(on_b, kb, ka)
     idx = np.arange(len(uv))
-    return _step_line(pa, pb, Xc[idx, k], labels, ray, La[idx, k], uv, K, p, ang, trace)
+    return _step_line(pa, pb, Xc[idx, k], labels, ray, La[idx, k], uv, K, p, ang, trace,
+                      fa & fb)
 
 
 def _crease_projection(pa, pb, P3, labels, K) -> SurfaceFit | None:
@@ -678,7 +685,8 @@ def _crease_line(pa, pb, P3, labels, ray, ring, uv, K, p, ang, trace) -> Surface
     return SurfaceFit("crease", (pa, pb), labels, x0, u, p1, p2, float(resid), ang)
 
 
-def _step_line(pa, pb, P3, labels, ray, ring, uv, K, p, ang, trace) -> SurfaceFit | None:
+def _step_line(pa, pb, P3, labels, ray, ring, uv, K, p, ang, trace, both
+               ) -> SurfaceFit | None:
     """Two near-parallel planes: the image line between their points, from the midpoints
     where a ray passes from one plane to the other (RANSAC, then least squares)."""
     def stop(why: str) -> None:
@@ -731,7 +739,7 @@ def _step_line(pa, pb, P3, labels, ray, ring, uv, K, p, ang, trace) -> SurfaceFi
                       step_m=float(zb - za), rings=ring, upper=0 if za < zb else 1,
                       between=between,
                       dir_var=math.inf if between else _midpoint_direction_variance(
-                          bpts[inl], m, d, p.edge_search_px))
+                          bpts[inl], m, d, p.edge_search_px), both=both)
 
 
 def _direction_variance(q: np.ndarray, m: np.ndarray, d: np.ndarray) -> float:
@@ -894,12 +902,65 @@ class CreaseFinder:
             self._refine_step(fit, smooth, cr, K, trace)
         return fit
 
+    def _edge_line(self, fit: SurfaceFit, ends: np.ndarray, cr: Crossings, K: np.ndarray,
+                   m0: np.ndarray, d0: np.ndarray, side: float) -> str:
+        """Put the step line on the ends' best line if it is the edge; what happened, for
+        the trace."""
+        p = self.params
+        inl = _ransac_line(ends, p.edge_tol_px)
+        # ≥ 4 ends on one line, or 3 spread over ≥ 3 ring spacings (chance does not put
+        # three stripe ends that far apart within a pixel of one line)
+        q = ends[inl]
+        k = len(q)
+        spread = float(rk.line_scatter(q, m0, d0)[1])
+        if not (k >= 4 or (k == 3 and spread >= 3.0 * p.edge_search_px)):
+            return ""
+        m, d = _fit_line_tls(q)
+        if d[0] < 0 or (d[0] == 0 and d[1] < 0):
+            d = -d
+        # the first line's direction is poor where few rays pass from one plane to the
+        # other: more ends may turn it further
+        turn = 15.0 if k < 6 else 30.0
+        if abs(float(d[0] * d0[0] + d[1] * d0[1])) < math.cos(math.radians(turn)):
+            return ", their line is off the first one"
+        if math.isfinite(fit.dir_var):
+            # a few ends on part of a long line fix its offset (m, their mean) better than
+            # its angle: the two directions weighted by their variances
+            d = _fused_direction(d0, fit.dir_var, d, _direction_variance(q, m, d))
+        nrm = np.array([-d[1], d[0]])
+        extra = self._extra_wrong(fit, cr.uv, m0, d0, side, m, nrm)
+        if extra > 0:
+            return f", {k} on a line leaving {extra} more crossings on the wrong side"
+        fit.p1, fit.p2 = _segment(m, d, cr.uv, rk.signed_distances(cr.uv, m, nrm), p)
+        fit.residual_px = float(rk.rms_distance(q, m, nrm))
+        fit.line_point, fit.line_dir = _line_on_plane(K, fit.planes[fit.upper], m, d)
+        return f", {k} on the edge line"
+
+    def _extra_wrong(self, fit: SurfaceFit, uv: np.ndarray, m0: np.ndarray, d0: np.ndarray,
+                     side: float, m: np.ndarray, nrm: np.ndarray) -> int:
+        """How many more labelled crossings the line (m, nrm) leaves on the wrong side than
+        the first line (m0, d0; the upper plane's points on the side of sign `side`), beyond
+        what `edge_max_wrong` / `edge_max_wrong_fraction` allow (> 0: it is not the edge).
+        The upper surface is lit up to its edge and hides or shadows the lower one beyond
+        it, so at the edge every upper crossing lies on one side and every lower one on the
+        other; ring ends partly on the lower side's arcs (where they join the upper ones)
+        draw a line through one plane's points, 3–13 px off the edge."""
+        p = self.params
+        n0 = np.array([-d0[1], d0[0]]) * math.copysign(1.0, side)
+        n1 = nrm if float(nrm @ n0) >= 0 else -nrm
+        both = fit.both if fit.both is not None else np.zeros(len(uv), np.bool_)
+        w0, n_up, n_lo = rk.wrong_side(uv, fit.labels, both, fit.upper, m0, n0, 0.5)
+        w1 = rk.wrong_side(uv, fit.labels, both, fit.upper, m, n1, 0.5)[0]
+        allowed = max(p.edge_max_wrong, p.edge_max_wrong_fraction * min(n_up, n_lo))
+        return int(w1 - w0 - allowed) if w1 - w0 > allowed else 0
+
     def _refine_step(self, fit: SurfaceFit, smooth: np.ndarray, cr: Crossings, K: np.ndarray,
                      trace: list[str] | None) -> None:
         """Move a step line onto the upper plane's ring ends (vfd_hal/fusion/step_edge.py):
         a line through ≥ 4 of them (or 3 spread over ≥ 3 ring spacings; RANSAC within
-        `edge_tol_px`, least squares) within 15° of the first line (30° with ≥ 6) replaces
-        it; else the first line stays."""
+        `edge_tol_px`, least squares) within 15° of the first line (30° with ≥ 6) that
+        leaves no more labelled crossings on the wrong side than it (`_extra_wrong`)
+        replaces it; else the first line stays."""
         p = self.params
         d0 = fit.p2 - fit.p1
         d0 = d0 / math.hypot(d0[0], d0[1])
@@ -914,32 +975,6 @@ class CreaseFinder:
                                p.threshold, _background(smooth))
         why = f"step: {len(ends)} arc ends"
         if len(ends) >= 3:
-            inl = _ransac_line(ends, p.edge_tol_px)
-            # ≥ 4 ends on one line, or 3 spread over ≥ 3 ring spacings (chance does not
-            # put three stripe ends that far apart within a pixel of one line)
-            q = ends[inl]
-            k = len(q)
-            spread = float(rk.line_scatter(q, m0, d0)[1])
-            enough = k >= 4 or (k == 3 and spread >= 3.0 * p.edge_search_px)
-            if enough:
-                m, d = _fit_line_tls(q)
-                if d[0] < 0 or (d[0] == 0 and d[1] < 0):
-                    d = -d
-                # the first line's direction is poor where few rays pass from one plane
-                # to the other: more ends may turn it further
-                turn = 15.0 if k < 6 else 30.0
-                if abs(float(d[0] * d0[0] + d[1] * d0[1])) >= math.cos(math.radians(turn)):
-                    if math.isfinite(fit.dir_var):
-                        # a few ends on part of a long line fix its offset (m, their mean)
-                        # better than its angle: the two directions weighted by their variances
-                        d = _fused_direction(d0, fit.dir_var, d, _direction_variance(q, m, d))
-                    nrm = np.array([-d[1], d[0]])
-                    fit.p1, fit.p2 = _segment(m, d, cr.uv, rk.signed_distances(cr.uv, m, nrm), p)
-                    fit.residual_px = float(rk.rms_distance(q, m, nrm))
-                    up = fit.planes[fit.upper]
-                    fit.line_point, fit.line_dir = _line_on_plane(K, up, m, d)
-                    why += f", {k} on the edge line"
-                else:
-                    why += ", their line is off the first one"
+            why += self._edge_line(fit, ends, cr, K, m0, d0, side)
         if trace is not None:
             trace.append(why)
