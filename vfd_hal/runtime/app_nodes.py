@@ -169,6 +169,13 @@ class ControllerNode(Node, PlannerMixin):
         super().setup(bus, clock)
         self._subscribe_inputs(bus, self.cell)
         self.pub = bus.publisher(key(self.cell, "arm", "cmd/twist"), Twist)
+        self.event_inbox = Inbox()
+        self.stopped_at: float | None = None  # on_discontinuity: stop: since when …
+        self.retract_base = np.zeros(3)       # … and which way the tool backs off (base)
+        self.force_tool = np.zeros(3)         # the mean measured force of the last step
+        if self.cfg.on_discontinuity == "stop":
+            bus.subscribe(key(self.cell, "detector", "event"), DetectionEvent,
+                          self.event_inbox.put)
 
     def step(self, t: float) -> None:
         self._update_planner(t)
@@ -177,6 +184,7 @@ class ControllerNode(Node, PlannerMixin):
             self.pose = pose
         wrenches = self.wrench_inbox.drain(t)
         if wrenches:  # mean over the samples since the last step: less noise in the loop
+            self.force_tool = self.R_tool_ft @ np.mean([w.force for w in wrenches], axis=0)
             if self.cfg.control.normal == "force":
                 self._force_normal(wrenches)
             else:
@@ -212,6 +220,8 @@ class ControllerNode(Node, PlannerMixin):
             return self._hold(t)
         if self.s is None or not self.health.watch("features").acquired:
             return
+        if self._stop_at_discontinuity(t):
+            return
         self._watch_contact_and_path(t)
         if self.health.failed or self._force_stale(t):
             return self._hold(t)
@@ -224,6 +234,34 @@ class ControllerNode(Node, PlannerMixin):
         v_tip = v_cam + np.cross(w_cam, r_cam_to_tip)
         self._seq += 1
         self.pub.put(Twist(v_tip, w_cam, Header(t, self._seq, "base")))
+
+    def _stop_at_discontinuity(self, t: float) -> bool:
+        """`on_discontinuity: stop`: from the first fused detection on, back off
+        (`retract_m` at `retract_speed_mps`) the way the contact pushes the tool — away
+        from whatever it touches, the surface below or a face ahead — or, with less than
+        `normal_min_force_n` of force, up the tool axis; then hold. The contact and path
+        watches end there (leaving the surface is the point). True while stopped."""
+        if self.stopped_at is None:
+            fused = [e for e in self.event_inbox.drain(t) if e.kind == "fused"]
+            if not fused:
+                return False
+            self.stopped_at = t
+            f = float(np.linalg.norm(self.force_tool))
+            away = self.force_tool / f if f >= self.cfg.control.normal_min_force_n \
+                else np.array([0.0, 0.0, -1.0])        # the force loop pushes along +z_tool
+            self.retract_base = self.pose.rotation_matrix() @ away
+            p = fused[0].position
+            self._report(self.health.emit(
+                t, "stopped", f"stopped at the discontinuity detected at t = {fused[0].t_s:.3f}"
+                f" s, tool at ({p[0]:.4f}, {p[1]:.4f}, {p[2]:.4f}) m: backing off "
+                f"{1e3 * self.cfg.retract_m:g} mm along the contact force ({f:.1f} N), then "
+                "holding (controller.on_discontinuity: stop)", "info"))
+        c = self.cfg
+        moving = t - self.stopped_at < c.retract_m / c.retract_speed_mps
+        v = c.retract_speed_mps * self.retract_base if moving else np.zeros(3)
+        self._seq += 1
+        self.pub.put(Twist(v, np.zeros(3), Header(t, self._seq, "base")))
+        return True
 
     def _force_normal(self, wrenches) -> None:
         """`control.normal: force`: the force loop's normal and force from the mean measured
