@@ -73,3 +73,34 @@ def test_a_gentle_crease_is_detected_by_the_zone_threshold_on_its_pooled_line(tm
             assert abs(fused["position_m"][0] - truth["position_m"][0]) < 0.003
             assert fused["glr"] < loaded.model.detector.force.threshold
     assert outcomes == {1.0: (0, 0, 1), 0.5: (1, 0, 0)}
+
+
+def test_an_alarm_far_from_the_pooled_line_is_not_fused(tmp_path):
+    """Scenario 6 of the randomised suite's seed 8484 (mock), an 8.9 mm step up 54 mm ahead:
+    after a features loss the visual loop tilts the tool and drives it into the surface
+    43 mm before the line, the force rises to the protective stop, and its GLR alarm came
+    with the line ahead under p_c (the tilted camera). The image-space gate passed it and
+    the run reported a "fused" detection at the line; the tool's distance to the pooled
+    line in the work plane (`gate.max_tool_distance_m`, 10 mm) refuses it: force-only.
+    (If the dive is ever fixed this run reaches the step: pick another such case.)"""
+    from vfd_hal.fusion.gate import GateConfig
+
+    loaded = load_config(CONFIGS / "mock.yaml")
+    K, w, h = cell_camera(loaded)
+    doc = draw_scenario(8484, 6, K, w, h, loaded.geometry.T_tool_camera())
+    path = tmp_path / "random8484_006.yaml"
+    path.write_text(scenario_text(doc, 8484, 6))
+    loaded.scenario_path = path
+    gate = loaded.model.detector.gate
+    outcomes = {}
+    for far in (1.0, gate.max_tool_distance_m):
+        loaded.model.detector.gate = GateConfig(**{**gate.model_dump(),
+                                                   "max_tool_distance_m": far})
+        s = CellRun(loaded, progress=False).run()
+        assert s["status"] == "protective_stop"
+        (truth,) = s["ground_truth"]
+        alarms = [a for a in s["force_only_alarms"]
+                  if abs(a["position_m"][0] - truth["position_m"][0]) > 0.03]
+        assert alarms                                   # the dive's alarm, far from the step
+        outcomes[far] = len(s["detections"])
+    assert outcomes == {1.0: 1, gate.max_tool_distance_m: 0}

@@ -56,6 +56,10 @@ class GateConfig(BaseModel):
     max_crossing_px: float = Field(
         40.0, gt=0, description="a sign change of the p_c ↔ line distance between two updates "
         "counts as the line crossing p_c only if the line moved less than this, px")
+    max_tool_distance_m: float = Field(
+        0.01, gt=0, description="a detection also needs the tool (its measured pose) within "
+        "this distance of the pooled laser line in the work plane: the image-space rule alone "
+        "passes an alarm far from the line when the camera tilts it under p_c, m")
     zone_threshold_fraction: float = Field(
         1.0, gt=0, le=1, description="where p_c is on a pooled laser line, a GLR above this "
         "fraction of U is a detection (1: U itself, the paper's single threshold)")

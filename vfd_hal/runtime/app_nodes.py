@@ -580,8 +580,8 @@ class DetectorNode(Node, PlannerMixin):
             # own threshold (gate.zone_threshold_fraction × U): the paper runs the GLR only
             # there, while here U also sets the force-only alarms everywhere else.
             zone_u = self.force.config.threshold * self.gate.config.zone_threshold_fraction
-            if (decision.near_line and g.glr > zone_u
-                    and not self._line_confirmed and self.plane_line is not None):
+            if (decision.near_line and g.glr > zone_u and not self._line_confirmed
+                    and self.plane_line is not None and self._tool_near_line(t)):
                 self._confirm_line()
                 self._fused(t, t_jump, (g.glr, np.atleast_1d(g.jump_vector),
                                         float(decision.distance_px)), seq)
@@ -589,13 +589,26 @@ class DetectorNode(Node, PlannerMixin):
         dist = decision.window_distance_px
         # One discontinuity, one detection: once an alarm has confirmed the tracked line,
         # later alarms on it (the force loop settling after the step) stay force-only.
-        fused = decision.detection and not self._line_confirmed
+        fused = decision.detection and not self._line_confirmed and self._tool_near_line(t)
         if fused:
             self._confirm_line()
         event = (g.glr, np.atleast_1d(g.jump_vector), float("nan") if dist is None else dist)
         self._emit_detection("force_only", t_jump, event, t, seq)
         if fused:
             self._fused(t, t_jump, event, seq)
+
+    def _tool_near_line(self, t: float) -> bool:
+        """Is the tool within `gate.max_tool_distance_m` of the pooled line (work plane) at
+        t? The paper's gate measures p_c ↔ line in the image, and a camera tilted by the
+        visual loop (a tool diving after a features loss) brings a line 4 cm ahead under
+        p_c: that alarm is not this line's. True without a pooled line or a pose."""
+        if self.plane_line is None:
+            return True
+        p = self._position_at(t)
+        if not np.all(np.isfinite(p)):
+            return True
+        d = float(self.line_map.signed_distance(self.plane_line, p[:2]))
+        return abs(d) <= self.gate.config.max_tool_distance_m
 
     def _confirm_line(self) -> None:
         """The current line has its detection: one discontinuity, one detection."""
