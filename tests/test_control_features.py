@@ -68,6 +68,27 @@ def test_four_marks_found_and_ordered_through_a_laser_stripe() -> None:
     assert extract_marks(gray) is None
 
 
+def test_a_mark_on_a_dark_line_to_the_border_is_found_without_the_line() -> None:
+    """A step's dark edge line through the image touches one mark (random suite 8484 #6):
+    the merged blob reaches the border and is dropped, and a speck between the laser's
+    stripes (a fifth of a mark's area) was taken as the fourth mark. The four are of like
+    size or not the marks; found again with the thin line opened away, the mark is back."""
+    import cv2
+
+    gray = np.full((240, 320), 60, np.uint8)
+    centres = [(60, 50), (250, 40), (240, 190), (70, 180)]
+    for x, y in centres:
+        cv2.circle(gray, (x, y), 11, 15, -1)
+    cv2.line(gray, (262, 0), (160, 239), 15, 2)        # the edge line, through mark 2
+    gray[150:157, 150:157] = 15                        # a speck
+    blobs = dark_blobs(gray)
+    assert not any(np.hypot(*(c - (250, 40))) < 3 for _, c in blobs)   # merged, dropped
+    s = extract_marks(gray, reference=np.array(centres, float))
+    assert s is not None
+    np.testing.assert_allclose(s, np.array(centres, float), atol=0.6)
+    assert extract_marks(gray, open_px=0) is None      # without the second look: no marks
+
+
 def test_few_blobs_with_holes_and_nested_ones_match_the_labelling_and_the_statistics() -> None:
     # the path for few components (the marks' frames): rings with a blob in their hole,
     # blobs on the border, specks; against scipy's labelling and, bit for bit, against

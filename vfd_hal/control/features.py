@@ -21,8 +21,16 @@ import numpy as np
 def extract_marks(gray: np.ndarray, threshold: int = 32, min_area: int = 6,
                   max_area: int | None = None, reference: np.ndarray | None = None,
                   border_px: int = 1, bridge_px: int = 5,
-                  blobs: list[tuple[int, np.ndarray]] | None = None) -> np.ndarray | None:
+                  blobs: list[tuple[int, np.ndarray]] | None = None,
+                  min_area_ratio: float = 0.35, open_px: int = 5) -> np.ndarray | None:
     """Centroids (4×2, px) of the four marks, or None if not exactly four are found.
+
+    The marks are the four largest dark blobs, of like size (the smallest at least
+    `min_area_ratio` of the largest: one size, seen at about one depth; ≥ 0.49 over the
+    randomised suites' frames), with no fifth half as large as the fourth. Where they are not
+    (a mark merged with a dark line that reaches the border — a step's edge or shadow — and a
+    speck between the laser's stripes taken in its place), the blobs are found again with
+    the dark structures thinner than `open_px` removed (a morphological opening), once.
 
     With `reference` (4×2, e.g. the previous or desired features) the result is ordered to
     match it (nearest assignment over the 24 permutations); without, counter-clockwise
@@ -31,23 +39,36 @@ def extract_marks(gray: np.ndarray, threshold: int = 32, min_area: int = 6,
     """
     keep = blobs if blobs is not None else dark_blobs(gray, threshold, min_area, max_area,
                                                       border_px, bridge_px)
-    if len(keep) < 4:
+    pts = _four(keep, min_area_ratio)
+    if pts is None and open_px > 1 and len(keep) >= 3:
+        pts = _four(dark_blobs(gray, threshold, min_area, max_area, border_px, bridge_px,
+                               open_px), min_area_ratio)
+    if pts is None:
         return None
-    pts = np.array([c for _, c in keep[:4]], dtype=np.float64)
-    if len(keep) > 4 and keep[4][0] > 0.5 * keep[3][0]:
-        return None  # ambiguous: a fifth blob as large as the marks
     return order_like(pts, reference) if reference is not None else order_ccw(pts)
 
 
+def _four(keep: list[tuple[int, np.ndarray]], min_area_ratio: float) -> np.ndarray | None:
+    """The four largest blobs' centroids if they are the marks (see `extract_marks`)."""
+    if len(keep) < 4 or keep[3][0] < min_area_ratio * keep[0][0]:
+        return None
+    if len(keep) > 4 and keep[4][0] > 0.5 * keep[3][0]:
+        return None  # ambiguous: a fifth blob as large as the marks
+    return np.array([c for _, c in keep[:4]], dtype=np.float64)
+
+
 def dark_blobs(gray: np.ndarray, threshold: int = 32, min_area: int = 6,
-               max_area: int | None = None, border_px: int = 1, bridge_px: int = 5
-               ) -> list[tuple[int, np.ndarray]]:
-    """(area, centroid) of the candidate marks, largest first (see `extract_marks`)."""
+               max_area: int | None = None, border_px: int = 1, bridge_px: int = 5,
+               open_px: int = 0) -> list[tuple[int, np.ndarray]]:
+    """(area, centroid) of the candidate marks, largest first (see `extract_marks`); with
+    `open_px` > 1, dark structures thinner than that are removed first."""
     if gray.ndim != 2:
         raise ValueError("extract_marks needs a single-channel image")
     mask = (gray < threshold).astype(np.uint8)
     if bridge_px > 1:
         mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _square(bridge_px))
+    if open_px > 1:
+        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _square(open_px))
     h, w = gray.shape
     max_area = max_area if max_area is not None else (h * w) // 20
     contours, hierarchy = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
