@@ -75,16 +75,23 @@ def test_a_gentle_crease_is_detected_by_the_zone_threshold_on_its_pooled_line(tm
     assert outcomes == {1.0: (0, 0, 1), 0.5: (1, 0, 0)}
 
 
-def test_an_alarm_far_from_the_pooled_line_is_not_fused(tmp_path):
-    """Scenario 6 of the randomised suite's seed 8484 (mock), an 8.9 mm step up 54 mm ahead:
-    after a features loss the visual loop tilts the tool and drives it into the surface
-    43 mm before the line, the force rises to the protective stop, and its GLR alarm came
-    with the line ahead under p_c (the tilted camera). The image-space gate passed it and
-    the run reported a "fused" detection at the line; the tool's distance to the pooled
-    line in the work plane (`gate.max_tool_distance_m`, 10 mm) refuses it: force-only.
-    (If the dive is ever fixed this run reaches the step: pick another such case.)"""
-    from vfd_hal.fusion.gate import GateConfig
+def test_an_alarm_far_from_the_pooled_line_is_not_fused(tmp_path, monkeypatch):
+    """Scenario 6 of the randomised suite's seed 8484 (mock), an 8.9 mm step up 54 mm ahead,
+    with the marks taken as the four largest dark blobs whatever their sizes (the rule
+    before `extract_marks`' `min_area_ratio`): a speck between the laser's stripes is taken
+    for a mark that a step's edge line hides, the visual loop tilts the tool and drives it
+    into the surface 43 mm before the line, the force rises to the protective stop, and its
+    GLR alarm came with the line ahead under p_c (the tilted camera). The image-space gate
+    passed it and the run reported a "fused" detection at the line; the tool's distance to
+    the pooled line in the work plane (`gate.max_tool_distance_m`, 10 mm) refuses it."""
+    import functools
 
+    from vfd_hal.control import features
+    from vfd_hal.fusion.gate import GateConfig
+    from vfd_hal.runtime import app_nodes
+
+    monkeypatch.setattr(app_nodes, "extract_marks", functools.partial(
+        features.extract_marks, min_area_ratio=0.0, open_px=0))
     loaded = load_config(CONFIGS / "mock.yaml")
     K, w, h = cell_camera(loaded)
     doc = draw_scenario(8484, 6, K, w, h, loaded.geometry.T_tool_camera())
