@@ -81,7 +81,7 @@ LINE_MAP_BOUNDS: Bounds = {
 GATE_BOUNDS: Bounds = {
     "distance_px": _PX, "segment_margin_px": _PX, "max_crossing_px": _PX,
     "time_tolerance_s": (0.0, 60.0), "max_lookback_s": (0.0, 60.0),
-    "zone_threshold_fraction": (0.0, 1.0),
+    "zone_threshold_fraction": (0.0, 1.0), "max_tool_distance_m": (0.0, 1.0),
 }
 LIGHT_BOUNDS: Bounds = {
     "blur_ksize": (1, 255), "blur_sigma": (0.0, 255.0), "threshold": (0, 254),
