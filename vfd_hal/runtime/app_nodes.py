@@ -237,24 +237,29 @@ class ControllerNode(Node, PlannerMixin):
 
     def _stop_at_discontinuity(self, t: float) -> bool:
         """`on_discontinuity: stop`: from the first fused detection on, back off
-        (`retract_m` at `retract_speed_mps`) the way the contact pushes the tool — away
-        from whatever it touches, the surface below or a face ahead — or, with less than
-        `normal_min_force_n` of force, up the tool axis; then hold. The contact and path
-        watches end there (leaving the surface is the point). True while stopped."""
+        (`retract_m` at `retract_speed_mps`) half the way the contact pushes the tool (from
+        a face ahead) and half up the tool axis (off the surface), or only up with less
+        than `normal_min_force_n` of force; then hold. The contact and path watches end
+        there (leaving the surface is the point). True while stopped."""
         if self.stopped_at is None:
             fused = [e for e in self.event_inbox.drain(t) if e.kind == "fused"]
             if not fused:
                 return False
             self.stopped_at = t
+            up = np.array([0.0, 0.0, -1.0])      # off the surface: the force loop pushes +z_tool
             f = float(np.linalg.norm(self.force_tool))
-            away = self.force_tool / f if f >= self.cfg.control.normal_min_force_n \
-                else np.array([0.0, 0.0, -1.0])        # the force loop pushes along +z_tool
-            self.retract_base = self.pose.rotation_matrix() @ away
+            # the way the contact pushes the tool (back from a face ahead) and off the
+            # surface it rides on, in equal parts: a face's push alone moved the tool back
+            # along the surface, still pressed on it
+            away = up + (self.force_tool / f if f >= self.cfg.control.normal_min_force_n
+                         else up)
+            n = float(np.linalg.norm(away))
+            self.retract_base = self.pose.rotation_matrix() @ (away / n if n > 1e-6 else up)
             p = fused[0].position
             self._report(self.health.emit(
                 t, "stopped", f"stopped at the discontinuity detected at t = {fused[0].t_s:.3f}"
                 f" s, tool at ({p[0]:.4f}, {p[1]:.4f}, {p[2]:.4f}) m: backing off "
-                f"{1e3 * self.cfg.retract_m:g} mm along the contact force ({f:.1f} N), then "
+                f"{1e3 * self.cfg.retract_m:g} mm from the contact ({f:.1f} N), then "
                 "holding (controller.on_discontinuity: stop)", "info"))
         c = self.cfg
         moving = t - self.stopped_at < c.retract_m / c.retract_speed_mps
