@@ -307,6 +307,12 @@ class Calibration(_Model):
         """The camera frame in the tool-tip frame."""
         return np.linalg.inv(self.T_flange_tool()) @ self.T_flange_camera()
 
+    def R_tool_ft(self) -> np.ndarray:
+        """The F/T sensor's axes in the tool frame (3×3; the sensor at the flange's axes
+        without an `ft_sensor` section)."""
+        T_flange_ft = self.ft_sensor.matrix() if self.ft_sensor is not None else np.eye(4)
+        return (np.linalg.inv(self.T_flange_tool()) @ T_flange_ft)[:3, :3]
+
     def T_camera_laser(self) -> np.ndarray:
         """A laser frame in the camera frame: origin at the apex, z along the beam."""
         las = _require(self.laser, "laser")

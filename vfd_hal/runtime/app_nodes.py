@@ -155,10 +155,7 @@ class ControllerNode(Node, PlannerMixin):
         self._force_stamp: float | None = None   # of the newest F/T sample
         self._stale_since: float | None = None   # F/T data too old since (s)
         self.stale_holds = 0                      # steps held for want of fresh F/T data
-        # the F/T sensor's axes in the tool frame
-        T_flange_ft = (geometry.ft_sensor.matrix() if geometry.ft_sensor is not None
-                       else np.eye(4))
-        self.R_tool_ft = (np.linalg.inv(geometry.T_flange_tool()) @ T_flange_ft)[:3, :3]
+        self.R_tool_ft = geometry.R_tool_ft()  # the F/T sensor's axes in the tool frame
 
     @property
     def force_desired_n(self) -> float:

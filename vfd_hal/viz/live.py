@@ -7,7 +7,8 @@
   …), message encoding `cdr` with its `ros2msg` schema: no transcoding, and the same topics
   and schemas as a recorded bag, so one Foxglove layout (configs/foxglove/vfd.json) shows
   the live cell and its recordings alike;
-* derived topics under `/vfd/<cell>/view/`: `contact_force` (JSON, N, pressing > 0),
+* derived topics under `/vfd/<cell>/view/`: `contact_force` (JSON, N, pressing > 0, along
+  the tool axis through the calibration's F/T mount, as the controller reads it),
   `image_annotations` (the rings, interest points, detected/tracked line, p_c drawn on
   `camera/image`), `scene` (tool path, tool, detections, ground truth in 3-D), `log`
   (detections, laser switching, e-stops and, in-process, every safety event).
@@ -41,6 +42,7 @@ from vfd_hal import codec
 from vfd_hal.errors import InputError, VfdError
 from vfd_hal.messages import CameraInfo, DetectionEvent, GlrSample, LineObservation
 from vfd_hal.recording import SKIP_KEYS, cdr_sample, typestore
+from vfd_hal.runtime.app_nodes import contact_force
 from vfd_hal.types import Image, LaserState, Pose, Wrench
 
 log = logging.getLogger(__name__)
@@ -151,6 +153,8 @@ class LiveView:
         self._raw: dict[str, Any] = {}
         self.forwarded: collections.Counter[str] = collections.Counter()
         self.errors = 0
+        geometry = self.ctx.geometry
+        self._R_tool_ft = geometry.R_tool_ft() if geometry is not None else np.eye(3)
         self._contact = foxglove.Channel(self.topics["contact_force"], schema={
             "type": "object", "properties": {"contact_force_n": {"type": "number"}}},
             context=self._context)
@@ -237,7 +241,8 @@ class LiveView:
         if stream == "ft/wrench" and type_name == codec.type_name(Wrench):
             w = codec.decode(Wrench, data)
             self._latest_ns = max(self._latest_ns, stamp)
-            self._contact.log({"contact_force_n": -float(w.force[2])}, log_time=stamp)
+            self._contact.log({"contact_force_n": contact_force(w.force, self._R_tool_ft)},
+                              log_time=stamp)
         elif stream == "detector/glr":
             self._glr = codec.decode(GlrSample, data)
         elif stream == "detector/line":
