@@ -352,7 +352,7 @@ class Device(ABC):
 _OPEN_ACTUATORS: weakref.WeakSet = weakref.WeakSet()
 
 
-def _stop_open_actuators() -> None:
+def stop_open_actuators() -> None:
     """At interpreter exit: every actuator still configured stops (arm holds, laser off)."""
     for dev in list(_OPEN_ACTUATORS):
         if dev.state not in (State.FINALIZED, State.UNCONFIGURED):
@@ -363,7 +363,7 @@ def _stop_open_actuators() -> None:
                 pass
 
 
-atexit.register(_stop_open_actuators)
+atexit.register(stop_open_actuators)
 
 
 class Actuator(Device):

@@ -529,7 +529,7 @@ class Subscription:
 _OPEN_BUSES: weakref.WeakSet = weakref.WeakSet()
 
 
-def _close_open_buses() -> None:
+def close_open_buses() -> None:
     for bus in list(_OPEN_BUSES):
         try:
             bus.close()
@@ -540,7 +540,7 @@ def _close_open_buses() -> None:
 # A session still open at interpreter exit keeps zenoh's (non-daemon) callback threads alive,
 # and Python joins those before it runs atexit handlers: the process would never exit. This
 # hook runs before that join (it is what concurrent.futures uses for the same reason).
-threading._register_atexit(_close_open_buses)
+threading._register_atexit(close_open_buses)
 
 
 class Bus:

@@ -22,6 +22,8 @@ The spec (JSON): config, nodes, identity, connect, keys_dir, report, duration_s.
 from __future__ import annotations
 
 import json
+import logging
+import os
 import struct
 import sys
 import threading
@@ -254,5 +256,26 @@ def main(argv: list[str] | None = None) -> int:
     return run(spec)
 
 
+def exit_now(code: int) -> None:
+    """Leave the process without the interpreter's finalization, once the report is written
+    and every device closed: there, a daemon thread still waking for the interpreter lock
+    (a zenoh callback, a device's reader) is ended by pthread_exit, and its unwinding
+    through C++ frames aborted a node process after a clean run ("FATAL: exception not
+    rethrown", exit −6, seen once in CI). What exit would do for safety is done first: any
+    actuator still open stops (arm holds, laser off) and any bus still open closes."""
+    from vfd_hal.device import stop_open_actuators
+    from vfd_hal.transport import close_open_buses
+
+    stop_open_actuators()
+    close_open_buses()
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # closed or gone: nothing left to flush
+            pass
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_now(main())
