@@ -10,7 +10,8 @@ import pytest
 from tests.paths import CONFIGS
 from vfd_hal.calibration import RigidTransform
 from vfd_hal.config import load_config
-from vfd_hal.runtime.app_nodes import ControllerNode, contact_force
+from vfd_hal.control.visual_force import contact_force
+from vfd_hal.runtime.app_nodes import ControllerNode
 from vfd_hal.runtime.runner import CellRun
 from vfd_hal.types import Wrench
 

@@ -165,8 +165,9 @@ class ControllerConfig(_Model):
         "force loop push on with a stale force")
     on_discontinuity: Literal["continue", "stop"] = Field(
         "continue", description="after the first fused detection: continue along the path "
-        "(the paper's task), or stop: back off `retract_m` along the tool axis and hold "
-        "there until the run ends (a step or crease rising ahead is not pushed into)")
+        "(the paper's task), or stop: back off `retract_m` from the contact (half along its "
+        "force, half up the tool axis) and hold there until the run ends (a step or crease "
+        "rising ahead is not pushed into)")
     retract_m: float = Field(0.005, ge=0, le=0.05, description="on_discontinuity: stop: "
                              "how far the tool backs off the surface (0: hold where it is)")
     retract_speed_mps: float = Field(0.01, gt=0, le=0.05,

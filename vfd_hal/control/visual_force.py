@@ -92,6 +92,13 @@ class ControlConfig(BaseModel):
         60.0, gt=0, lt=90, description="normal: force — n at most this far from the tool axis")
 
 
+def contact_force(force_ft: np.ndarray, R_tool_ft: np.ndarray) -> float:
+    """Normal contact force (N, > 0 pressing) along the tool axis: the surface pushes the
+    tool along −z_tool. `R_tool_ft` turns the sensor's axes into the tool's (the calibration's
+    sensor mount: a sensor mounted tilted or upside down reads the push on other axes)."""
+    return -float(R_tool_ft[2] @ force_ft)
+
+
 def contact_normal(force_tool, axis=_EZ, min_force_n: float = 2.0,
                    max_tilt_deg: float = 60.0) -> tuple[np.ndarray, float]:
     """The direction in which the tool pushes on the surface and the contact force (N) along

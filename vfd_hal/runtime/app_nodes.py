@@ -26,7 +26,11 @@ from vfd_hal.calibration import Calibration, Undistorter
 from vfd_hal.config import HealthConfig
 from vfd_hal.control.features import dark_blobs, extract_marks
 from vfd_hal.control.trajectory import ImageTrajectory
-from vfd_hal.control.visual_force import VisualForceController, contact_normal
+from vfd_hal.control.visual_force import (
+    VisualForceController,
+    contact_force,
+    contact_normal,
+)
 from vfd_hal.fusion.force import ForceJumpDetector
 from vfd_hal.fusion.force import GlrSample as GlrUpdate  # the detector's result, not the message
 from vfd_hal.fusion.gate import FusionGate
@@ -49,13 +53,6 @@ def cell_light_config(cfg: LightConfig, geometry: Calibration) -> LightConfig:
     if cfg.ring_half_angles_deg is None:
         cfg = cfg.model_copy(update={"ring_half_angles_deg": geometry.laser.half_angles_deg})
     return cfg
-
-
-def contact_force(force_ft: np.ndarray, R_tool_ft: np.ndarray) -> float:
-    """Normal contact force (N, > 0 pressing) along the tool axis: the surface pushes the
-    tool along −z_tool. `R_tool_ft` turns the sensor's axes into the tool's (the calibration's
-    sensor mount: a sensor mounted tilted or upside down reads the push on other axes)."""
-    return -float(R_tool_ft[2] @ force_ft)
 
 
 def _px(points) -> str:
@@ -183,7 +180,7 @@ class ControllerNode(Node, PlannerMixin):
         if wrenches:  # mean over the samples since the last step: less noise in the loop
             self.force_tool = self.R_tool_ft @ np.mean([w.force for w in wrenches], axis=0)
             if self.cfg.control.normal == "force":
-                self._force_normal(wrenches)
+                self._force_normal()
             else:
                 self.force_n = float(np.mean([contact_force(w.force, self.R_tool_ft)
                                               for w in wrenches]))
@@ -238,6 +235,8 @@ class ControllerNode(Node, PlannerMixin):
         a face ahead) and half up the tool axis (off the surface), or only up with less
         than `normal_min_force_n` of force; then hold. The contact and path watches end
         there (leaving the surface is the point). True while stopped."""
+        if self.cfg.on_discontinuity != "stop":
+            return False
         if self.stopped_at is None:
             fused = [e for e in self.event_inbox.drain(t) if e.kind == "fused"]
             if not fused:
@@ -265,12 +264,11 @@ class ControllerNode(Node, PlannerMixin):
         self.pub.put(Twist(v, np.zeros(3), Header(t, self._seq, "base")))
         return True
 
-    def _force_normal(self, wrenches) -> None:
+    def _force_normal(self) -> None:
         """`control.normal: force`: the force loop's normal and force from the mean measured
-        force of the step's samples, in the tool frame (`contact_normal`)."""
+        force of the step's samples, in the tool frame (`force_tool`, `contact_normal`)."""
         c = self.cfg.control
-        f_ft = np.mean([w.force for w in wrenches], axis=0)
-        n_tool, self.force_n = contact_normal(self.R_tool_ft @ f_ft, min_force_n=
+        n_tool, self.force_n = contact_normal(self.force_tool, min_force_n=
                                               c.normal_min_force_n,
                                               max_tilt_deg=c.normal_max_tilt_deg)
         self.normal_cam = self.T_tool_cam[:3, :3].T @ n_tool

@@ -39,10 +39,10 @@ from typing import Any
 import numpy as np
 
 from vfd_hal import codec
+from vfd_hal.control.visual_force import contact_force
 from vfd_hal.errors import InputError, VfdError
 from vfd_hal.messages import CameraInfo, DetectionEvent, GlrSample, LineObservation
 from vfd_hal.recording import SKIP_KEYS, cdr_sample, typestore
-from vfd_hal.runtime.app_nodes import contact_force
 from vfd_hal.types import Image, LaserState, Pose, Wrench
 
 log = logging.getLogger(__name__)
